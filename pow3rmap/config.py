@@ -1,0 +1,315 @@
+"""Typed, frozen configuration: defaults < YAML file (with a ``base:`` chain) < ``--set`` < CLI flags.
+
+Every section is a frozen dataclass; each field carries its meaning and unit in
+``metadata["doc"]``. Components receive the section they need (``Tracker(cfg.tracking, device)``);
+nothing reads a global configuration.
+
+YAML files hold one mapping per section (``data: {stride: 2}``). A file may name a parent with
+``base: other.yaml`` (relative to the file); parents are loaded first and the child is deep-merged
+on top. Unknown sections or keys are an error that lists the valid ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence
+
+import yaml
+
+from .errors import ConfigError
+
+
+def _doc(text: str, **kwargs: Any) -> Any:
+    """A dataclass field with a documented meaning (and unit)."""
+    return field(metadata={"doc": text}, **kwargs)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """How a sequence is read and brought to network resolution."""
+
+    format: str | None = _doc(
+        "Dataset layout (tum, 7scenes, replica, eth3d, icl, folder); null = detect from marker files.",
+        default=None,
+    )
+    calib: str | None = _doc(
+        "Calibration YAML (fx fy cx cy depth_scale [distortion]); null = the sequence's own.", default=None
+    )
+    stride: int = _doc("Use every stride-th frame of the sequence (frames).", default=1)
+    max_frames: int | None = _doc("Stop after this many processed frames; null = all.", default=None)
+    long_side: int = _doc("Network input: the image's long side is resized to this (pixels).", default=512)
+    multiple: int = _doc("Network input: both sides are centre-cropped to a multiple of this (pixels).", default=16)
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ConfigError(f"data.stride must be >= 1, got {self.stride}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ConfigError(f"data.max_frames must be >= 1 or null, got {self.max_frames}")
+        if self.multiple < 1 or self.long_side < self.multiple:
+            raise ConfigError(f"data.long_side ({self.long_side}) must be >= data.multiple ({self.multiple}) >= 1")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Which predictor produces pointmaps."""
+
+    name: Literal["pow3r", "sensor", "oracle"] = _doc(
+        "Front end: pow3r (network, needs a checkpoint), sensor (depth back-projection, no network) "
+        "or oracle (exact pointmaps from sensor depth and ground-truth poses).",
+        default="sensor",
+    )
+    checkpoint: str | None = _doc(
+        "Path to Pow3R_ViTLarge_BaseDecoder_512_linear.pth (the user's own download).", default=None
+    )
+
+
+@dataclass(frozen=True)
+class IcpConfig:
+    """Point-to-plane ICP on projective association (sensor front end; hybrid frames later)."""
+
+    iterations: tuple[int, ...] = _doc(
+        "Gauss-Newton iterations per pyramid level, coarse to fine; its length is the number of levels.",
+        default=(6, 4, 3),
+    )
+    init: Literal["previous", "constant_velocity"] = _doc(
+        "Starting pose of each frame: the previous frame's pose relative to the keyframe, or that pose "
+        "moved on by the last inter-frame motion.",
+        default="constant_velocity",
+    )
+    huber: float = _doc("Huber threshold on the point-to-plane distance (metres).", default=0.02)
+    gate: float = _doc("Associations whose depth differs by more than this are rejected (metres).", default=0.10)
+    depth_max: float = _doc("Sensor depth beyond this is ignored by ICP (metres).", default=6.0)
+    normal_filter: int = _doc(
+        "Bilateral kernel applied to the depth that normals are computed from (pixels); 0 = raw depth.", default=5
+    )
+    normal_sigma: float = _doc("Range sigma of that bilateral filter (metres).", default=0.05)
+    max_cost_rise: float = _doc(
+        "Lost when the finest-level RMSE rises by more than this fraction over its iterations.", default=0.05
+    )
+    min_inlier_fraction: float = _doc("Lost when fewer valid pixels than this fraction are inliers.", default=0.30)
+
+    def __post_init__(self) -> None:
+        if not self.iterations or min(self.iterations) < 1:
+            raise ConfigError(f"icp.iterations must be a non-empty list of positive integers, got {self.iterations}")
+        if self.huber <= 0 or self.gate <= 0 or self.depth_max <= 0:
+            raise ConfigError("icp.huber, icp.gate and icp.depth_max must be > 0 (metres)")
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """When a frame becomes a keyframe."""
+
+    min_overlap: float = _doc(
+        "Sensor front end: a new keyframe when the ICP inlier fraction against the current keyframe "
+        "drops below this (0..1).",
+        default=0.75,
+    )
+    reinit_after_lost: int = _doc(
+        "After this many consecutive lost frames, the next frame with valid depth starts a new keyframe "
+        "at the predicted pose (frames).",
+        default=3,
+    )
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """The fused point cloud written at the end of a run."""
+
+    conf_threshold: float = _doc("Points with confidence at or below this are left out.", default=0.5)
+    voxel_size: float = _doc("Voxel down-sampling of the fused cloud (metres); 0 = keep every point.", default=0.01)
+    depth_max: float = _doc("Keyframe points farther than this from their camera are left out (metres).", default=6.0)
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Where and how the computation runs."""
+
+    device: Literal["auto", "cpu", "cuda"] = _doc("Compute device; auto = CUDA when present, else CPU.", default="auto")
+    threads: int | None = _doc("CPU threads for torch; null = torch's default.", default=None)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole run configuration, one attribute per section."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    icp: IcpConfig = field(default_factory=IcpConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain nested dict (YAML/JSON serialisable)."""
+        return dataclasses.asdict(self)
+
+    def to_yaml(self) -> str:
+        """The resolved configuration as YAML text, loadable by `load_config`."""
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    flags: Mapping[str, Any] | None = None,
+) -> Config:
+    """Build a `Config`.
+
+    Args:
+        path: optional YAML file (may chain ``base:`` files).
+        overrides: ``section.key=value`` strings; values are parsed as YAML scalars/lists.
+        flags: ``{"section.key": value}`` from dedicated CLI options; applied last, ``None`` values skipped.
+
+    Raises:
+        ConfigError: unreadable file, unknown section/key (the message lists the valid ones), bad value type.
+    """
+    tree: dict[str, Any] = {}
+    if path is not None:
+        tree = _load_yaml_chain(Path(path), seen=())
+        _build(tree, str(path))  # validate this layer so errors name the file
+    set_tree: dict[str, Any] = {}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or "." not in key:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        section, _, name = key.strip().partition(".")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML ({exc.problem})") from None
+        set_tree.setdefault(section, {})[name] = value
+    _build(set_tree, "--set")
+    flag_tree: dict[str, Any] = {}
+    for key, value in (flags or {}).items():
+        if value is not None:
+            section, _, name = key.partition(".")
+            flag_tree.setdefault(section, {})[name] = value
+    return _build(_deep_merge(_deep_merge(tree, set_tree), flag_tree), "command line")
+
+
+def _load_yaml_chain(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+    resolved = path.resolve()
+    if resolved in seen:
+        raise ConfigError("base: chain is circular", path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read configuration ({exc.strerror})", path) from None
+    try:
+        tree = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"not valid YAML ({getattr(exc, 'problem', exc)})", path) from None
+    if not isinstance(tree, dict):
+        raise ConfigError("a configuration file must hold a mapping of sections", path)
+    base = tree.pop("base", None)
+    if base is None:
+        return tree
+    if not isinstance(base, str):
+        raise ConfigError("base: must be a file name", path)
+    parent = _load_yaml_chain((path.parent / base), seen + (resolved,))
+    return _deep_merge(parent, tree)
+
+
+def _deep_merge(parent: dict[str, Any], child: dict[str, Any]) -> dict[str, Any]:
+    out = dict(parent)
+    for key, value in child.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _build(tree: dict[str, Any], source: str) -> Config:
+    hints = typing.get_type_hints(Config)
+    valid_sections = [f.name for f in dataclasses.fields(Config)]
+    sections: dict[str, Any] = {}
+    for name, values in tree.items():
+        if name not in hints:
+            raise ConfigError(f"{source}: unknown section '{name}'; valid sections: {', '.join(valid_sections)}")
+        if values is None:
+            values = {}
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: section '{name}' must be a mapping of keys")
+        sections[name] = _build_section(hints[name], name, values, source)
+    return Config(**sections)
+
+
+def _build_section(cls: type, section: str, values: dict[str, Any], source: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    valid = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in values.items():
+        if key not in hints:
+            raise ConfigError(f"{source}: unknown key '{section}.{key}'; valid keys of '{section}': {', '.join(valid)}")
+        kwargs[key] = _coerce(value, hints[key], f"{section}.{key}", source)
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:  # a range check in __post_init__: say where the value came from
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    """Check `value` against the annotation `tp`, converting int->float and list->tuple."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key, source)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise errors[0]
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{source}: {key} must be one of {', '.join(map(str, args))}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{source}: {key} must be a list, got {value!r}")
+        inner = args[0] if args else Any
+        return tuple(_coerce(v, inner, key, source) for v in value)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: {key} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: {key} must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{source}: {key} must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: {key} must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config annotation {tp!r} for {key}")  # a bug in this module, not user input
+
+
+def describe() -> str:
+    """Every section and key with its default and documentation (for ``pow3rmap config --list``)."""
+    lines = []
+    for sec in dataclasses.fields(Config):
+        cls = typing.get_type_hints(Config)[sec.name]
+        lines.append(f"{sec.name}:")
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            lines.append(f"  {f.name}: {default!r}  # {f.metadata.get('doc', '')}")
+    return "\n".join(lines)

@@ -1,0 +1,44 @@
+"""Device resolution: the one module that names CUDA.
+
+Everything else receives a `torch.device` and allocates on it, so the same code runs on CPU and GPU.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .errors import DeviceError
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """Map a configured device name to a `torch.device`.
+
+    Args:
+        name: ``auto`` (CUDA when available, else CPU), ``cpu``, ``cuda`` or ``cuda:N``.
+
+    Raises:
+        DeviceError: CUDA asked for but not available, or an unknown name.
+    """
+    if name == "auto":
+        return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda" or name.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise DeviceError(f"--device {name}: CUDA is not available on this machine (use --device cpu or auto)")
+        return torch.device(name)
+    raise DeviceError(f"unknown device {name!r}; valid: auto, cpu, cuda")
+
+
+def is_cuda(device: torch.device) -> bool:
+    """True for a CUDA device (lets other modules branch without naming the backend)."""
+    return device.type == "cuda"
+
+
+def open3d_device(device: torch.device):
+    """The Open3D `o3d.core.Device` matching a torch device (Open3D imported lazily: it is heavy)."""
+    import open3d as o3d
+
+    if device.type == "cuda":
+        return o3d.core.Device(f"CUDA:{device.index or 0}")
+    return o3d.core.Device("CPU:0")

@@ -1,0 +1,77 @@
+"""Configuration: defaults < YAML (base chain) < --set < flags; unknown keys name the valid ones."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pow3rmap.config import Config, load_config
+from pow3rmap.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_defaults_are_frozen_and_documented():
+    cfg = load_config()
+    assert cfg == Config()
+    with pytest.raises(AttributeError):
+        cfg.data.stride = 3  # frozen: components cannot mutate shared configuration
+
+
+def test_shipped_default_yaml_matches_code_defaults():
+    # configs/default.yaml is documentation users copy from; it must not drift from the code.
+    assert load_config(REPO / "configs" / "default.yaml") == Config()
+
+
+def test_base_chain_and_precedence(tmp_path):
+    (tmp_path / "parent.yaml").write_text("data: {stride: 2, max_frames: 10}\nmodel: {name: oracle}\n")
+    (tmp_path / "child.yaml").write_text("base: parent.yaml\ndata: {max_frames: 20}\n")
+    cfg = load_config(tmp_path / "child.yaml", ["data.long_side=640"], {"data.stride": 4, "model.name": None})
+    assert cfg.data.max_frames == 20  # child overrides parent
+    assert cfg.data.stride == 4  # flag overrides parent
+    assert cfg.data.long_side == 640  # --set applied
+    assert cfg.model.name == "oracle"  # a None flag does not override
+
+
+def test_circular_base_is_an_error(tmp_path):
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(ConfigError, match="circular"):
+        load_config(tmp_path / "a.yaml")
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("dta: {stride: 2}\n", "unknown section 'dta'; valid sections: data, model"),
+        ("data: {strid: 2}\n", "unknown key 'data.strid'; valid keys of 'data': format, calib, stride"),
+        ("data: {stride: two}\n", "data.stride must be an integer"),
+        ("data: {stride: 0}\n", "data.stride must be >= 1"),
+        ("model: {name: mast3r}\n", "model.name must be one of pow3r, sensor, oracle"),
+        ("data: [1, 2]\n", "section 'data' must be a mapping"),
+        ("data: {stride: [\n", "not valid YAML"),
+    ],
+)
+def test_bad_files_name_the_file_and_rule(tmp_path, text, match):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert match in str(info.value)
+    assert "bad.yaml" in str(info.value)
+
+
+def test_set_overrides_are_typed_and_checked():
+    assert load_config(overrides=["data.max_frames=null"]).data.max_frames is None
+    with pytest.raises(ConfigError, match="--set: unknown key 'runtime.gpu'"):
+        load_config(overrides=["runtime.gpu=1"])
+    with pytest.raises(ConfigError, match="section.key=value"):
+        load_config(overrides=["stride=2"])
+
+
+def test_resolved_config_round_trips_through_yaml(tmp_path):
+    cfg = load_config(overrides=["data.stride=3", "model.name=oracle"])
+    path = tmp_path / "config.yaml"
+    path.write_text(cfg.to_yaml())
+    assert load_config(path) == cfg
+    assert yaml.safe_load(path.read_text())["data"]["stride"] == 3
