@@ -12,12 +12,12 @@ model:
   checkpoint: null
 icp:
   iterations:
+  - 10
   - 6
   - 4
-  - 3
   init: constant_velocity
-  huber: 0.02
-  gate: 0.1
+  huber: 0.05
+  gate: 0.07
   depth_max: 6.0
   normal_filter: 5
   normal_sigma: 0.05

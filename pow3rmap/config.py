@@ -73,15 +73,15 @@ class IcpConfig:
 
     iterations: tuple[int, ...] = _doc(
         "Gauss-Newton iterations per pyramid level, coarse to fine; its length is the number of levels.",
-        default=(6, 4, 3),
+        default=(10, 6, 4),
     )
     init: Literal["previous", "constant_velocity"] = _doc(
         "Starting pose of each frame: the previous frame's pose relative to the keyframe, or that pose "
         "moved on by the last inter-frame motion.",
         default="constant_velocity",
     )
-    huber: float = _doc("Huber threshold on the point-to-plane distance (metres).", default=0.02)
-    gate: float = _doc("Associations whose depth differs by more than this are rejected (metres).", default=0.10)
+    huber: float = _doc("Huber threshold on the point-to-plane distance (metres).", default=0.05)
+    gate: float = _doc("Associations whose depth differs by more than this are rejected (metres).", default=0.07)
     depth_max: float = _doc("Sensor depth beyond this is ignored by ICP (metres).", default=6.0)
     normal_filter: int = _doc(
         "Bilateral kernel applied to the depth that normals are computed from (pixels); 0 = raw depth.", default=5

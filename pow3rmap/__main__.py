@@ -1,0 +1,5 @@
+"""``python -m pow3rmap`` is the ``pow3rmap`` command."""
+
+from .cli import entry
+
+entry()

@@ -1,0 +1,195 @@
+"""The ``pow3rmap`` command line: a thin shell over the library.
+
+Only this module configures logging handlers, prints, and turns errors into exit codes:
+``Pow3rmapError`` → one line ``pow3rmap: error: …`` on stderr and exit 2; Ctrl-C → exit 130.
+Heavy imports (torch, open3d, cv2) happen inside the sub-commands so ``--help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from . import __version__
+from .errors import Pow3rmapError
+
+log = logging.getLogger("pow3rmap")
+
+MODELS = ("pow3r", "sensor", "oracle")
+FORMATS = ("tum", "7scenes", "replica", "eth3d", "icl", "folder")
+
+
+# ------------------------------------------------------------------------------------------------
+# Parsers
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pow3rmap",
+        description="Real-time RGB-D SLAM and dense mapping with the Pow3R two-view network.",
+        parents=[_verbosity_parser(defaults=True)],
+    )
+    # -v/-q are accepted before and after the sub-command; sub-parsers must not reset them.
+    common = _verbosity_parser(defaults=False)
+    parser.add_argument("--version", action="version", version=f"pow3rmap {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    run = sub.add_parser(
+        "run",
+        parents=[common],
+        help="run SLAM on an RGB-D sequence",
+        description="Run SLAM on an RGB-D sequence and write the trajectory, map and summary to --out. "
+        "Without SEQ, runs on the small sample sequence bundled with pow3rmap.",
+    )
+    run.add_argument("seq", nargs="?", metavar="SEQ", help="sequence folder (default: the bundled sample)")
+    run.add_argument("--out", metavar="DIR", help="output folder (default: runs/<sequence name>)")
+    run.add_argument("--overwrite", action="store_true", help="replace a previous run in --out")
+    run.add_argument("--model", choices=MODELS, help="front end (default from config: sensor)")
+    run.add_argument("--checkpoint", metavar="PTH", help="Pow3R checkpoint for --model pow3r")
+    _add_config_args(run)
+    run.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
+    run.add_argument("--max-frames", type=int, metavar="N", help="stop after N processed frames")
+    run.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device (default auto)")
+    run.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
+    run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
+    run.set_defaults(handler=_cmd_run)
+
+    ev = sub.add_parser("eval", parents=[common], help="evaluate trajectories", description="Evaluation tools.")
+    ev_sub = ev.add_subparsers(dest="eval_command", metavar="WHAT")
+    ev_sub.required = True
+    traj = ev_sub.add_parser(
+        "traj",
+        parents=[common],
+        help="absolute trajectory error, as evo_ape computes it",
+        description="Absolute trajectory error (translation part) after timestamp association and "
+        "Umeyama alignment; the RMSE equals `evo_ape tum GT EST -as` (sim3) / `-a` (se3).",
+    )
+    traj.add_argument("--gt", required=True, metavar="FILE", help="reference trajectory (TUM format or Open3D .log)")
+    traj.add_argument("--est", required=True, metavar="FILE", help="estimated trajectory (TUM format or Open3D .log)")
+    traj.add_argument("--align", choices=("sim3", "se3", "none"), default="sim3", help="alignment (default sim3)")
+    traj.add_argument("--max-diff", type=float, default=0.01, metavar="S", help="association tolerance in s (0.01)")
+    traj.add_argument("--offset", type=float, default=0.0, metavar="S", help="time offset added to EST stamps (0)")
+    traj.add_argument("--json", action="store_true", help="print one JSON object")
+    traj.set_defaults(handler=_cmd_eval_traj)
+
+    cfg = sub.add_parser(
+        "config", parents=[common], help="print the resolved configuration", description="Print the resolved "
+        "configuration (defaults < --config < --set) as YAML, or every key with its meaning (--list)."
+    )
+    _add_config_args(cfg)
+    cfg.add_argument("--list", action="store_true", help="list every key with its default and meaning")
+    cfg.set_defaults(handler=_cmd_config)
+    return parser
+
+
+def _verbosity_parser(defaults: bool) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(
+        "-v", "--verbose", action="count", default=0 if defaults else argparse.SUPPRESS,
+        help="more log output (-vv: debug)",
+    )
+    group.add_argument(
+        "-q", "--quiet", action="store_true", default=False if defaults else argparse.SUPPRESS,
+        help="only errors; no progress bar",
+    )
+    return p
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="YAML", help="configuration file (may chain `base:` files)")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override one key (repeatable)"
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Commands
+
+
+def _resolve_config(args: argparse.Namespace):
+    from .config import load_config
+
+    flags = {
+        "data.stride": getattr(args, "stride", None),
+        "data.max_frames": getattr(args, "max_frames", None),
+        "data.format": getattr(args, "format", None),
+        "data.calib": getattr(args, "calib", None),
+        "model.name": getattr(args, "model", None),
+        "model.checkpoint": getattr(args, "checkpoint", None),
+        "runtime.device": getattr(args, "device", None),
+    }
+    return load_config(args.config, args.set, flags)
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    from .config import describe
+
+    print(describe() if args.list else _resolve_config(args).to_yaml(), end="\n")
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .runner import run_command
+
+    cfg = _resolve_config(args)
+    return run_command(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite)
+
+
+def _cmd_eval_traj(args: argparse.Namespace) -> int:
+    from .eval.trajectory import ape
+    from .io.trajectory import read_trajectory
+
+    gt = read_trajectory(args.gt)
+    est = read_trajectory(args.est)
+    result = ape(gt, est, align=args.align, max_diff=args.max_diff, offset=args.offset)
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    else:
+        d = result.to_dict()
+        print(f"APE w.r.t. translation part (m), alignment {args.align}, {d['matched']} matched poses")
+        for key in ("rmse", "mean", "median", "std", "min", "max", "sse", "scale"):
+            print(f"{key:>8s}  {d[key]:.6f}")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------
+# Entry point
+
+
+def _setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.ERROR if quiet else (logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.WARNING)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("pow3rmap")
+    root.handlers = [h for h in root.handlers if isinstance(h, logging.NullHandler)] + [handler]
+    root.setLevel(level)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose, args.quiet)
+    try:
+        return args.handler(args)
+    except Pow3rmapError as exc:
+        print(f"pow3rmap: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("pow3rmap: interrupted", file=sys.stderr)
+        return 130
+
+
+def entry() -> None:
+    """Console-script entry (``pow3rmap``)."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    entry()

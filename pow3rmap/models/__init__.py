@@ -1,0 +1,28 @@
+"""Predictors: the front ends that produce pointmaps (see `base.Predictor`)."""
+
+from __future__ import annotations
+
+import torch
+
+from ..config import Config
+from ..errors import ConfigError
+from .base import Pointmap, Predictor
+
+
+def make_predictor(cfg: Config, device: torch.device) -> Predictor:
+    """Build the predictor named by ``cfg.model.name``.
+
+    Raises:
+        ConfigError: the named front end is not available in this version.
+    """
+    if cfg.model.name == "sensor":
+        from .sensor import SensorPredictor
+
+        return SensorPredictor(device, depth_max=cfg.icp.depth_max)
+    raise ConfigError(
+        f"--model {cfg.model.name}: this front end is not available in this version of pow3rmap "
+        "(use --model sensor; see the README's 'Not yet available' list)"
+    )
+
+
+__all__ = ["Pointmap", "Predictor", "make_predictor"]

@@ -1,0 +1,31 @@
+"""The sensor front end: no network, the "pointmap" is the sensor depth back-projected along its rays.
+
+It makes the whole pipeline useful on a CPU and without a checkpoint; frames are tracked by ICP.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..frames import Frame
+from ..geometry.camera import backproject_depth
+from .base import Pointmap
+
+
+class SensorPredictor:
+    """Back-projects sensor depth; confidence is 1 where the depth is valid, 0 elsewhere."""
+
+    name = "sensor"
+    tracking = "icp"
+
+    def __init__(self, device: torch.device, depth_max: float):
+        self.device = device
+        self.depth_max = depth_max
+
+    def keyframe_pointmap(self, frame: Frame) -> Pointmap:
+        depth = torch.from_numpy(frame.depth).to(self.device)  # (H, W) metres
+        K = torch.from_numpy(frame.K).to(self.device, torch.float32)
+        X = backproject_depth(depth, K)  # (H, W, 3)
+        C = ((depth > 0) & (depth <= self.depth_max)).to(torch.float32)
+        rgb = torch.from_numpy(frame.rgb).to(self.device)
+        return Pointmap(X=X, C=C, rgb=rgb)

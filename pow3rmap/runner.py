@@ -1,0 +1,168 @@
+"""``pow3rmap run``: open a sequence, drive the pipeline, write the outputs of the run.
+
+Outputs (all in the output folder, written into a staging folder first and moved in only when
+complete, so a folder never holds half-written files):
+
+- ``trajectory.txt``  TUM format, one line per processed frame (dataset time stamps)
+- ``keyframes.txt``   TUM format, keyframes only
+- ``pointcloud.ply``  coloured fused cloud of the keyframes
+- ``summary.json``    counts, timings, model, device, version
+- ``config.yaml``     the resolved configuration
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .config import Config
+from .errors import DatasetError, DepthError, ImageReadError, Pow3rmapError
+
+log = logging.getLogger(__name__)
+
+OUTPUT_FILES = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "summary.json", "config.yaml")
+MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
+
+
+class OutputError(Pow3rmapError):
+    """The output folder cannot be used."""
+
+
+def bundled_sample() -> Path:
+    """Path of the small sequence shipped with pow3rmap (ICL-NUIM livingroom1, 40 frames)."""
+    return Path(str(resources.files("pow3rmap") / "data" / "sample_icl_livingroom1"))
+
+
+def check_output_dir(out: Path, overwrite: bool) -> None:
+    """Refuse an output path that is a file, not writable, or holds a previous run (unless overwrite)."""
+    if out.exists() and not out.is_dir():
+        raise OutputError("the output path exists and is not a folder", out)
+    if out.is_dir():
+        previous = [name for name in OUTPUT_FILES if (out / name).exists()]
+        if previous and not overwrite:
+            raise OutputError(f"holds a previous run ({', '.join(previous)}); pass --overwrite to replace it", out)
+    parent = out if out.is_dir() else _existing_parent(out)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError("the output folder is not writable", parent)
+
+
+def _existing_parent(path: Path) -> Path:
+    path = path.absolute()
+    while not path.exists():
+        path = path.parent
+    if not path.is_dir():
+        raise OutputError("a parent of the output path is a file", path)
+    return path
+
+
+def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool = False) -> int:
+    """Run SLAM on ``seq`` (default: the bundled sample) and write the outputs to ``out``."""
+    import torch
+
+    from .device import resolve_device
+    from .io.datasets import open_sequence
+    from .pipeline import Pipeline
+
+    seq_path = Path(seq) if seq is not None else bundled_sample()
+    out_dir = Path(out) if out is not None else Path("runs") / seq_path.name
+    check_output_dir(out_dir, overwrite)
+    device = resolve_device(cfg.runtime.device)
+    if cfg.runtime.threads is not None:
+        torch.set_num_threads(cfg.runtime.threads)
+    d = cfg.data
+    sequence = open_sequence(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
+                             long_side=d.long_side, multiple=d.multiple)
+    pipeline = Pipeline(cfg, device)
+
+    skipped, interrupted = 0, False
+    progress = _progress(len(sequence), show_progress)
+    t0 = time.perf_counter()
+    try:
+        for i in range(len(sequence)):
+            try:
+                frame = sequence[i]
+            except (ImageReadError, DepthError) as exc:  # one broken frame does not end the run
+                skipped += 1
+                log.warning("skipping frame %d: %s", i, exc)
+                continue
+            if np.count_nonzero(frame.depth) < MIN_VALID_DEPTH_PIXELS:
+                skipped += 1
+                log.warning("skipping frame %d (%s): fewer than %d pixels with valid depth",
+                            frame.index, frame.name, MIN_VALID_DEPTH_PIXELS)
+                continue
+            res = pipeline.step(frame)
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(kf=len(pipeline.map), lost=pipeline.lost_frames, state=res.status)
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("interrupted: writing the %d frames processed so far", len(pipeline.results))
+    finally:
+        if progress is not None:
+            progress.close()
+    wall_s = time.perf_counter() - t0
+    if not pipeline.results:
+        raise DatasetError("no frame of the sequence has valid depth; nothing to map", seq_path)
+
+    summary = {
+        "version": __version__,
+        "sequence": str(seq_path),
+        "format": sequence.format,
+        "model": cfg.model.name,
+        "device": str(device),
+        "frames": len(pipeline.results),
+        "keyframes": len(pipeline.map),
+        "lost_frames": pipeline.lost_frames,
+        "skipped_frames": skipped,
+        "interrupted": interrupted,
+        "wall_s": wall_s,
+        "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
+        "stage_ms": pipeline.timer.means_ms(),
+        "image_size": list(sequence.out_shape),
+    }
+    write_outputs(out_dir, cfg, pipeline, summary)
+    print(f"pow3rmap: {summary['frames']} frames, {summary['keyframes']} keyframes, "
+          f"{summary['lost_frames']} lost, {summary['fps']:.1f} FPS; outputs in {out_dir}")
+    return 130 if interrupted else 0
+
+
+def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
+    """Write every output into a staging folder, then move the complete files into ``out_dir``."""
+    from .io.ply import write_point_cloud
+    from .io.trajectory import Trajectory, write_tum
+
+    out_dir = out_dir.absolute()
+    staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    staging.mkdir(parents=True, exist_ok=True)
+    try:
+        res = pipeline.results
+        write_tum(staging / "trajectory.txt",
+                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), np.stack([r.T_WC for r in res])))
+        kfs = list(pipeline.map)
+        write_tum(staging / "keyframes.txt",
+                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), np.stack([k.T_WC for k in kfs])))
+        points, colours = pipeline.map.fused_points(cfg.map.conf_threshold, cfg.map.depth_max)
+        summary["map_points"] = write_point_cloud(staging / "pointcloud.ply", points, colours, cfg.map.voxel_size)
+        (staging / "config.yaml").write_text(cfg.to_yaml(), encoding="utf-8")
+        (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name in OUTPUT_FILES:
+            os.replace(staging / name, out_dir / name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", dynamic_ncols=True, leave=False, disable=None)  # None: off when not a TTY

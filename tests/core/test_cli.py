@@ -1,0 +1,111 @@
+"""The CLI shell: help everywhere, one-line errors with exit 2, no traceback, nothing written."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pow3rmap.cli import main
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLE = REPO / "pow3rmap" / "data" / "sample_icl_livingroom1"
+
+
+def _cli(*args, cwd=None):
+    """Run the real console entry in a subprocess (exit codes and stderr as a user sees them)."""
+    return subprocess.run([sys.executable, "-m", "pow3rmap", *args], capture_output=True, text=True,
+                          cwd=cwd or REPO, timeout=300)
+
+
+@pytest.mark.parametrize("argv", [[], ["run"], ["eval"], ["eval", "traj"], ["config"]])
+def test_help_everywhere(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--help"])
+    assert info.value.code == 0
+    assert "usage: pow3rmap" in capsys.readouterr().out
+
+
+def test_run_has_its_final_options(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = capsys.readouterr().out
+    for option in ("--out", "--model", "--config", "--set", "--stride", "--max-frames", "--device", "--format",
+                   "--calib", "--overwrite"):
+        assert option in text
+
+
+def test_bad_input_is_one_line_exit_2_without_traceback(tmp_path):
+    out = tmp_path / "out"
+    proc = _cli("run", str(tmp_path / "missing"), "--out", str(out))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("pow3rmap: error:"), proc.stderr
+    assert "missing" in lines[0]
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()  # nothing written on a bad input
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["--stride", "0"], "data.stride must be >= 1"),
+        (["--max-frames", "0"], "data.max_frames must be >= 1"),
+        (["--set", "icp.hubr=0.1"], "unknown key 'icp.hubr'"),
+        (["--format", "tum"], "rgb.txt"),  # the sample is an ICL layout: the TUM markers are missing
+        (["--model", "pow3r"], "pow3r"),
+        (["--device", "cuda"], "CUDA"),
+    ],
+)
+def test_bad_run_options(tmp_path, capsys, args, words):
+    pytest.importorskip("torch")
+    if "cuda" in args:
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("CUDA is available here, so --device cuda is valid")
+    out = tmp_path / "out"
+    code = main(["-q", "run", str(SAMPLE), "--out", str(out), *args])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert err.startswith("pow3rmap: error:") and words in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_previous_run_is_refused_without_overwrite(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    code = main(["-q", "run", str(SAMPLE), "--out", str(out), "--max-frames", "3"])
+    assert code == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "summary.json").read_text() == "{}"  # untouched
+
+
+def test_output_path_that_is_a_file_is_refused(tmp_path, capsys):
+    out = tmp_path / "file"
+    out.write_text("x")
+    assert main(["-q", "run", str(SAMPLE), "--out", str(out)]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_config_command_prints_resolved_yaml(capsys):
+    assert main(["config", "--set", "data.stride=2"]) == 0
+    assert "stride: 2" in capsys.readouterr().out
+
+
+def test_eval_traj_json_on_identical_files(tmp_path, capsys):
+    gt = tmp_path / "gt.txt"
+    gt.write_text("".join(f"{t:.2f} {t} {t * t} 0 0 0 0 1\n" for t in range(10)))
+    assert main(["eval", "traj", "--gt", str(gt), "--est", str(gt), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["rmse"] < 1e-12 and d["matched"] == 10 and abs(d["scale"] - 1) < 1e-12
+
+
+def test_eval_traj_bad_file_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1.0 2 3\n")
+    assert main(["eval", "traj", "--gt", str(bad), "--est", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bad.txt" in err and "line 1" in err and "\n" not in err

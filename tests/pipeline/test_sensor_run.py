@@ -1,0 +1,122 @@
+"""End-to-end runs of the sensor front end on real data, scored against ground truth."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pow3rmap.cli import main
+from pow3rmap.eval.trajectory import ape
+from pow3rmap.io.trajectory import read_open3d_log, read_tum
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLE = REPO / "pow3rmap" / "data" / "sample_icl_livingroom1"
+DATA = REPO.parent / "shared" / "data"
+TUM = DATA / "tum_fr1_rpy_first30"
+ICL = DATA / "icl_nuim_livingroom1_clean_first100"
+needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is not present (fresh clone)")
+
+OUTPUTS = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "summary.json", "config.yaml")
+
+
+def _run(tmp_path, *args):
+    out = tmp_path / "out"
+    assert main(["-q", "run", *args, "--out", str(out)]) == 0
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def test_bundled_sample_end_to_end(tmp_path, capsys):
+    out, summary = _run(tmp_path, str(SAMPLE))
+    assert "outputs in" in capsys.readouterr().out
+    for name in OUTPUTS:
+        assert (out / name).is_file(), name
+    assert not list(tmp_path.glob(".out.partial-*"))  # the staging folder is gone
+    for key in ("frames", "keyframes", "lost_frames", "wall_s", "fps", "stage_ms", "model", "device", "version"):
+        assert key in summary
+    assert summary["frames"] == 40 and summary["lost_frames"] == 0 and summary["model"] == "sensor"
+    est = read_tum(out / "trajectory.txt")
+    assert len(est) == 40
+    assert np.allclose(est.stamps, np.arange(40) / 30.0)  # ICL has no stamps: index / 30 s
+    # GT exists for frames 0-4 only; clean synthetic depth, so ICP is exact to well under 1 mm there.
+    gt = read_open3d_log(SAMPLE / "trajectory.log")
+    assert ape(gt, est, align="se3").rmse < 0.001
+    # Open3D's own estimate (1-2 mm from GT) over all 40 frames: drift over 1 m of motion stays < 1 cm.
+    ref = read_open3d_log(SAMPLE / "reference_open3d_estimate.log")
+    assert ape(ref, est, align="se3").rmse < 0.01
+    kfs = read_tum(out / "keyframes.txt")
+    assert 1 <= len(kfs) == summary["keyframes"] < 40
+
+
+def test_point_cloud_is_coloured_and_in_the_world_frame(tmp_path):
+    import open3d as o3d
+
+    out, summary = _run(tmp_path, str(SAMPLE), "--max-frames", "5")
+    pcd = o3d.t.io.read_point_cloud(str(out / "pointcloud.ply"))
+    pts = pcd.point.positions.numpy()
+    assert len(pts) == summary["map_points"] > 10000
+    assert "colors" in pcd.point
+    # The living room is seen at 0.9-2.7 m (dataset README): every point lies within that of the origin camera.
+    dist = np.linalg.norm(pts, axis=1)
+    assert dist.min() > 0.5 and np.percentile(dist, 99) < 3.5
+
+
+def test_stride_and_max_frames(tmp_path):
+    out, summary = _run(tmp_path, str(SAMPLE), "--stride", "2", "--max-frames", "7")
+    est = read_tum(out / "trajectory.txt")
+    assert summary["frames"] == 7
+    assert np.allclose(est.stamps, np.arange(0, 14, 2) / 30.0)
+
+
+def test_overwrite_replaces_a_previous_run(tmp_path):
+    out, _ = _run(tmp_path, str(SAMPLE), "--max-frames", "3")
+    assert main(["-q", "run", str(SAMPLE), "--out", str(out), "--max-frames", "4", "--overwrite"]) == 0
+    assert json.loads((out / "summary.json").read_text())["frames"] == 4
+
+
+def test_broken_depth_mid_sequence_is_skipped_and_counted(tmp_path):
+    import shutil
+
+    seq = tmp_path / "seq"
+    shutil.copytree(SAMPLE, seq)
+    (seq / "depth" / "00003.png").write_bytes(b"not a png")
+    out, summary = _run(tmp_path, str(seq), "--max-frames", "8")
+    assert summary["skipped_frames"] == 1 and summary["frames"] == 7
+    assert len(read_tum(out / "trajectory.txt")) == 7
+
+
+def test_sequence_without_valid_depth_is_an_error_and_writes_nothing(tmp_path, capsys):
+    import cv2
+    import shutil
+
+    seq = tmp_path / "seq"
+    shutil.copytree(SAMPLE, seq)
+    for path in (seq / "depth").glob("*.png"):
+        cv2.imwrite(str(path), np.zeros((480, 640), np.uint16))
+    out = tmp_path / "out"
+    assert main(["-q", "run", str(seq), "--out", str(out), "--max-frames", "4"]) == 2
+    assert "no frame of the sequence has valid depth" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@needs_shared
+@pytest.mark.parametrize("stride, tolerance", [(1, 0.02), (2, 0.035)])
+def test_tum_fr1_rpy_against_mocap(tmp_path, stride, tolerance):
+    # Real Kinect data, fast hand-held rotation (66 deg in 1 s). Tolerances: 2 cm at stride 1 (measured
+    # 1.2 cm) and, at the paper's stride 2, the 3.5 cm that ORB-SLAM3 reaches on fr1/rpy (measured 1.1 cm).
+    out, summary = _run(tmp_path, str(TUM), "--stride", str(stride))
+    assert summary["frames"] == 30 // stride and summary["lost_frames"] == 0
+    gt = read_tum(TUM / "groundtruth.txt")
+    result = ape(gt, read_tum(out / "trajectory.txt"), align="se3", max_diff=0.02)
+    assert result.matched == 30 // stride
+    assert result.rmse < tolerance
+
+
+@needs_shared
+def test_icl_first100_against_open3d_reference(tmp_path):
+    # Clean synthetic depth, 2.4 cm per frame over 100 frames (about 2.4 m): the reference is Open3D's own
+    # estimate, itself 1-2 mm from GT; 1 cm allows for drift of both over the whole path (measured 4 mm).
+    out, summary = _run(tmp_path, str(ICL), "--calib", str(SAMPLE / "calibration.yaml"))
+    assert summary["frames"] == 100 and summary["lost_frames"] == 0
+    ref = read_open3d_log(ICL / "trajectory_open3d_estimated_211.log")
+    assert ape(ref, read_tum(out / "trajectory.txt"), align="se3").rmse < 0.01
