@@ -77,6 +77,19 @@ def build_parser() -> argparse.ArgumentParser:
     traj.add_argument("--json", action="store_true", help="print one JSON object")
     traj.set_defaults(handler=_cmd_eval_traj)
 
+    exp = sub.add_parser(
+        "export",
+        parents=[common],
+        help="rebuild maps from a finished run",
+        description="Rebuild the fused point cloud of a finished run from its map.npz, without re-running "
+        "SLAM. Defaults come from the run's own config.yaml.",
+    )
+    exp.add_argument("run_dir", metavar="RUN_DIR", help="output folder of `pow3rmap run`")
+    exp.add_argument("--pcd", metavar="PATH", help="point cloud to write (default: RUN_DIR/pointcloud.ply)")
+    exp.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C")
+    exp.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling in metres (0 = none)")
+    exp.set_defaults(handler=_cmd_export)
+
     cfg = sub.add_parser(
         "config", parents=[common], help="print the resolved configuration", description="Print the resolved "
         "configuration (defaults < --config < --set) as YAML, or every key with its meaning (--list)."
@@ -139,6 +152,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = _resolve_config(args)
     return run_command(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .runner import export_command
+
+    return export_command(args.run_dir, args.pcd, args.conf_threshold, args.voxel)
 
 
 def _cmd_eval_traj(args: argparse.Namespace) -> int:

@@ -6,6 +6,7 @@ complete, so a folder never holds half-written files):
 - ``trajectory.txt``  TUM format, one line per processed frame (dataset time stamps)
 - ``keyframes.txt``   TUM format, keyframes only
 - ``pointcloud.ply``  coloured fused cloud of the keyframes
+- ``map.npz``         the keyframe store (`pow3rmap.mapping.store`), from which ``export`` rebuilds maps
 - ``summary.json``    counts, timings, model, device, version
 - ``config.yaml``     the resolved configuration
 """
@@ -28,7 +29,7 @@ from .errors import DatasetError, DepthError, ImageReadError, Pow3rmapError
 
 log = logging.getLogger(__name__)
 
-OUTPUT_FILES = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "summary.json", "config.yaml")
+OUTPUT_FILES = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "map.npz", "summary.json", "config.yaml")
 MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
 
 
@@ -136,8 +137,8 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
 
 def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
     """Write every output into a staging folder, then move the complete files into ``out_dir``."""
-    from .io.ply import write_point_cloud
     from .io.trajectory import Trajectory, write_tum
+    from .mapping.store import MapSnapshot
 
     out_dir = out_dir.absolute()
     staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
@@ -149,8 +150,10 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
         kfs = list(pipeline.map)
         write_tum(staging / "keyframes.txt",
                   Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), np.stack([k.T_WC for k in kfs])))
-        points, colours = pipeline.map.fused_points(cfg.map.conf_threshold, cfg.map.depth_max)
-        summary["map_points"] = write_point_cloud(staging / "pointcloud.ply", points, colours, cfg.map.voxel_size)
+        snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
+        snapshot.save(staging / "map.npz")
+        summary["map_points"] = export_point_cloud(snapshot, staging / "pointcloud.ply", cfg.map.conf_threshold,
+                                                   cfg.map.voxel_size, cfg.map.depth_max)
         (staging / "config.yaml").write_text(cfg.to_yaml(), encoding="utf-8")
         (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -158,6 +161,35 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
             os.replace(staging / name, out_dir / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
+    """Fused coloured cloud of a map snapshot to a PLY file; returns the number of points written."""
+    from .io.ply import write_point_cloud
+
+    points, colours = snapshot.world_points(conf_threshold, depth_max)
+    if len(points) == 0:
+        raise OutputError(f"no map point has confidence above {conf_threshold}; lower the threshold", path)
+    return write_point_cloud(path, points, colours, voxel_size)
+
+
+def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None) -> int:
+    """``pow3rmap export``: rebuild the point cloud of a finished run from its ``map.npz``."""
+    from .config import load_config
+    from .mapping.store import MapSnapshot
+
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise OutputError("not a run folder", run)
+    snapshot = MapSnapshot.load(run / "map.npz")
+    cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
+    target = Path(pcd) if pcd is not None else run / "pointcloud.ply"
+    _existing_parent(target.parent)
+    n = export_point_cloud(snapshot, target,
+                           cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
+                           cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max)
+    print(f"pow3rmap: {n} points from {len(snapshot)} keyframes written to {target}")
+    return 0
 
 
 def _progress(total: int, enabled: bool):

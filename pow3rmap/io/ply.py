@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,21 @@ def write_point_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray,
     pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(colours, dtype=np.float32) / 255.0)
     if voxel_size > 0 and len(points):
         pcd = pcd.voxel_down_sample(voxel_size)
-    if not o3d.t.io.write_point_cloud(str(path), pcd, write_ascii=False, compressed=False):
-        raise OSError(f"{path}: Open3D could not write the point cloud")
+        # Open3D's voxel hash map returns the voxels in no fixed order; sort them so that the same map
+        # always gives the same file, byte for byte.
+        pos = pcd.point.positions.numpy()
+        order = np.lexsort((pos[:, 2], pos[:, 1], pos[:, 0]))
+        pcd = pcd.select_by_index(o3d.core.Tensor(order.astype(np.int64)))
+    path = Path(path)
+    # Written beside the target and renamed, so a reader never sees half a file.
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".ply", dir=path.parent)
+    os.close(fd)
+    try:
+        if not o3d.t.io.write_point_cloud(tmp, pcd, write_ascii=False, compressed=False):
+            raise OSError(f"{path}: Open3D could not write the point cloud")
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a map is meant to be shared
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
     return int(pcd.point.positions.shape[0])

@@ -8,7 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..models.base import Pointmap
 
@@ -54,21 +53,3 @@ class KeyframeMap:
 
     def __iter__(self):
         return iter(self.keyframes)
-
-    def fused_points(self, conf_threshold: float, depth_max: float) -> tuple[np.ndarray, np.ndarray]:
-        """World points and colours of every keyframe pixel with confidence above the threshold.
-
-        Returns:
-            points (N, 3) float32 metres in the world frame; colours (N, 3) uint8.
-        """
-        points, colours = [], []
-        for kf in self.keyframes:
-            X, C, rgb = kf.pointmap.X, kf.pointmap.C, kf.pointmap.rgb
-            keep = (C > conf_threshold) & (X[..., 2] > 0) & (X.norm(dim=-1) <= depth_max)
-            T = torch.as_tensor(kf.T_WC, dtype=torch.float64, device=X.device)
-            P = X[keep].to(torch.float64) @ T[:3, :3].T + T[:3, 3]  # (n, 3) world
-            points.append(P.to(torch.float32).cpu().numpy())
-            colours.append(rgb[keep].cpu().numpy())
-        if not points:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-        return np.concatenate(points), np.concatenate(colours)

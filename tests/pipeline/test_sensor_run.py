@@ -17,7 +17,7 @@ TUM = DATA / "tum_fr1_rpy_first30"
 ICL = DATA / "icl_nuim_livingroom1_clean_first100"
 needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is not present (fresh clone)")
 
-OUTPUTS = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "summary.json", "config.yaml")
+OUTPUTS = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "map.npz", "summary.json", "config.yaml")
 
 
 def _run(tmp_path, *args):

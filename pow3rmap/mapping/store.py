@@ -1,0 +1,127 @@
+"""The keyframe store on disk (``map.npz``): everything export needs, so export never re-runs SLAM.
+
+Format (a NumPy ``.npz``, written atomically; ``N`` keyframes at ``H×W``):
+
+==================  =====================  ===================================================
+key                 shape, dtype           meaning
+==================  =====================  ===================================================
+``format_version``  (), int64              1
+``T_WC``            (N, 4, 4) float64      final camera-to-world pose (Sim(3) as a matrix: s·R | t)
+``K``               (N, 3, 3) float64      intrinsics at H×W
+``depth``           (N, H, W) float32      canonical pointmap depth along the pixel rays, metres
+                                           (pointmaps are ray-constrained, so z is all that is kept)
+``conf``            (N, H, W) float32      per-pixel confidence (0 = no prediction)
+``rgb``             (N, H, W, 3) uint8     colour
+``frame_index``     (N,) int64             source frame of each keyframe
+``timestamp``       (N,) float64           seconds
+``config_yaml``     (), str                the run's resolved configuration
+==================  =====================  ===================================================
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import Pow3rmapError
+from ..geometry.camera import backproject_depth
+from .keyframes import KeyframeMap
+
+FORMAT_VERSION = 1
+_KEYS = ("format_version", "T_WC", "K", "depth", "conf", "rgb", "frame_index", "timestamp", "config_yaml")
+
+
+class MapFileError(Pow3rmapError):
+    """A map file that is missing, unreadable or not of this format."""
+
+
+@dataclass(frozen=True)
+class MapSnapshot:
+    """The keyframes of a run as arrays (see the module docstring for shapes)."""
+
+    T_WC: np.ndarray
+    K: np.ndarray
+    depth: np.ndarray
+    conf: np.ndarray
+    rgb: np.ndarray
+    frame_index: np.ndarray
+    timestamp: np.ndarray
+    config_yaml: str = ""
+
+    def __len__(self) -> int:
+        return len(self.T_WC)
+
+    @classmethod
+    def from_keyframes(cls, keyframes: KeyframeMap, config_yaml: str = "") -> "MapSnapshot":
+        kfs = list(keyframes)
+        if not kfs:
+            raise ValueError("no keyframes to store")
+        return cls(
+            T_WC=np.stack([k.T_WC for k in kfs]).astype(np.float64),
+            K=np.stack([k.K for k in kfs]).astype(np.float64),
+            depth=np.stack([k.pointmap.X[..., 2].float().cpu().numpy() for k in kfs]),
+            conf=np.stack([k.pointmap.C.float().cpu().numpy() for k in kfs]),
+            rgb=np.stack([k.pointmap.rgb.cpu().numpy() for k in kfs]).astype(np.uint8),
+            frame_index=np.array([k.frame_index for k in kfs], dtype=np.int64),
+            timestamp=np.array([k.timestamp for k in kfs], dtype=np.float64),
+            config_yaml=config_yaml,
+        )
+
+    def save(self, path: str | Path) -> None:
+        """Write ``path`` atomically (temporary file in the same folder, then rename)."""
+        path = Path(path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.npz", dir=path.parent)
+        os.close(fd)
+        try:
+            np.savez_compressed(tmp, format_version=np.int64(FORMAT_VERSION), T_WC=self.T_WC, K=self.K,
+                                depth=self.depth, conf=self.conf, rgb=self.rgb, frame_index=self.frame_index,
+                                timestamp=self.timestamp, config_yaml=np.array(self.config_yaml))
+            os.chmod(tmp, 0o644)  # mkstemp creates 0600; a map is meant to be shared
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "MapSnapshot":
+        """Read a map file; a missing, corrupt or foreign file is a `MapFileError` naming it."""
+        path = Path(path)
+        if not path.is_file():
+            raise MapFileError("no map file (a run folder holds map.npz)", path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                missing = [k for k in _KEYS if k not in data.files]
+                if missing:
+                    raise MapFileError(f"not a pow3rmap map file: missing {', '.join(missing)}", path)
+                version = int(data["format_version"])
+                if version != FORMAT_VERSION:
+                    raise MapFileError(f"map format version {version}, this pow3rmap reads {FORMAT_VERSION}", path)
+                arrays = {k: data[k] for k in _KEYS if k != "format_version"}
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
+            raise MapFileError(f"cannot read the map file ({exc})", path) from None
+        arrays["config_yaml"] = str(arrays["config_yaml"])
+        snap = cls(**arrays)
+        n, h, w = snap.depth.shape
+        if snap.T_WC.shape != (n, 4, 4) or snap.conf.shape != (n, h, w) or snap.rgb.shape != (n, h, w, 3):
+            raise MapFileError("inconsistent array shapes in the map file", path)
+        return snap
+
+    def world_points(self, conf_threshold: float, depth_max: float) -> tuple[np.ndarray, np.ndarray]:
+        """Every keyframe pixel with confidence above the threshold and 0 < z ≤ depth_max, in the world.
+
+        Returns:
+            points (M, 3) float32 metres; colours (M, 3) uint8.
+        """
+        points, colours = [], []
+        for T, K, z, c, rgb in zip(self.T_WC, self.K, self.depth, self.conf, self.rgb):
+            keep = (c > conf_threshold) & (z > 0) & (z <= depth_max) & np.isfinite(z)
+            X = backproject_depth(torch.from_numpy(z), torch.from_numpy(K).float()).numpy()[keep]
+            points.append((X.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+            colours.append(rgb[keep])
+        return np.concatenate(points), np.concatenate(colours)
