@@ -15,7 +15,6 @@ icp:
   - 10
   - 6
   - 4
-  init: constant_velocity
   huber: 0.05
   gate: 0.07
   depth_max: 6.0
@@ -23,13 +22,42 @@ icp:
   normal_sigma: 0.05
   max_cost_rise: 0.05
   min_inlier_fraction: 0.3
+sites:
+  scale: true
+  scale_min_pixels: 50
+matching:
+  max_iter: 10
+  lambda_init: 1.0e-08
+  converged: 1.0e-06
+  max_distance: 0.1
+tracking:
+  init: constant_velocity
+  sigma_pixel: 1.0
+  sigma_log_depth: 10.0
+  huber: 1.345
+  max_iter: 50
+  rel_cost_tol: 0.001
+  step_tol: 0.001
+  check_every: 5
+  min_match_fraction: 0.05
+  min_depth: 0.001
 keyframes:
   min_overlap: 0.75
+  omega_threshold: 0.333
   reinit_after_lost: 3
 map:
   conf_threshold: 0.5
   voxel_size: 0.01
   depth_max: 6.0
+oracle:
+  confidence: 2.0
+  global_scale: 1.0
+  scale_error: 0.0
+  point_noise: 0.0
+  outlier_fraction: 0.0
+  outlier_distance: 0.5
+  hole_fraction: 0.0
+  seed: 0
 runtime:
   device: auto
   threads: null

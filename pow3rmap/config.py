@@ -75,11 +75,6 @@ class IcpConfig:
         "Gauss-Newton iterations per pyramid level, coarse to fine; its length is the number of levels.",
         default=(10, 6, 4),
     )
-    init: Literal["previous", "constant_velocity"] = _doc(
-        "Starting pose of each frame: the previous frame's pose relative to the keyframe, or that pose "
-        "moved on by the last inter-frame motion.",
-        default="constant_velocity",
-    )
     huber: float = _doc("Huber threshold on the point-to-plane distance (metres).", default=0.05)
     gate: float = _doc("Associations whose depth differs by more than this are rejected (metres).", default=0.07)
     depth_max: float = _doc("Sensor depth beyond this is ignored by ICP (metres).", default=6.0)
@@ -100,6 +95,50 @@ class IcpConfig:
 
 
 @dataclass(frozen=True)
+class SitesConfig:
+    """Where sensor depth enters the estimator (paper Sec. III-B); each site is an ablation switch."""
+
+    scale: bool = _doc("Scale site: rescale every pass to the sensor depth (paper Eq. 1).", default=True)
+    scale_min_pixels: int = _doc("Passes with fewer valid depth pixels than this stay unscaled.", default=50)
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Projective matching of pointmaps in ray space (paper Sec. III-C, spec §5)."""
+
+    max_iter: int = _doc("Levenberg-Marquardt iterations per pixel.", default=10)
+    lambda_init: float = _doc("Initial LM damping (dimensionless).", default=1e-8)
+    converged: float = _doc("A match is accepted when its squared ray error is below this (unit rays).", default=1e-6)
+    max_distance: float = _doc("Matches whose 3D points are farther apart than this are rejected (metres).",
+                               default=0.10)
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Frame-to-keyframe tracking: the starting pose, and the Sim(3) solve from matched pointmaps
+    (paper Eq. 3-4, spec §6)."""
+
+    init: Literal["previous", "constant_velocity"] = _doc(
+        "Starting pose of each frame (both front ends): the previous frame's pose relative to the keyframe, "
+        "or that pose moved on by the last inter-frame motion.",
+        default="constant_velocity",
+    )
+    sigma_pixel: float = _doc("Standard deviation of the reprojection residual (pixels).", default=1.0)
+    sigma_log_depth: float = _doc("Standard deviation of the log-depth residual (dimensionless).", default=10.0)
+    huber: float = _doc("Huber threshold on whitened residuals (standard deviations).", default=1.345)
+    max_iter: int = _doc("Gauss-Newton iterations at most.", default=50)
+    rel_cost_tol: float = _doc("Stop when the cost changes by less than this fraction.", default=1e-3)
+    step_tol: float = _doc("Stop when the update's norm is below this (tangent units).", default=1e-3)
+    check_every: int = _doc(
+        "Convergence is tested every this many iterations on CUDA, where each test is a device-to-host "
+        "sync; on the CPU every iteration is tested.",
+        default=5,
+    )
+    min_match_fraction: float = _doc("Lost when fewer than this fraction of pixels survive matching.", default=0.05)
+    min_depth: float = _doc("Points closer than this to a camera are not used (metres).", default=1e-3)
+
+
+@dataclass(frozen=True)
 class KeyframeConfig:
     """When a frame becomes a keyframe."""
 
@@ -107,6 +146,11 @@ class KeyframeConfig:
         "Sensor front end: a new keyframe when the ICP inlier fraction against the current keyframe "
         "drops below this (0..1).",
         default=0.75,
+    )
+    omega_threshold: float = _doc(
+        "Two-view front ends: a new keyframe when ω_k (the smaller of the fraction of keyframe pixels matched "
+        "and the fraction of distinct frame pixels they hit) drops below this.",
+        default=0.333,
     )
     reinit_after_lost: int = _doc(
         "After this many consecutive lost frames, the next frame with valid depth starts a new keyframe "
@@ -125,6 +169,21 @@ class MapConfig:
 
 
 @dataclass(frozen=True)
+class OracleConfig:
+    """Perturbations of the oracle predictor (exact pointmaps from sensor depth and GT poses)."""
+
+    confidence: float = _doc("Confidence of every pixel with sensor depth (Pow3R's scale: >= 1).", default=2.0)
+    global_scale: float = _doc("Unknown global scale multiplying every prediction (1 = metric).", default=1.0)
+    scale_error: float = _doc("Std. dev. of the per-pass log-scale error (0 = none).", default=0.0)
+    point_noise: float = _doc("Std. dev. of Gaussian noise added to every point (metres).", default=0.0)
+    outlier_fraction: float = _doc("Fraction of points displaced as outliers (0..1).", default=0.0)
+    outlier_distance: float = _doc("Distance an outlier is displaced by, in a random direction (metres).",
+                                   default=0.5)
+    hole_fraction: float = _doc("Fraction of pixels whose prediction has confidence 0 (0..1).", default=0.0)
+    seed: int = _doc("Seed of the perturbations (runs are reproducible).", default=0)
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     """Where and how the computation runs."""
 
@@ -139,8 +198,12 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
+    sites: SitesConfig = field(default_factory=SitesConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     map: MapConfig = field(default_factory=MapConfig)
+    oracle: OracleConfig = field(default_factory=OracleConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:

@@ -1,10 +1,10 @@
 """The SLAM pipeline: ``step(frame)`` follows the paper's Fig. 2.
 
-    predict  → the front end's pointmap for the frame (sensor depth, oracle or network)
-    scale    → the scale site (identity for the sensor front end, whose depth is metric)
-    track    → frame → current keyframe (ICP for the sensor front end)
-    decide   → does the frame become a keyframe?
-    map      → add the keyframe to the map (the backend joins here in a later version)
+    predict  → the front end's prediction for the frame (a two-view pass, or the sensor depth pyramid)
+    scale    → the scale site (paper Eq. 1; identity for the sensor front end, whose depth is metric)
+    track    → frame → current keyframe (Sim(3) from matched pointmaps, or ICP for the sensor)
+    decide   → does the frame become a keyframe? (ω_k, or the ICP overlap)
+    map      → add the keyframe, or fuse the pass into the current one (the backend joins here later)
 
 One process, one thread of control; the pipeline holds no global state and is driven by `run` or by
 a caller feeding frames one at a time.
@@ -23,11 +23,10 @@ import numpy as np
 import torch
 
 from .config import Config
-from .device import open3d_device
 from .frames import Frame
 from .mapping.keyframes import Keyframe, KeyframeMap
 from .models import Predictor, make_predictor
-from .tracking.icp import DepthPyramid, ProjectiveIcp
+from .tracking.frontends import make_frontend
 
 log = logging.getLogger(__name__)
 
@@ -81,18 +80,17 @@ class StageTimer:
 
 
 class Pipeline:
-    """Pow3R-SLAM's per-frame loop (sensor front end in this version)."""
+    """Pow3R-SLAM's per-frame loop, for any predictor (the front end is chosen by its ``tracking``)."""
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor | None = None):
         self.cfg = cfg
         self.device = device
         self.predictor = predictor if predictor is not None else make_predictor(cfg, device)
-        self.icp = ProjectiveIcp(cfg.icp, open3d_device(device))
+        self.frontend = make_frontend(cfg, device, self.predictor)
         self.map = KeyframeMap()
         self.results: list[StepResult] = []
         self.timer = StageTimer()
         self.lost_frames = 0
-        self._keyframe_pyramid: DepthPyramid | None = None
         self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
         self._consecutive_lost = 0
 
@@ -101,26 +99,29 @@ class Pipeline:
     def step(self, frame: Frame) -> StepResult:
         """Process one frame and return its pose and status."""
         if not self.map:
-            return self._record(self._start(frame))
+            with self.timer("map"):
+                self._add_keyframe(frame, np.eye(4))
+            return self._record(StepResult(frame.index, frame.timestamp, np.eye(4), INIT, True))
         keyframe = self.map.latest
         with self.timer("predict"):
-            source = self.icp.pyramid(frame.depth, frame.K)  # sensor front end: depth is the prediction
+            prediction = self.frontend.predict(frame, keyframe)
+        with self.timer("scale"):
+            prediction = self.frontend.scale(prediction, frame)
         with self.timer("track"):
-            result = self.icp.align(source, self._keyframe_pyramid, self._initial_T_kf_f(keyframe))
-        if result.ok:
-            self._consecutive_lost = 0
-            T_kf_f = result.T_target_source
-            T_WC = keyframe.T_WC @ T_kf_f
-            with self.timer("decide"):
-                new_keyframe = result.inlier_fraction < self.cfg.keyframes.min_overlap
+            track = self.frontend.track(prediction, keyframe, self._initial_T_kf_f(keyframe))
+        if not track.ok:
+            return self._record(self._lost(frame, keyframe, track.reason, track.score))
+        self._consecutive_lost = 0
+        T_WC = keyframe.T_WC @ track.T_kf
+        with self.timer("decide"):
+            new_keyframe = self.frontend.is_new_keyframe(track)
+        with self.timer("map"):
             if new_keyframe:
-                with self.timer("map"):
-                    self._add_keyframe(frame, T_WC, source)
+                self._add_keyframe(frame, T_WC, prediction)
             else:
-                self._T_kf_prev = T_kf_f
-            return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, new_keyframe,
-                                           result.inlier_fraction))
-        return self._record(self._lost(frame, keyframe, source, result.reason, result.inlier_fraction))
+                self.frontend.update_keyframe(keyframe, track)
+                self._T_kf_prev = track.T_kf
+        return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, new_keyframe, track.score))
 
     def run(self, frames: Iterable[Frame], on_step: Callable[[StepResult], None] | None = None) -> list[StepResult]:
         """Feed every frame to `step`; ``on_step`` sees each result (progress bars, viewers)."""
@@ -133,29 +134,24 @@ class Pipeline:
     # -- helpers --------------------------------------------------------------------------------
 
     def _initial_T_kf_f(self, keyframe: Keyframe) -> np.ndarray:
-        """ICP's starting pose for the new frame, relative to the keyframe.
+        """The tracker's starting pose for the new frame, relative to the keyframe.
 
         ``previous``: the last frame's relative pose. ``constant_velocity``: that pose moved on by the
-        last inter-frame motion, which halves the residual motion ICP must recover on fast rotations.
+        last inter-frame motion, which halves the residual motion to recover on fast rotations.
         """
-        if self.cfg.icp.init == "previous" or len(self.results) < 2:
+        if self.cfg.tracking.init == "previous" or len(self.results) < 2:
             return self._T_kf_prev
         T_prev2, T_prev = self.results[-2].T_WC, self.results[-1].T_WC
-        predicted = T_prev @ np.linalg.inv(T_prev2) @ T_prev  # T_WC(f-1) · motion(f-2 → f-1), left-composed
+        predicted = T_prev @ np.linalg.inv(T_prev2) @ T_prev  # T_WC(f-1) · motion(f-2 → f-1)
         return np.linalg.inv(keyframe.T_WC) @ predicted
 
-    def _start(self, frame: Frame) -> StepResult:
-        with self.timer("map"):
-            self._add_keyframe(frame, np.eye(4), self.icp.pyramid(frame.depth, frame.K))
-        return StepResult(frame.index, frame.timestamp, np.eye(4), INIT, True)
-
-    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, pyramid: DepthPyramid) -> None:
-        pointmap = self.predictor.keyframe_pointmap(frame)
-        self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap))
-        self._keyframe_pyramid = pyramid
+    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None) -> None:
+        """Make ``frame`` the current keyframe (from its tracking pass, or a fresh single-view pass)."""
+        pointmap = self.frontend.start_keyframe(frame, prediction)
+        self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame))
         self._T_kf_prev = np.eye(4)
 
-    def _lost(self, frame: Frame, keyframe: Keyframe, source: DepthPyramid, reason: str, overlap: float) -> StepResult:
+    def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float) -> StepResult:
         self.lost_frames += 1
         self._consecutive_lost += 1
         T_WC = keyframe.T_WC @ self._T_kf_prev  # no better guess: stay at the last tracked pose
@@ -167,9 +163,9 @@ class Pipeline:
             log.warning("frame %d: %d frames lost in a row, new keyframe at the last pose",
                         frame.index, self._consecutive_lost)
             with self.timer("map"):
-                self._add_keyframe(frame, T_WC, source)
+                self._add_keyframe(frame, T_WC)
             self._consecutive_lost = 0
-        return StepResult(frame.index, frame.timestamp, T_WC, LOST, reinit, overlap, reason)
+        return StepResult(frame.index, frame.timestamp, T_WC, LOST, reinit, score, reason)
 
     def _record(self, res: StepResult) -> StepResult:
         self.results.append(res)

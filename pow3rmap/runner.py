@@ -81,6 +81,8 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
     d = cfg.data
     sequence = open_sequence(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
                              long_side=d.long_side, multiple=d.multiple)
+    if cfg.model.name == "oracle":
+        _require_gt_everywhere(sequence)
     pipeline = Pipeline(cfg, device)
 
     skipped, interrupted = 0, False
@@ -146,10 +148,10 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
     try:
         res = pipeline.results
         write_tum(staging / "trajectory.txt",
-                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), np.stack([r.T_WC for r in res])))
+                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part([r.T_WC for r in res])))
         kfs = list(pipeline.map)
         write_tum(staging / "keyframes.txt",
-                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), np.stack([k.T_WC for k in kfs])))
+                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs])))
         snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
         snapshot.save(staging / "map.npz")
         summary["map_points"] = export_point_cloud(snapshot, staging / "pointcloud.ply", cfg.map.conf_threshold,
@@ -161,6 +163,28 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
             os.replace(staging / name, out_dir / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _require_gt_everywhere(sequence) -> None:
+    """The oracle predictor builds every pass from GT poses: refuse before running, not halfway."""
+    missing = len(sequence) if not sequence.has_gt else int(
+        np.count_nonzero(~np.isfinite(sequence.gt_poses.reshape(len(sequence), -1)).all(axis=1)))
+    if missing:
+        raise DatasetError(f"--model oracle needs a ground-truth pose for every frame; {missing} of "
+                           f"{len(sequence)} frames have none", sequence.gt_path or sequence.path)
+
+
+def rigid_part(T_WC) -> np.ndarray:
+    """(N, 4, 4) Sim(3) matrices → their SE(3) part (scale dropped; the camera centre t is unchanged).
+
+    Trajectory files hold rigid poses: since T·0 = t, dropping s keeps every camera centre in place.
+    """
+    import torch
+
+    from .geometry.lie import Sim3
+
+    T = torch.as_tensor(np.stack(T_WC), dtype=torch.float64)
+    return Sim3.from_matrix(T).to_se3().matrix().numpy()
 
 
 def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..frames import Frame
 from ..models.base import Pointmap
 
 
@@ -21,7 +22,8 @@ class Keyframe:
         timestamp: seconds.
         T_WC: (4, 4) float64 camera-to-world pose (mutable: the backend will correct it).
         K: (3, 3) float64 intrinsics at the pointmap's resolution.
-        pointmap: canonical pointmap in the keyframe's camera frame.
+        pointmap: canonical pointmap in the keyframe's camera frame (replaced as passes are fused).
+        frame: the source frame (image and sensor depth, needed for two-view passes against it).
     """
 
     frame_index: int
@@ -29,6 +31,7 @@ class Keyframe:
     T_WC: np.ndarray
     K: np.ndarray
     pointmap: Pointmap
+    frame: Frame | None = None
 
 
 class KeyframeMap:

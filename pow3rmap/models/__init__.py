@@ -19,9 +19,13 @@ def make_predictor(cfg: Config, device: torch.device) -> Predictor:
         from .sensor import SensorPredictor
 
         return SensorPredictor(device, depth_max=cfg.icp.depth_max)
+    if cfg.model.name == "oracle":
+        from .oracle import OraclePredictor
+
+        return OraclePredictor(cfg.oracle, device)
     raise ConfigError(
         f"--model {cfg.model.name}: this front end is not available in this version of pow3rmap "
-        "(use --model sensor; see the README's 'Not yet available' list)"
+        "(use --model sensor or oracle; see the README's 'Not yet available' list)"
     )
 
 

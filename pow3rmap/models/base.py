@@ -30,6 +30,26 @@ class Pointmap:
     rgb: torch.Tensor
 
 
+@dataclass(frozen=True)
+class PairPrediction:
+    """One two-view forward pass F(I^i, I^j): view i is the frame being tracked, view j the keyframe.
+
+    ``X_ab`` is view a's pointmap in view b's camera frame (the paper's X^a_b); all (H, W, 3) float32,
+    confidences (H, W) float32 (0 = no prediction).
+    """
+
+    X_ii: torch.Tensor
+    C_ii: torch.Tensor
+    X_ji: torch.Tensor
+    C_ji: torch.Tensor
+    X_jj: torch.Tensor
+    C_jj: torch.Tensor
+
+    def scaled(self, s: torch.Tensor) -> "PairPrediction":
+        """The same pass with every pointmap multiplied by the scalar ``s`` (one gauge per pass)."""
+        return PairPrediction(self.X_ii * s, self.C_ii, self.X_ji * s, self.C_ji, self.X_jj * s, self.C_jj)
+
+
 class Predictor(Protocol):
     """A front end that turns frames into pointmaps.
 
@@ -41,5 +61,13 @@ class Predictor(Protocol):
     tracking: str
 
     def keyframe_pointmap(self, frame: Frame) -> Pointmap:
-        """The canonical pointmap of a frame that becomes a keyframe."""
+        """The canonical pointmap of a frame that starts tracking (first keyframe, re-initialisation)."""
+        ...
+
+
+class PairPredictor(Predictor, Protocol):
+    """A predictor that also runs two-view passes (``tracking == "sim3"``)."""
+
+    def predict_pair(self, frame: Frame, keyframe: Frame) -> PairPrediction:
+        """The pass F(I^frame, I^keyframe) with the configured priors."""
         ...

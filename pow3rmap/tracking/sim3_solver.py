@@ -1,0 +1,363 @@
+"""Sim(3) frame-to-keyframe pose from matched, ray-constrained pointmaps (paper Sec. III-D, spec §6.3).
+
+Unknown: ``T_kf`` (maps frame-camera points into the keyframe camera). For every keyframe pixel n with
+a match, the frame's point ``X_f[n]`` is moved into the keyframe, ``P_n = T_kf · X_f[n]``, and compared
+with the keyframe's own point ``X_k[n]`` in the calibrated measurement space (u, v, log z):
+
+    r_n = [Π_K(X_k[n]) − Π_K(P_n);  log z(X_k[n]) − log z(P_n)]          (paper Eq. 3)
+
+whitened by 1/σ_px on u, v and 1/σ_z on log z (match confidence q ≡ 1), with an IRLS Huber weight per
+whitened component. Gauss-Newton on the LEFT perturbation ``T ← Exp(δ)·T`` (conventions in
+:mod:`pow3rmap.geometry`), with the rows of
+:func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` (spec §2.3) evaluated in a
+structure-of-arrays layout (see ``_Problem``). Pixels are invalid where either point is non-finite
+or has z <= ``cfg.min_depth``, or the prediction lands more than ``PROJECTION_MARGIN_PX`` outside
+the image. Lost (ok=False, never an exception): fewer than ``cfg.min_match_fraction`` usable pixels
+before solving or at the result, normal equations that do not factorise (or are singular to working
+precision), a non-finite pose.
+
+Precision: the per-pixel work runs in the inputs' dtype (float32 in the pipeline); the 7×7 normal
+equations are accumulated and solved in float64, and the pose itself is kept in float64 while
+iterating so that fifty float32 retractions do not add up rounding. The result has the inputs'
+dtype and device.
+
+Host syncs (CUDA): the loop never reads a device value per iteration. Convergence and failure are
+tracked as device-side flags; once the solve is done (converged or failed) the remaining iterations
+leave the pose untouched, and the host reads the ``done`` flag only every ``cfg.check_every``
+iterations to leave the loop. So a solve costs one sync for the lost test before solving, one per
+``check_every`` iterations, and one to read the result. Because finished iterations are frozen, the
+pose, ``iterations`` and ``cost`` do not depend on ``check_every``; only the wasted work does (at most
+``check_every − 1`` frozen iterations).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..config import TrackingConfig
+from ..geometry.camera import project
+from ..geometry.lie import Sim3
+
+Tensor = torch.Tensor
+
+__all__ = ["Sim3Solution", "solve_frame_to_keyframe"]
+
+# Predictions may land this many pixels outside the image and still count (as in the reference
+# tracker): the measurement is the keyframe pixel itself, nothing is sampled at the predicted
+# location, so a point that drifts slightly out during the early iterations still carries information.
+PROJECTION_MARGIN_PX = 10
+
+# Smallest Cholesky pivot² of the Jacobi-scaled (unit-diagonal) normal matrix that we accept. Its
+# square root bounds σ_min/σ_max of the scaled Jacobian: 1e-5 is far below any observable geometry
+# and far above the ~1e-7 float32 rounding that makes an exactly degenerate (rank-deficient) system
+# look "positive definite" to a plain Cholesky.
+MIN_SCALED_PIVOT_SQ = 1e-10
+
+REASON_NOT_PD = "normal equations not positive definite"
+
+
+@dataclass(frozen=True)
+class Sim3Solution:
+    """Outcome of one frame-to-keyframe solve.
+
+    Attributes:
+        T_kf: relative pose (unbatched Sim3, inputs' dtype and device); maps frame points into the
+            keyframe camera. On failure: the last pose reached before the failure (T_init if lost
+            before solving).
+        ok: False when the frame is lost (too few pixels, normal equations not positive definite,
+            non-finite pose).
+        reason: why ``ok`` is False ('' when ok).
+        iterations: Gauss-Newton iterations run (linearisations), 0 when lost before solving.
+        cost: robust (Huber) cost at the returned pose, Σρ(whitened residual component); NaN when
+            lost before solving.
+        valid_fraction: fraction of all P pixels that contribute at the returned pose (0..1).
+    """
+
+    T_kf: Sim3
+    ok: bool
+    reason: str
+    iterations: int
+    cost: float
+    valid_fraction: float
+
+
+# --------------------------------------------------------------------------------------------------
+# public entry point
+# --------------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()  # a pose estimate, not a differentiable layer: no graph over fifty iterations
+def solve_frame_to_keyframe(
+    X_f: Tensor,
+    X_k: Tensor,
+    valid: Tensor,
+    K: Tensor,
+    H: int,
+    W: int,
+    T_init: Sim3,
+    cfg: TrackingConfig,
+) -> Sim3Solution:
+    """Robust Gauss-Newton for T_kf from per-keyframe-pixel correspondences.
+
+    Args:
+        X_f: (P, 3) the frame's ray-constrained point matched to keyframe pixel n, frame coordinates.
+        X_k: (P, 3) the keyframe's canonical ray-constrained point at pixel n, keyframe coordinates.
+        valid: (P,) bool, matched pixels. Pixels with non-finite points or z <= cfg.min_depth in
+            either camera are dropped as well.
+        K: (3, 3) keyframe intrinsics at (H, W); P must equal H·W (n = v·W + u).
+        H, W: keyframe image size, for the "projects into the image" test.
+        T_init: unbatched Sim3 initial guess (e.g. the previous frame's T_kf).
+        cfg: tracking settings (σ's, Huber threshold, iteration limits, tolerances, lost threshold).
+
+    Returns:
+        Sim3Solution. Lost frames are reported with ok=False and a reason, never raised.
+
+    Raises:
+        ValueError/TypeError: malformed arguments (shapes, dtypes, a config that cannot run).
+    """
+    _check_arguments(X_f, X_k, valid, K, H, W, T_init, cfg)
+    dtype, device = X_f.dtype, X_f.device
+    X_k = X_k.to(device=device, dtype=dtype)
+    K = K.to(device=device, dtype=dtype)
+    num_pixels = X_f.shape[0]
+
+    usable, X_f, X_k = _usable_pixels(X_f, X_k, valid.to(device), cfg.min_depth)
+    start_fraction = float(usable.sum()) / num_pixels if num_pixels else 0.0  # host sync 1
+    if start_fraction < cfg.min_match_fraction:
+        reason = (f"too few matched pixels: {100 * start_fraction:.1f} % usable < "
+                  f"{100 * cfg.min_match_fraction:.1f} % required")
+        return Sim3Solution(T_init.to(device=device, dtype=dtype), False, reason, 0, float("nan"),
+                            start_fraction)
+
+    problem = _Problem(X_f, X_k, usable, K, H, W, cfg)
+    T_data, iterations, failed = _gauss_newton(problem, T_init.data.to(device=device, dtype=torch.float64), cfg)
+
+    final_cost, final_used = problem.cost_at(Sim3(T_data))
+    summary = torch.stack([iterations.double(), failed.double(), final_cost, final_used.double(),
+                           torch.isfinite(T_data).all().double()]).tolist()  # host sync: the result
+    n_iter, was_failed, cost, used, pose_finite = summary
+    fraction = used / num_pixels
+    T_kf = Sim3(T_data.to(dtype))
+
+    if was_failed:
+        reason = REASON_NOT_PD
+    elif not pose_finite:
+        reason = "non-finite pose"
+    elif fraction < cfg.min_match_fraction:
+        reason = (f"too few pixels project into the keyframe after solving: {100 * fraction:.1f} % < "
+                  f"{100 * cfg.min_match_fraction:.1f} %")
+    else:
+        reason = ""
+    return Sim3Solution(T_kf, reason == "", reason, int(n_iter), cost, fraction)
+
+
+# --------------------------------------------------------------------------------------------------
+# inputs
+# --------------------------------------------------------------------------------------------------
+
+
+def _check_arguments(X_f, X_k, valid, K, H, W, T_init, cfg) -> None:
+    """Shape/type checks only (no device reads)."""
+    for name, X in (("X_f", X_f), ("X_k", X_k)):
+        if not isinstance(X, torch.Tensor) or X.dim() != 2 or X.shape[-1] != 3 or not X.is_floating_point():
+            got = tuple(X.shape) if isinstance(X, torch.Tensor) else type(X).__name__
+            raise ValueError(f"solve_frame_to_keyframe: expected {name} floating (P, 3), got {got}")
+    if X_k.shape != X_f.shape:
+        raise ValueError(f"solve_frame_to_keyframe: X_f {tuple(X_f.shape)} and X_k {tuple(X_k.shape)} differ")
+    if not isinstance(valid, torch.Tensor) or valid.dtype != torch.bool or valid.shape != X_f.shape[:1]:
+        got = (valid.dtype, tuple(valid.shape)) if isinstance(valid, torch.Tensor) else type(valid).__name__
+        raise ValueError(f"solve_frame_to_keyframe: expected valid bool ({X_f.shape[0]},), got {got}")
+    if not isinstance(K, torch.Tensor) or K.shape != (3, 3):
+        raise ValueError("solve_frame_to_keyframe: expected K of shape (3, 3)")
+    if int(H) * int(W) != X_f.shape[0]:
+        raise ValueError(f"solve_frame_to_keyframe: P = {X_f.shape[0]} points but H·W = {int(H) * int(W)}")
+    if not isinstance(T_init, Sim3) or T_init.shape != ():
+        raise TypeError("solve_frame_to_keyframe: T_init must be an unbatched Sim3")
+    if cfg.check_every < 1 or cfg.max_iter < 0:
+        raise ValueError(f"solve_frame_to_keyframe: need check_every >= 1 and max_iter >= 0, "
+                         f"got {cfg.check_every} and {cfg.max_iter}")
+
+
+def _usable_pixels(X_f: Tensor, X_k: Tensor, valid: Tensor, min_depth: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Pixels that can ever contribute, and copies of the points with the others replaced by a
+    harmless (0, 0, 1): a zero weight does not cancel a NaN or inf (0·NaN = NaN) in the sums.
+
+    (P, 3), (P, 3), (P,) -> usable (P,) bool, X_f (P, 3), X_k (P, 3).
+    """
+    finite = torch.isfinite(X_f).all(dim=-1) & torch.isfinite(X_k).all(dim=-1)
+    usable = valid & finite & (X_k[:, 2] > min_depth) & (X_f[:, 2] > min_depth)
+    harmless = _vector3(0.0, 0.0, 1.0, X_f)
+    mask = usable[:, None]
+    return usable, torch.where(mask, X_f, harmless), torch.where(mask, X_k, harmless)
+
+
+def _vector3(a: float, b: float, c: float, like: Tensor) -> Tensor:
+    """(3,) constant with ``like``'s dtype and device, made by fill kernels: ``torch.tensor([...],
+    device='cuda')`` would be a pageable host-to-device copy, which synchronises the stream."""
+    out = torch.full((3,), a, dtype=like.dtype, device=like.device)
+    out[1] = b
+    out[2] = c
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# residuals, robust weights, normal equations
+# --------------------------------------------------------------------------------------------------
+
+
+def _huber_sqrt_weight(abs_whitened: Tensor, k: float) -> Tensor:
+    """IRLS Huber: w = 1 for |r̂| <= k else k/|r̂|; returns sqrt(w) (same shape)."""
+    return torch.sqrt(k / abs_whitened.clamp_min(k))
+
+
+def _huber_cost(abs_whitened: Tensor, k: float) -> Tensor:
+    """Σρ with the Huber ρ(a) = a²/2 (a <= k) or k·a − k²/2 (a > k), summed in float64. (...) -> () float64.
+
+    Written as inlier part m = min(a, k) plus the linear tail, so no branch is evaluated twice.
+    """
+    m = abs_whitened.clamp_max(k)
+    rho = 0.5 * m * m + k * (abs_whitened - m)
+    return rho.sum(dtype=torch.float64)
+
+
+class _Problem:
+    """The fixed data of one solve and the per-iteration linearisation. All tensors on one device.
+
+    Layout: per-pixel quantities are kept as rows of (3, P) / (7, 3, P) tensors ("structure of
+    arrays"), so every elementwise op runs over one contiguous (P,) vector and the weighted Jacobian
+    reshapes to (7, 3P) for a single matmul. The (P, 3, 7) layout of
+    :func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` would cost a strided
+    21-way stack per iteration (the whole solve measured about 2x slower on CPU with it); the rows
+    below are that function's rows (spec §2.3), checked against it in the tests.
+    """
+
+    def __init__(self, X_f: Tensor, X_k: Tensor, usable: Tensor, K: Tensor, H: int, W: int, cfg: TrackingConfig):
+        self.points_f = X_f.T.contiguous()  # (3, P)
+        self.usable = usable
+        self.fx, self.fy, self.cx, self.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]  # 0-d: no host read
+        # predictions may sit PROJECTION_MARGIN_PX outside the image: lo < u < u_hi, lo < v < v_hi
+        self.lo = -float(PROJECTION_MARGIN_PX)
+        self.u_hi, self.v_hi = W - 1.0 + PROJECTION_MARGIN_PX, H - 1.0 + PROJECTION_MARGIN_PX
+        self.min_depth, self.huber = cfg.min_depth, cfg.huber
+        uv_k, z_k = project(X_k, K)
+        self.measurement = torch.cat([uv_k, torch.log(z_k)[:, None]], dim=-1).T.contiguous()  # (3, P)
+        # (3, 1) square-root information on (u, v, log z) with q ≡ 1 (paper Sec. III-D)
+        self.sqrt_info = _vector3(1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_log_depth, X_f)[:, None]
+
+    def _residuals(self, T: Sim3) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
+        """Residuals r = m − h at T (zero where unused). -> used (P,) bool, residual (3, P),
+        (x̄, ȳ, 1/z) each (P,) and zero where unused (so that the Jacobian stays finite there)."""
+        M = T.to(self.points_f.dtype).matrix()  # (4, 4) [[sR, t], [0, 1]]
+        x, y, z = torch.addmm(M[:3, 3:], M[:3, :3], self.points_f)  # P = s·R·X_f + t, rows (P,)
+        # isfinite(z): a huge but finite input can overflow to z = inf, whose u, v still land in the image
+        in_front = (z > self.min_depth) & torch.isfinite(z)
+        inv_z = 1.0 / torch.where(in_front, z, torch.ones_like(z))
+        xb, yb = x * inv_z, y * inv_z
+        u, v = self.fx * xb + self.cx, self.fy * yb + self.cy
+        in_image = (u > self.lo) & (u < self.u_hi) & (v > self.lo) & (v < self.v_hi)  # NaN fails too
+        used = self.usable & in_front & in_image
+        prediction = torch.stack([u, v, torch.log(torch.where(used, z, torch.ones_like(z)))])
+        residual = torch.where(used, self.measurement - prediction, torch.zeros_like(prediction))
+        zero = torch.zeros_like(z)
+        geometry = tuple(torch.where(used, q, zero) for q in (xb, yb, inv_z))
+        return used, residual, geometry
+
+    def cost_at(self, T: Sim3) -> tuple[Tensor, Tensor]:
+        """Robust cost () float64 and number of used pixels () int64 at T (device tensors)."""
+        used, residual, _ = self._residuals(T)
+        return _huber_cost((self.sqrt_info * residual).abs(), self.huber), used.sum()
+
+    def linearise(self, T: Sim3) -> tuple[Tensor, Tensor, Tensor]:
+        """IRLS normal equations at T. -> H (7, 7) float64, g (7,) float64, robust cost () float64.
+
+        With A = s'·J_h (J_h = ∂h/∂ξ of the prediction h = (u, v, log z), s' the robust sqrt-
+        information, zero on unused pixels) and b = s'·r, the residual's Jacobian is −A, so GN solves
+        (AᵀA)·δ = Aᵀb.
+        """
+        used, residual, (xb, yb, inv_z) = self._residuals(T)
+        abs_whitened = (self.sqrt_info * residual).abs()
+        sqrt_info = self.sqrt_info * used  # (3, P): unused pixels have r = 0, which alone gives weight 1
+        robust = sqrt_info * _huber_sqrt_weight(abs_whitened, self.huber)  # (3, P)
+        A = _weighted_jacobian(xb, yb, inv_z, self.fx, self.fy, robust)  # (7, 3P)
+        b = (robust * residual).reshape(-1).to(torch.float64)  # (3P,), same (row, pixel) order as A
+        return A @ A.T, A @ b, _huber_cost(abs_whitened, self.huber)
+
+
+def _weighted_jacobian(xb: Tensor, yb: Tensor, inv_z: Tensor, fx: Tensor, fy: Tensor, robust: Tensor) -> Tensor:
+    """s'·∂(u, v, log z)/∂ξ for a LEFT Sim3 perturbation ξ = [τ, ω, σ], laid out (7, 3P) float64.
+
+    Rows of spec §2.3 (= project_log_depth_jacobian_left_sim3) with x̄ = x/z, ȳ = y/z:
+    u: [fx/z, 0, −fx·x̄/z, −fx·x̄ȳ, fx(1+x̄²), −fx·ȳ, 0], v: [0, fy/z, −fy·ȳ/z, −fy(1+ȳ²), fy·x̄ȳ, fy·x̄, 0],
+    log z: [0, 0, 1/z, ȳ, −x̄, 0, 1]. Each weighted by its row's robust sqrt-information.
+    xb, yb, inv_z (P,), fx, fy 0-d, robust (3, P) -> (7, 3P) float64.
+    """
+    su, sv, sz = robust[0] * fx, robust[1] * fy, robust[2]
+    xy = xb * yb
+    zero = torch.zeros_like(xb)
+    entries = [  # column-major: for each ξ component, its (u, v, log z) entries
+        su * inv_z, zero, zero,  # τx
+        zero, sv * inv_z, zero,  # τy
+        -su * xb * inv_z, -sv * yb * inv_z, sz * inv_z,  # τz
+        -su * xy, -sv * (1.0 + yb * yb), sz * yb,  # ωx
+        su * (1.0 + xb * xb), sv * xy, -sz * xb,  # ωy
+        -su * yb, sv * xb, zero,  # ωz
+        zero, zero, sz,  # σ: scale leaves u, v unchanged and shifts log z by σ
+    ]  # fmt: skip
+    return torch.stack(entries).to(torch.float64).reshape(7, -1)
+
+
+def _solve_normal_equations(H: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+    """δ with H·δ = g by Cholesky of the Jacobi-scaled H (unit diagonal, so the pivot test is
+    independent of the units of τ, ω and σ). Never raises and never syncs: the factorisation's
+    ``info`` stays on the device and the two triangular solves are plain BLAS calls.
+
+    H (7, 7) float64, g (7,) float64 -> δ (7,) (zeros when bad), bad () bool.
+    """
+    tiny = torch.finfo(H.dtype).tiny
+    d = torch.rsqrt(torch.diagonal(H).clamp_min(tiny))  # a zero column gives a zero pivot below
+    H_scaled = d[:, None] * H * d[None, :]
+    L, info = torch.linalg.cholesky_ex(H_scaled)
+    y = torch.linalg.solve_triangular(L, (d * g)[:, None], upper=False)
+    delta = d * torch.linalg.solve_triangular(L.T, y, upper=True)[:, 0]
+    min_pivot_sq = torch.diagonal(L).square().min()
+    good = (info == 0) & (min_pivot_sq > MIN_SCALED_PIVOT_SQ) & torch.isfinite(delta).all()
+    return torch.where(good, delta, torch.zeros_like(delta)), ~good
+
+
+# --------------------------------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------------------------------
+
+
+def _gauss_newton(problem: _Problem, T_data: Tensor, cfg: TrackingConfig) -> tuple[Tensor, Tensor, Tensor]:
+    """Iterate T ← Exp(δ)·T with device-side stopping (see the module docstring).
+
+    Stopping rule (spec §6.3), evaluated after every applied step: |c_prev − c|/c_prev < rel_cost_tol
+    (c = cost at this step's linearisation point, c_prev the previous one; never true on the first
+    step) or ‖δ‖ < step_tol. A failed factorisation stops with the pose before that step.
+
+    T_data (8,) float64 -> (T_data (8,) float64, iterations () int64, failed () bool).
+    """
+    device = T_data.device
+    done = torch.zeros((), dtype=torch.bool, device=device)
+    failed = torch.zeros((), dtype=torch.bool, device=device)
+    iterations = torch.zeros((), dtype=torch.int64, device=device)
+    cost_prev = torch.full((), float("inf"), dtype=torch.float64, device=device)
+
+    for it in range(cfg.max_iter):
+        H, g, cost = problem.linearise(Sim3(T_data))
+        delta, bad = _solve_normal_equations(H, g)
+        active = ~done
+        step = active & ~bad
+        T_data = torch.where(step, Sim3(T_data).retr(delta).data, T_data)
+        iterations = iterations + active.long()
+        failed = failed | (active & bad)
+        small_change = (cost_prev - cost).abs() < cfg.rel_cost_tol * cost_prev  # inf − c = inf: False
+        small_step = torch.linalg.vector_norm(delta) < cfg.step_tol
+        done = done | failed | (step & (small_change | small_step))
+        cost_prev = torch.where(step, cost, cost_prev)
+        if (it + 1) % cfg.check_every == 0 and bool(done):  # the only host sync inside the loop
+            break
+    return T_data, iterations, failed
