@@ -18,10 +18,7 @@ from pow3rmap.geometry.camera import (
 )
 from pow3rmap.geometry.lie import SE3, Sim3, open3d_extrinsic
 
-F64, F32 = torch.float64, torch.float32
-CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available on this machine")
-DEVICES = [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=CUDA)]
-DTYPES = [pytest.param(F64, id="f64"), pytest.param(F32, id="f32")]
+from pow3rmap.testing import DEVICES, DTYPES, F32, F64
 
 # Pixel-unit tolerance per dtype: pixel values reach ~1e3, so float64 round-off is ~1e-13 px and
 # float32 round-off ~1e-4 px (eps·1e3).

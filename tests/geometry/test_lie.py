@@ -27,10 +27,7 @@ from pow3rmap.geometry.lie import (
     so3_log,
 )
 
-F64, F32 = torch.float64, torch.float32
-CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available on this machine")
-DEVICES = [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=CUDA)]
-DTYPES = [pytest.param(F64, id="f64"), pytest.param(F32, id="f32")]
+from pow3rmap.testing import DEVICES, DTYPES, F32, F64
 
 # Tolerance per dtype for identities on O(1) quantities after O(10) floating-point operations:
 # float64 round-off is ~1e-16 per op, float32 ~1e-7 per op (eps = 1.2e-7).

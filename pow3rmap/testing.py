@@ -1,0 +1,20 @@
+"""Shared test harness (as kornia.testing): device × dtype parametrisations and data locations.
+
+Lives in the package so every test module, and downstream tests, import the same definitions.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+F64, F32 = torch.float64, torch.float32
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available on this machine")
+DEVICES = [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=CUDA)]
+DTYPES = [pytest.param(F64, id="f64"), pytest.param(F32, id="f32")]
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED_SAMPLE = Path(__file__).resolve().parent / "data" / "sample_icl_livingroom1"
+SHARED_DATA = REPO.parent / "shared" / "data"  # ../shared/data beside a checkout, as in CI
