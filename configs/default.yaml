@@ -10,6 +10,8 @@ data:
 model:
   name: sensor
   checkpoint: null
+  priors: cond
+  precision: auto
 icp:
   iterations:
   - 10

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from typing import Sequence
 
@@ -133,7 +134,7 @@ def _resolve_config(args: argparse.Namespace):
         "data.format": getattr(args, "format", None),
         "data.calib": getattr(args, "calib", None),
         "model.name": getattr(args, "model", None),
-        "model.checkpoint": getattr(args, "checkpoint", None),
+        "model.checkpoint": getattr(args, "checkpoint", None) or os.environ.get("POW3RMAP_CHECKPOINT"),
         "runtime.device": getattr(args, "device", None),
     }
     return load_config(args.config, args.set, flags)

@@ -63,7 +63,17 @@ class ModelConfig:
         default="sensor",
     )
     checkpoint: str | None = _doc(
-        "Path to Pow3R_ViTLarge_BaseDecoder_512_linear.pth (the user's own download).", default=None
+        "Path to Pow3R_ViTLarge_BaseDecoder_512_linear.pth (the user's own download; the CLI also reads "
+        "POW3RMAP_CHECKPOINT).",
+        default=None,
+    )
+    priors: Literal["none", "intrinsics", "cond"] = _doc(
+        "Priors given to Pow3R: cond = normalised sensor depth + mask and the ray image of K (the paper's "
+        "setting), intrinsics = rays only, none = images only (ablation rows L1-L3).",
+        default="cond",
+    )
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = _doc(
+        "Network precision (heads always fp32); auto = bf16 on CUDA, fp32 on CPU.", default="auto"
     )
 
 

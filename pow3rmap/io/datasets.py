@@ -758,7 +758,7 @@ class Sequence:
             poses = self._layout.load_gt(self._frames)
             missing = int(np.isnan(poses).any(axis=(1, 2)).sum())
             if missing:
-                logger.warning("%s: %d of %d frames have no GT pose", self.path, missing, len(poses))
+                logger.info("%s: %d of %d frames have no GT pose", self.path, missing, len(poses))
             poses.flags.writeable = False
             self._gt_poses = poses
         return self._gt_poses

@@ -23,6 +23,10 @@ def make_predictor(cfg: Config, device: torch.device) -> Predictor:
         from .oracle import OraclePredictor
 
         return OraclePredictor(cfg.oracle, device)
+    if cfg.model.name == "pow3r":
+        from .pow3r_predictor import Pow3rPredictor
+
+        return Pow3rPredictor.from_config(cfg.model, device)
     raise ConfigError(
         f"--model {cfg.model.name}: this front end is not available in this version of pow3rmap "
         "(use --model sensor or oracle; see the README's 'Not yet available' list)"

@@ -54,12 +54,12 @@ def test_bad_input_is_one_line_exit_2_without_traceback(tmp_path):
         (["--max-frames", "0"], "data.max_frames must be >= 1"),
         (["--set", "icp.hubr=0.1"], "unknown key 'icp.hubr'"),
         (["--format", "tum"], "rgb.txt"),  # the sample is an ICL layout: the TUM markers are missing
-        (["--model", "pow3r"], "pow3r"),
+        (["--model", "pow3r"], "needs the checkpoint"),
         (["--device", "cuda"], "CUDA"),
     ],
 )
-def test_bad_run_options(tmp_path, capsys, args, words):
-    pytest.importorskip("torch")
+def test_bad_run_options(tmp_path, capsys, monkeypatch, args, words):
+    monkeypatch.delenv("POW3RMAP_CHECKPOINT", raising=False)
     if "cuda" in args:
         import torch
 

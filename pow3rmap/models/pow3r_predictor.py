@@ -1,0 +1,129 @@
+"""The ``pow3r`` front end: Pow3R passes on pipeline frames, with the depth site **cond**.
+
+For a pass F(I^f, I^k, Ω) the images are normalised to [-1, 1] and the priors Ω are built from the
+frames' own sensor depth and K (`make_priors`): ``model.priors`` selects ``cond`` (depth + rays, the
+paper's setting), ``intrinsics`` (rays only) or ``none`` — the paper's ablation rows L1–L3. The
+keyframe's encoder tokens depend only on the keyframe, so they are computed once and reused for every
+frame tracked against it. The decoders run under autocast in reduced precision where configured; the
+heads always run in float32 (their exp overflows in fp16).
+
+The checkpoint is the user's own download (`Pow3R_ViTLarge_BaseDecoder_512_linear.pth`, from the Pow3R
+authors) under its own licence; pow3rmap ships no weights.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from contextlib import nullcontext
+
+import torch
+
+from ..config import ModelConfig
+from ..device import is_cuda
+from ..errors import ConfigError
+from ..frames import Frame
+from .base import PairPrediction, Pointmap
+from .pow3r import Pow3R, make_priors
+
+CHECKPOINT_NAME = "Pow3R_ViTLarge_BaseDecoder_512_linear.pth"
+_KEYFRAME_CACHE = 4  # encoder outputs kept: the current keyframe and a few before it
+
+
+def checkpoint_missing_message() -> str:
+    return (f"--model pow3r needs the checkpoint {CHECKPOINT_NAME}: pass --checkpoint PATH or set "
+            "POW3RMAP_CHECKPOINT; download it from the Pow3R authors (naver/pow3r) - it is under their "
+            "licence (CC BY-NC-SA 4.0), which applies to your use")
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """The reduced-precision dtype for the network on ``device``, or None for float32.
+
+    ``auto``: bfloat16 on CUDA (range of fp32, so no overflow in attention), float32 on the CPU
+    (where bf16 pays off only on CPUs with AMX; measure with tools/bench_network.py and opt in).
+    """
+    if precision == "auto":
+        return torch.bfloat16 if is_cuda(device) else None
+    return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+
+
+class Pow3rPredictor:
+    """Pow3R two-view passes for the pipeline (``tracking == "sim3"``)."""
+
+    name = "pow3r"
+    tracking = "sim3"
+
+    def __init__(self, model: Pow3R, cfg: ModelConfig, device: torch.device):
+        self.model = model.to(device).eval()
+        self.cfg = cfg
+        self.device = device
+        self.dtype = autocast_dtype(cfg.precision, device)
+        self._tokens: OrderedDict[int, torch.Tensor] = OrderedDict()
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, device: torch.device) -> "Pow3rPredictor":
+        """Load the checkpoint named by ``cfg.checkpoint``; a missing one is a one-line error."""
+        if not cfg.checkpoint:
+            raise ConfigError(checkpoint_missing_message())
+        return cls(Pow3R.from_checkpoint(cfg.checkpoint, device=device), cfg, device)
+
+    # -- the predictor protocol -----------------------------------------------------------------
+
+    @torch.inference_mode()
+    def predict_pair(self, frame: Frame, keyframe: Frame) -> PairPrediction:
+        grid = self._grid(frame)
+        f_tokens = self._encode(frame)
+        k_tokens = self._keyframe_tokens(keyframe)
+        with self._autocast():
+            dec1, dec2 = self.model.decode(f_tokens, k_tokens, grid)
+        pred1, pred2 = self.model.heads(dec1.float(), dec2.float(), grid)
+        return PairPrediction(
+            X_ii=pred1["pts3d"][0], C_ii=pred1["conf"][0],
+            X_ji=pred2["pts3d_in_other_view"][0], C_ji=pred2["conf"][0],
+            X_jj=pred2["pts3d2"][0], C_jj=pred2["conf2"][0],
+        )
+
+    def keyframe_pointmap(self, frame: Frame) -> Pointmap:
+        """Single-view prediction: the pass F(I, I) with the frame as both views (as MASt3R-SLAM)."""
+        pred = self.predict_pair(frame, frame)
+        return Pointmap(X=pred.X_ii, C=pred.C_ii, rgb=torch.from_numpy(frame.rgb).to(self.device))
+
+    @torch.inference_mode()
+    def retrieval_tokens(self, frame: Frame) -> torch.Tensor:
+        """Encoder tokens without priors (N, E), the features loop-closure retrieval indexes."""
+        with self._autocast():
+            return self.model.encode(self._image(frame))[0].float()
+
+    # -- helpers --------------------------------------------------------------------------------
+
+    def _keyframe_tokens(self, keyframe: Frame) -> torch.Tensor:
+        tokens = self._tokens.get(keyframe.index)
+        if tokens is None:
+            tokens = self._encode(keyframe)
+            self._tokens[keyframe.index] = tokens
+            while len(self._tokens) > _KEYFRAME_CACHE:
+                self._tokens.popitem(last=False)
+        return tokens
+
+    def _encode(self, frame: Frame) -> torch.Tensor:
+        priors = self._priors(frame)
+        with self._autocast():
+            return self.model.encode(self._image(frame), priors.get("known_rays"), priors.get("known_depth"))
+
+    def _image(self, frame: Frame) -> torch.Tensor:
+        rgb = torch.from_numpy(frame.rgb).to(self.device)  # (H, W, 3) uint8
+        return (rgb.permute(2, 0, 1)[None].float() / 255.0 - 0.5) / 0.5  # (1, 3, H, W) in [-1, 1]
+
+    def _priors(self, frame: Frame) -> dict[str, torch.Tensor]:
+        use_depth = self.cfg.priors == "cond"
+        use_rays = self.cfg.priors in ("cond", "intrinsics")
+        return make_priors(depth=frame.depth if use_depth else None, K=frame.K if use_rays else None,
+                           shape=frame.shape, device=self.device)
+
+    def _grid(self, frame: Frame) -> tuple[int, int]:
+        p = self.model.config.patch_size
+        return frame.shape[0] // p, frame.shape[1] // p
+
+    def _autocast(self):
+        if self.dtype is None:
+            return nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.dtype)
