@@ -123,6 +123,7 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
         "device": str(device),
         "frames": len(pipeline.results),
         "keyframes": len(pipeline.map),
+        "keyframe_edges": len(pipeline.map.edges),
         "lost_frames": pipeline.lost_frames,
         "skipped_frames": skipped,
         "interrupted": interrupted,

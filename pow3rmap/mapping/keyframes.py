@@ -39,10 +39,15 @@ class KeyframeMap:
 
     def __init__(self) -> None:
         self.keyframes: list[Keyframe] = []
+        self.edges: list[tuple[int, int]] = []  # (i, j) keyframe pairs the backend optimises, both directions
 
     def add(self, keyframe: Keyframe) -> int:
+        """Append a keyframe; it is connected to the previous one by a bidirectional edge (paper III-D)."""
         self.keyframes.append(keyframe)
-        return len(self.keyframes) - 1
+        index = len(self.keyframes) - 1
+        if index > 0:
+            self.edges.append((index - 1, index))
+        return index
 
     @property
     def latest(self) -> Keyframe:

@@ -32,6 +32,7 @@ def _run(tmp_path, *sets):
 def test_exact_oracle_gives_sub_millimetre_trajectories(tmp_path):
     summary, gt, kfs, traj = _run(tmp_path)
     assert summary["lost_frames"] == 0 and summary["keyframes"] >= 2
+    assert summary["keyframe_edges"] == summary["keyframes"] - 1  # each new keyframe joins the previous one
     # Issue bound: keyframe ATE (Sim3) <= 3 mm. Measured 0.12 mm: the remaining error is GT itself
     # (mocap/image time offsets of up to 20 ms at ~60 deg/s) and float32 matching.
     assert ape(gt, kfs, align="sim3", max_diff=0.02).rmse < 0.003
