@@ -21,13 +21,19 @@ equations are accumulated and solved in float64, and the pose itself is kept in 
 iterating so that fifty float32 retractions do not add up rounding. The result has the inputs'
 dtype and device.
 
+CPU performance: the per-pixel arithmetic is that of the plain formulas, bit for bit, but driven
+differently: no bool-masked selects (a scalar loop on the CPU), masks applied as exact 0/1
+multiplies; the weighted Jacobian entries written straight into one float64 matrix whose Gram
+matrix gives H and g; the pixels processed in cache-sized chunks (see ``_Problem``).
+
 Host syncs (CUDA): the loop never reads a device value per iteration. Convergence and failure are
 tracked as device-side flags; once the solve is done (converged or failed) the remaining iterations
 leave the pose untouched, and the host reads the ``done`` flag only every ``cfg.check_every``
 iterations to leave the loop. So a solve costs one sync for the lost test before solving, one per
 ``check_every`` iterations, and one to read the result. Because finished iterations are frozen, the
 pose, ``iterations`` and ``cost`` do not depend on ``check_every``; only the wasted work does (at most
-``check_every − 1`` frozen iterations).
+``check_every − 1`` frozen iterations). On the CPU, where reading the flag costs nothing, it is read
+after every iteration whatever ``check_every`` says (as ``TrackingConfig.check_every`` documents).
 """
 
 from __future__ import annotations
@@ -185,12 +191,22 @@ def _usable_pixels(X_f: Tensor, X_k: Tensor, valid: Tensor, min_depth: float) ->
     harmless (0, 0, 1): a zero weight does not cancel a NaN or inf (0·NaN = NaN) in the sums.
 
     (P, 3), (P, 3), (P,) -> usable (P,) bool, X_f (P, 3), X_k (P, 3).
+
+    Written without bool-masked selects (``torch.where`` is a scalar loop on the CPU): a point is
+    finite iff (0·X)·1 = 0 (0·inf and 0·NaN are NaN; one small matmul sums the three coordinates),
+    and the replacement multiplies the ``nan_to_num``-cleaned points by the 0/1 mask, which is exact.
     """
-    finite = torch.isfinite(X_f).all(dim=-1) & torch.isfinite(X_k).all(dim=-1)
+    ones = torch.ones(3, dtype=X_f.dtype, device=X_f.device)
+    finite = (((X_f * 0.0) @ ones) == 0) & (((X_k * 0.0) @ ones) == 0)
     usable = valid & finite & (X_k[:, 2] > min_depth) & (X_f[:, 2] > min_depth)
-    harmless = _vector3(0.0, 0.0, 1.0, X_f)
-    mask = usable[:, None]
-    return usable, torch.where(mask, X_f, harmless), torch.where(mask, X_k, harmless)
+    return usable, _harmless_where_unusable(X_f, usable), _harmless_where_unusable(X_k, usable)
+
+
+def _harmless_where_unusable(X: Tensor, usable: Tensor) -> Tensor:
+    """X (P, 3) where usable, (0, 0, 1) elsewhere: X·1 + 0 = X exactly, and cleaned·0 + (0, 0, 1)."""
+    out = X.nan_to_num(0.0, 0.0, 0.0).mul_(usable.unsqueeze(-1))
+    out[:, 2] += ~usable
+    return out
 
 
 def _vector3(a: float, b: float, c: float, like: Tensor) -> Tensor:
@@ -205,11 +221,22 @@ def _vector3(a: float, b: float, c: float, like: Tensor) -> Tensor:
 # --------------------------------------------------------------------------------------------------
 # residuals, robust weights, normal equations
 # --------------------------------------------------------------------------------------------------
+#
+# CPU performance notes (the arithmetic per pixel is unchanged, bit for bit): ``torch.where`` with a
+# bool mask is a scalar loop on the CPU, 5-10x slower than a vectorised multiply, so masking is done
+# by multiplying with the 0/1 mask after ``nan_to_num`` has made the operand finite (exact: x·1 = x,
+# finite·0 = 0). The per-pixel rows are written straight into the float64 matrix of the normal
+# equations (no 21-row stack, no separate conversion pass): a (3, 6, n) matrix of contiguous float64
+# rows holding only the structurally non-zero entries, whose Gram matrix is one batched (6, n)·(n, 6)
+# product (a (n, 6)-strided layout measured 2x slower to fill).
 
 
 def _huber_sqrt_weight(abs_whitened: Tensor, k: float) -> Tensor:
-    """IRLS Huber: w = 1 for |r̂| <= k else k/|r̂|; returns sqrt(w) (same shape)."""
-    return torch.sqrt(k / abs_whitened.clamp_min(k))
+    """IRLS Huber: w = 1 for |r̂| <= k else k/|r̂|; returns sqrt(w) (same shape).
+
+    sqrt(k / max(|r̂|, k)) in place on one buffer (``k / x`` is ``x.reciprocal() * k`` in torch).
+    """
+    return abs_whitened.clamp_min(k).reciprocal_().mul_(k).sqrt_()
 
 
 def _huber_cost(abs_whitened: Tensor, k: float) -> Tensor:
@@ -218,94 +245,171 @@ def _huber_cost(abs_whitened: Tensor, k: float) -> Tensor:
     Written as inlier part m = min(a, k) plus the linear tail, so no branch is evaluated twice.
     """
     m = abs_whitened.clamp_max(k)
-    rho = 0.5 * m * m + k * (abs_whitened - m)
+    tail = (abs_whitened - m).mul_(k)  # k·(a − m)
+    rho = m.mul(0.5).mul_(m).add_(tail)  # 0.5·m·m + k·(a − m), in place
     return rho.sum(dtype=torch.float64)
+
+
+# Layout of the float64 matrix E (3, 6, n) of `_Problem.linearise`: for residual row r (u, v, log z)
+# and pixel p, E[r, :, p] holds that row's non-zero Jacobian entries (robustly weighted), then b = s'·r.
+# _XI_OF_ENTRY[r][j] is the tangent index (τx τy τz ωx ωy ωz σ = 0..6) of entry j, 7 for b, and
+# None for the unused slot of the log z row.
+_XI_OF_ENTRY = (
+    (0, 2, 3, 4, 5, 7),  # u: τx, τz, ωx, ωy, ωz, b
+    (1, 2, 3, 4, 5, 7),  # v: τy, τz, ωx, ωy, ωz, b
+    (2, 3, 4, 6, None, 7),  # log z: τz, ωx, ωy, σ, -, b
+)
+
+
+# Pixels per chunk of the per-pixel work on the CPU (see `_Problem`): small enough that the ~20
+# intermediates of one chunk stay in the L2 cache (the full 512×384 image's do not, and every kernel
+# then streams from memory), large enough that the per-kernel overhead does not dominate.
+_CPU_CHUNK_PIXELS = 65536
 
 
 class _Problem:
     """The fixed data of one solve and the per-iteration linearisation. All tensors on one device.
 
-    Layout: per-pixel quantities are kept as rows of (3, P) / (7, 3, P) tensors ("structure of
-    arrays"), so every elementwise op runs over one contiguous (P,) vector and the weighted Jacobian
-    reshapes to (7, 3P) for a single matmul. The (P, 3, 7) layout of
+    Layout: per-pixel quantities are kept as rows of (3, P) tensors ("structure of arrays"), so every
+    elementwise op runs over contiguous (P,) vectors. The (P, 3, 7) layout of
     :func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` would cost a strided
     21-way stack per iteration (the whole solve measured about 2x slower on CPU with it); the rows
     below are that function's rows (spec §2.3), checked against it in the tests.
+
+    On the CPU the pixels are processed in chunks of `_CPU_CHUNK_PIXELS` whose partial sums (float64)
+    are added up: the same per-pixel arithmetic, up to ~1.25x faster for the cache (1 thread; less
+    with 2). Elsewhere one chunk.
     """
 
     def __init__(self, X_f: Tensor, X_k: Tensor, usable: Tensor, K: Tensor, H: int, W: int, cfg: TrackingConfig):
-        self.points_f = X_f.T.contiguous()  # (3, P)
+        self.points_f = X_f.T  # (3, P) view: addmm reads the transposed operand directly
         self.usable = usable
-        self.fx, self.fy, self.cx, self.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]  # 0-d: no host read
+        self.focal = torch.diagonal(K)[:2].unsqueeze(-1)  # (2, 1) = (fx, fy), views: no host read
+        self.centre = K[:2, 2:]  # (2, 1) = (cx, cy)
         # predictions may sit PROJECTION_MARGIN_PX outside the image: lo < u < u_hi, lo < v < v_hi
         self.lo = -float(PROJECTION_MARGIN_PX)
-        self.u_hi, self.v_hi = W - 1.0 + PROJECTION_MARGIN_PX, H - 1.0 + PROJECTION_MARGIN_PX
+        u_hi, v_hi = W - 1.0 + PROJECTION_MARGIN_PX, H - 1.0 + PROJECTION_MARGIN_PX
+        self.hi = torch.full_like(self.centre, u_hi)  # (2, 1) = (u_hi, v_hi), by fill kernels
+        self.hi[1] = v_hi
         self.min_depth, self.huber = cfg.min_depth, cfg.huber
         uv_k, z_k = project(X_k, K)
         self.measurement = torch.cat([uv_k, torch.log(z_k)[:, None]], dim=-1).T.contiguous()  # (3, P)
         # (3, 1) square-root information on (u, v, log z) with q ≡ 1 (paper Sec. III-D)
         self.sqrt_info = _vector3(1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_log_depth, X_f)[:, None]
+        self.focal3 = torch.cat([self.focal, torch.ones_like(self.focal[:1])])  # (3, 1) = (fx, fy, 1)
+        P = X_f.shape[0]
+        step = min(P, _CPU_CHUNK_PIXELS) if X_f.device.type == "cpu" else P
+        self._chunks = [slice(i, min(i + step, P)) for i in range(0, P, max(step, 1))] or [slice(0, 0)]
+        # Written in place every iteration (one chunk at a time); the unused slot of the log z row
+        # is zeroed once.
+        self._E = torch.empty(3, 6, step, dtype=torch.float64, device=X_f.device)
+        self._E[2, 4] = 0.0
+        self._select = self._selection_matrix(X_f.device)
 
-    def _residuals(self, T: Sim3) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
-        """Residuals r = m − h at T (zero where unused). -> used (P,) bool, residual (3, P),
-        (x̄, ȳ, 1/z) each (P,) and zero where unused (so that the Jacobian stays finite there)."""
-        M = T.to(self.points_f.dtype).matrix()  # (4, 4) [[sR, t], [0, 1]]
-        x, y, z = torch.addmm(M[:3, 3:], M[:3, :3], self.points_f)  # P = s·R·X_f + t, rows (P,)
+    @staticmethod
+    def _selection_matrix(device: torch.device) -> Tensor:
+        """(3, 6, 8) float64 0/1 matrix mapping the entries of E to [ξ (7), b], by fill kernels only."""
+        S = torch.zeros(3, 6, 8, dtype=torch.float64, device=device)
+        for r, row in enumerate(_XI_OF_ENTRY):
+            for j, xi in enumerate(row):
+                if xi is not None:
+                    S[r, j, xi] = 1.0
+        return S
+
+    def _residuals(self, M: Tensor, chunk: slice) -> tuple[Tensor, Tensor, Tensor]:
+        """Residuals r = m − h of the pixels ``chunk`` at the pose M = [[sR, t], [0, 1]] (zero where
+        unused). -> used (n,) float 0/1, residual (3, n), geometry (3, n) = (x̄, ȳ, 1/z), zero where
+        unused (so that the Jacobian stays finite there).
+
+        Every quantity of a used pixel is computed exactly as by the plain formulas; unused pixels
+        (behind the camera, out of the image, non-finite) get garbage that ``nan_to_num`` and the 0/1
+        mask turn into zeros, instead of being routed around by ``torch.where``.
+        """
+        xyz = torch.addmm(M[:3, 3:], M[:3, :3], self.points_f[:, chunk])  # P = s·R·X_f + t, rows (3, n)
+        z = xyz[2]
         # isfinite(z): a huge but finite input can overflow to z = inf, whose u, v still land in the image
-        in_front = (z > self.min_depth) & torch.isfinite(z)
-        inv_z = 1.0 / torch.where(in_front, z, torch.ones_like(z))
-        xb, yb = x * inv_z, y * inv_z
-        u, v = self.fx * xb + self.cx, self.fy * yb + self.cy
-        in_image = (u > self.lo) & (u < self.u_hi) & (v > self.lo) & (v < self.v_hi)  # NaN fails too
-        used = self.usable & in_front & in_image
-        prediction = torch.stack([u, v, torch.log(torch.where(used, z, torch.ones_like(z)))])
-        residual = torch.where(used, self.measurement - prediction, torch.zeros_like(prediction))
-        zero = torch.zeros_like(z)
-        geometry = tuple(torch.where(used, q, zero) for q in (xb, yb, inv_z))
+        in_front = (z > self.min_depth) & (z < float("inf"))  # NaN fails both
+        geometry = torch.empty_like(xyz)
+        inv_z = torch.reciprocal(z, out=geometry[2])  # = 1.0 / z (Tensor.__rtruediv__ is reciprocal)
+        xyb = torch.mul(xyz[:2], inv_z, out=geometry[:2])  # (x̄, ȳ)
+        uv = (xyb * self.focal).add_(self.centre)  # fx·x̄ + cx, fy·ȳ + cy
+        inside = (uv > self.lo) & (uv < self.hi)  # NaN fails too
+        used = (self.usable[chunk] & in_front & inside[0] & inside[1]).to(z.dtype)
+        measurement = self.measurement[:, chunk]
+        residual = torch.empty_like(xyz)
+        torch.sub(measurement[:2], uv, out=residual[:2])
+        torch.sub(measurement[2], torch.log(z), out=residual[2])
+        residual.nan_to_num_(0.0, 0.0, 0.0).mul_(used)
+        geometry.nan_to_num_(0.0, 0.0, 0.0).mul_(used)
         return used, residual, geometry
+
+    def _pose_matrix(self, T: Sim3) -> Tensor:
+        return T.to(self.points_f.dtype).matrix()  # (4, 4) [[sR, t], [0, 1]]
 
     def cost_at(self, T: Sim3) -> tuple[Tensor, Tensor]:
         """Robust cost () float64 and number of used pixels () int64 at T (device tensors)."""
-        used, residual, _ = self._residuals(T)
-        return _huber_cost((self.sqrt_info * residual).abs(), self.huber), used.sum()
+        M = self._pose_matrix(T)
+        cost, count = 0.0, 0
+        for chunk in self._chunks:
+            used, residual, _ = self._residuals(M, chunk)
+            cost = cost + _huber_cost((self.sqrt_info * residual).abs_(), self.huber)
+            count = count + used.sum(dtype=torch.int64)
+        return cost, count
 
     def linearise(self, T: Sim3) -> tuple[Tensor, Tensor, Tensor]:
         """IRLS normal equations at T. -> H (7, 7) float64, g (7,) float64, robust cost () float64.
 
         With A = s'·J_h (J_h = ∂h/∂ξ of the prediction h = (u, v, log z), s' the robust sqrt-
         information, zero on unused pixels) and b = s'·r, the residual's Jacobian is −A, so GN solves
-        (AᵀA)·δ = Aᵀb.
+        (AᵀA)·δ = Aᵀb. Both come out of one Gram matrix EᵀE of the float64 entries (see
+        `_write_weighted_jacobian`), accumulated in float64 like A·Aᵀ before.
         """
-        used, residual, (xb, yb, inv_z) = self._residuals(T)
-        abs_whitened = (self.sqrt_info * residual).abs()
-        sqrt_info = self.sqrt_info * used  # (3, P): unused pixels have r = 0, which alone gives weight 1
-        robust = sqrt_info * _huber_sqrt_weight(abs_whitened, self.huber)  # (3, P)
-        A = _weighted_jacobian(xb, yb, inv_z, self.fx, self.fy, robust)  # (7, 3P)
-        b = (robust * residual).reshape(-1).to(torch.float64)  # (3P,), same (row, pixel) order as A
-        return A @ A.T, A @ b, _huber_cost(abs_whitened, self.huber)
+        M = self._pose_matrix(T)
+        gram, cost = 0.0, 0.0
+        for chunk in self._chunks:
+            used, residual, geometry = self._residuals(M, chunk)
+            abs_whitened = (self.sqrt_info * residual).abs_()
+            # unused pixels have r = 0, which alone gives weight 1: the 0/1 mask zeroes them
+            robust = _huber_sqrt_weight(abs_whitened, self.huber).mul_(self.sqrt_info).mul_(used)  # (3, n)
+            E = self._E[..., : residual.shape[1]]
+            _write_weighted_jacobian(E, geometry, robust * self.focal3)
+            torch.mul(robust, residual, out=E[:, 5])  # b = s'·r
+            gram = gram + torch.bmm(E, E.transpose(1, 2))  # (3, 6, 6): Σ_p E[r, :, p] E[r, :, p]ᵀ
+            cost = cost + _huber_cost(abs_whitened, self.huber)
+        full = torch.einsum("rai,rab,rbj->ij", self._select, gram, self._select)  # (8, 8) over [ξ, b]
+        return full[:7, :7], full[:7, 7], cost
 
 
-def _weighted_jacobian(xb: Tensor, yb: Tensor, inv_z: Tensor, fx: Tensor, fy: Tensor, robust: Tensor) -> Tensor:
-    """s'·∂(u, v, log z)/∂ξ for a LEFT Sim3 perturbation ξ = [τ, ω, σ], laid out (7, 3P) float64.
+def _write_weighted_jacobian(E: Tensor, geometry: Tensor, s: Tensor) -> None:
+    """Write s'·∂(u, v, log z)/∂ξ for a LEFT Sim3 perturbation ξ = [τ, ω, σ] into E (3, 6, n) float64.
 
     Rows of spec §2.3 (= project_log_depth_jacobian_left_sim3) with x̄ = x/z, ȳ = y/z:
     u: [fx/z, 0, −fx·x̄/z, −fx·x̄ȳ, fx(1+x̄²), −fx·ȳ, 0], v: [0, fy/z, −fy·ȳ/z, −fy(1+ȳ²), fy·x̄ȳ, fy·x̄, 0],
-    log z: [0, 0, 1/z, ȳ, −x̄, 0, 1]. Each weighted by its row's robust sqrt-information.
-    xb, yb, inv_z (P,), fx, fy 0-d, robust (3, P) -> (7, 3P) float64.
+    log z: [0, 0, 1/z, ȳ, −x̄, 0, 1]. Each weighted by its row's robust sqrt-information. Only the
+    non-zero entries are stored, in the order of `_XI_OF_ENTRY`.
+    geometry (3, n) = (x̄, ȳ, 1/z), s (3, n) = (s'_u·fx, s'_v·fy, s'_z).
+
+    Each entry is computed in the inputs' dtype exactly as ``−su * xb * inv_z`` etc. (same operands,
+    same order) and only widened to float64 on the store, so E holds the values the stacked float32
+    Jacobian held (and the float64 products of two float32 values in the Gram matrix are exact).
     """
-    su, sv, sz = robust[0] * fx, robust[1] * fy, robust[2]
+    xb, yb, inv_z = geometry
+    su, sv, sz = s
+    nsu, nsv = -su, -sv
     xy = xb * yb
-    zero = torch.zeros_like(xb)
-    entries = [  # column-major: for each ξ component, its (u, v, log z) entries
-        su * inv_z, zero, zero,  # τx
-        zero, sv * inv_z, zero,  # τy
-        -su * xb * inv_z, -sv * yb * inv_z, sz * inv_z,  # τz
-        -su * xy, -sv * (1.0 + yb * yb), sz * yb,  # ωx
-        su * (1.0 + xb * xb), sv * xy, -sz * xb,  # ωy
-        -su * yb, sv * xb, zero,  # ωz
-        zero, zero, sz,  # σ: scale leaves u, v unchanged and shifts log z by σ
-    ]  # fmt: skip
-    return torch.stack(entries).to(torch.float64).reshape(7, -1)
+    Eu, Ev, Ez = E
+    torch.mul(s, inv_z, out=E[:, 0])  # τx (u), τy (v), τz (log z)
+    torch.mul(nsu * xb, inv_z, out=Eu[1])  # τz
+    torch.mul(nsu, xy, out=Eu[2])  # ωx
+    torch.mul(su, 1.0 + xb * xb, out=Eu[3])  # ωy
+    torch.mul(nsu, yb, out=Eu[4])  # ωz
+    torch.mul(nsv * yb, inv_z, out=Ev[1])  # τz
+    torch.mul(nsv, 1.0 + yb * yb, out=Ev[2])  # ωx
+    torch.mul(sv, xy, out=Ev[3])  # ωy
+    torch.mul(sv, xb, out=Ev[4])  # ωz
+    torch.mul(sz, yb, out=Ez[1])  # ωx
+    torch.mul(-sz, xb, out=Ez[2])  # ωy
+    Ez[3] = sz  # σ: scale leaves u, v unchanged and shifts log z by σ
 
 
 def _solve_normal_equations(H: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
@@ -345,6 +449,9 @@ def _gauss_newton(problem: _Problem, T_data: Tensor, cfg: TrackingConfig) -> tup
     failed = torch.zeros((), dtype=torch.bool, device=device)
     iterations = torch.zeros((), dtype=torch.int64, device=device)
     cost_prev = torch.full((), float("inf"), dtype=torch.float64, device=device)
+    # Reading ``done`` costs a sync only on an accelerator; on the CPU it is free, so test every
+    # iteration there and never run the frozen iterations (TrackingConfig.check_every).
+    check_every = 1 if device.type == "cpu" else cfg.check_every
 
     for it in range(cfg.max_iter):
         H, g, cost = problem.linearise(Sim3(T_data))
@@ -358,6 +465,6 @@ def _gauss_newton(problem: _Problem, T_data: Tensor, cfg: TrackingConfig) -> tup
         small_step = torch.linalg.vector_norm(delta) < cfg.step_tol
         done = done | failed | (step & (small_change | small_step))
         cost_prev = torch.where(step, cost, cost_prev)
-        if (it + 1) % cfg.check_every == 0 and bool(done):  # the only host sync inside the loop
+        if (it + 1) % check_every == 0 and bool(done):  # the only host sync inside the loop
             break
     return T_data, iterations, failed

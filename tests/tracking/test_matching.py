@@ -365,3 +365,76 @@ def test_shape_and_dtype_errors_are_explicit():
         match_projective(X, X, CFG, init_idx=torch.zeros(1, 5, dtype=torch.int64))
     with pytest.raises(TypeError, match="integer init_idx"):
         match_projective(X, X, CFG, init_idx=torch.zeros(1, 48))
+
+
+# --------------------------------------------------------------------------------------------------
+# CPU implementation details that must not change a value
+# --------------------------------------------------------------------------------------------------
+
+
+def _assert_identical(a: Matches, b: Matches):
+    for name in ("idx", "valid", "uv", "converged"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("threads, crop", [(1, 0), (2, 0), (3, 1)])
+def test_cpu_pixel_blocking_changes_no_bit(real_pair, monkeypatch, threads, crop):
+    # The CPU runs the LM in cache-sized chunks of pixels, each split into one grid_sample batch row
+    # per thread (383·511 pixels do not divide into 3 rows: the padding path). Pixels never
+    # interact, so the result must be bit-identical to one block over all pixels.
+    import pow3rmap.tracking.matching as matching
+
+    H, W = real_pair["H"] - crop, real_pair["W"] - crop
+    X11, X21 = real_pair["X11"][:, :H, :W], real_pair["X21"][:, :H, :W]
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        blocked = match_projective(X11, X21, CFG)
+        assert matching._cpu_blocking(1, H * W, torch.device("cpu")) != (1, 1)
+        monkeypatch.setattr(matching, "_cpu_blocking", lambda B, P, device: (1, 1))
+        _assert_identical(blocked, match_projective(X11, X21, CFG))
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_cpu_pixel_blocking_of_a_batch_with_padding_changes_no_bit(monkeypatch):
+    import pow3rmap.tracking.matching as matching
+
+    X11a, X21a, _ = _synthetic_pair(dtype=torch.float32)
+    X11b, X21b, _ = _synthetic_pair(warp=lambda uv, H, W: -0.5 * _smooth_warp(uv, H, W), dtype=torch.float32)
+    X11, X21 = torch.cat([X11a, X11b]), torch.cat([X21a, 1.3 * X21b])
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        monkeypatch.setattr(matching, "_CPU_CHUNK_PIXELS_PER_THREAD", 500)  # 2 × 3072 pixels: 7 chunks, padded
+        assert matching._cpu_blocking(2, H_SYN * W_SYN, torch.device("cpu")) == (1, 7)
+        blocked = match_projective(X11, X21, CFG)
+        monkeypatch.setattr(matching, "_cpu_blocking", lambda B, P, device: (1, 1))
+        _assert_identical(blocked, match_projective(X11, X21, CFG))
+    finally:
+        torch.set_num_threads(previous)
+
+
+def test_where_free_unit_rays_equal_the_masked_formula():
+    # _unit_rays selects by arithmetic (x/(‖x‖/ok), nan_to_num) instead of torch.where; it must give
+    # exactly the masked formula, also on NaN, ±inf, zero and norm-overflowing points.
+    from pow3rmap.tracking.matching import _unit_rays
+
+    gen = torch.Generator().manual_seed(0)
+    X = torch.randn(1000, 3, generator=gen)
+    nan, inf = float("nan"), float("inf")
+    X[:5] = torch.tensor([[nan, 1, 1], [1, inf, 1], [1, 1, -inf], [0, 0, 0], [3e38, 3e38, 1]])
+    rays, ok = _unit_rays(X)
+    norm = torch.linalg.vector_norm(X, dim=-1)
+    ok_ref = torch.isfinite(X).all(-1) & (norm > 0) & torch.isfinite(norm)
+    rays_ref = torch.where(ok_ref[:, None], X / torch.where(ok_ref, norm, 1.0)[:, None], 0.0)
+    assert torch.equal(ok, ok_ref) and torch.equal(rays, rays_ref)
+    assert not ok[:5].any() and ok[5:].all()
+
+
+def test_where_free_inverse_equals_the_masked_formula():
+    from pow3rmap.tracking.matching import _inverse_where_positive
+
+    det = torch.tensor([2.0, 1e-30, 1e-45, 0.0, -0.0, -3.0, float("nan"), float("inf"), float("-inf")])
+    ref = torch.where(det > 0, det.reciprocal(), 0.0)
+    assert torch.equal(_inverse_where_positive(det, out=torch.empty_like(det)), ref)

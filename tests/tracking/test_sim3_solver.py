@@ -317,3 +317,63 @@ def test_cuda_solve_syncs_once_per_check(icl):
     syncs = [w for w in caught if "synchroniz" in str(w.message).lower()]
     assert sol.ok
     assert len(syncs) <= 3, [str(w.message) for w in syncs]
+
+
+# --------------------------------------------------------------------------------------------------
+# CPU implementation details that must not change the result
+# --------------------------------------------------------------------------------------------------
+
+
+def test_pixel_chunks_do_not_change_the_normal_equations(icl, monkeypatch):
+    # On the CPU the per-pixel work runs in cache-sized chunks whose float64 partial sums are added;
+    # that may only change float64 rounding, not the float32 per-pixel values.
+    import pow3rmap.tracking.sim3_solver as solver
+
+    cfg = TrackingConfig()
+    X_f, X_k, valid, K, H, W = icl.inputs()
+    usable, X_f, X_k = solver._usable_pixels(X_f, X_k, valid, cfg.min_depth)
+    T = Sim3.exp(torch.tensor([0.02, -0.01, 0.03, 0.01, 0.02, -0.01, 0.05], dtype=torch.float64))
+    results = []
+    for chunk in (10**9, 50000):  # one chunk; four chunks, the last one short
+        monkeypatch.setattr(solver, "_CPU_CHUNK_PIXELS", chunk)
+        problem = solver._Problem(X_f, X_k, usable, K, H, W, cfg)
+        results.append((*problem.linearise(T), *problem.cost_at(T)))
+    (H1, g1, c1, ca1, n1), (H4, g4, c4, ca4, n4) = results
+    torch.testing.assert_close(H4, H1, rtol=1e-12, atol=1e-12 * float(H1.abs().max()))
+    torch.testing.assert_close(g4, g1, rtol=1e-12, atol=1e-12 * float(g1.abs().max()))
+    torch.testing.assert_close(c4, c1, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(ca4, ca1, rtol=1e-12, atol=0.0)
+    assert int(n4) == int(n1)
+
+
+def test_where_free_usable_pixels_equal_the_masked_formula(icl):
+    # _usable_pixels tests finiteness by (0·X)·1 = 0 and replaces by a 0/1 multiply instead of
+    # torch.where; it must give exactly the masked formula on NaN, ±inf and huge points.
+    from pow3rmap.tracking.sim3_solver import _usable_pixels
+
+    X_f, X_k, valid, *_ = icl.inputs()
+    X_f, X_k = X_f.clone(), X_k.clone()
+    X_f[::7, 0] = float("nan")
+    X_f[1::11, 2] = float("inf")
+    X_k[2::13, 1] = float("-inf")
+    X_k[3::17] = 3e38
+    usable, F, K = _usable_pixels(X_f, X_k, valid, 1e-3)
+    finite = torch.isfinite(X_f).all(-1) & torch.isfinite(X_k).all(-1)
+    usable_ref = valid & finite & (X_k[:, 2] > 1e-3) & (X_f[:, 2] > 1e-3)
+    harmless = torch.tensor([0.0, 0.0, 1.0])
+    assert torch.equal(usable, usable_ref)
+    assert torch.equal(F, torch.where(usable_ref[:, None], X_f, harmless))
+    assert torch.equal(K, torch.where(usable_ref[:, None], X_k, harmless))
+
+
+def test_cpu_solve_stops_at_convergence_whatever_check_every(icl, monkeypatch):
+    # Reading the done flag is free on the CPU, so no frozen iteration may run there: exactly one
+    # linearisation per reported iteration even with check_every = max_iter.
+    import pow3rmap.tracking.sim3_solver as solver
+
+    calls = []
+    linearise = solver._Problem.linearise
+    monkeypatch.setattr(solver._Problem, "linearise", lambda self, T: calls.append(1) or linearise(self, T))
+    sol = _solve(icl, cfg=dataclasses.replace(TrackingConfig(), check_every=TrackingConfig().max_iter))
+    assert sol.ok and 1 <= sol.iterations < TrackingConfig().max_iter
+    assert len(calls) == sol.iterations
