@@ -120,3 +120,23 @@ def test_icl_first100_against_open3d_reference(tmp_path):
     assert summary["frames"] == 100 and summary["lost_frames"] == 0
     ref = read_open3d_log(ICL / "trajectory_open3d_estimated_211.log")
     assert ape(ref, read_tum(out / "trajectory.txt"), align="se3").rmse < 0.01
+
+
+def test_ctrl_c_keeps_what_was_processed(tmp_path, monkeypatch):
+    from pow3rmap.pipeline import Pipeline
+
+    real_step = Pipeline.step
+
+    def step(self, frame):
+        if frame.index == 5:
+            raise KeyboardInterrupt  # what SIGINT raises in the main thread
+        return real_step(self, frame)
+
+    monkeypatch.setattr(Pipeline, "step", step)
+    out = tmp_path / "out"
+    assert main(["-q", "run", str(SAMPLE), "--out", str(out)]) == 130
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["frames"] == 5
+    assert len(read_tum(out / "trajectory.txt")) == 5
+    for name in OUTPUTS:
+        assert (out / name).is_file(), name
