@@ -109,3 +109,15 @@ def test_eval_traj_bad_file_is_one_line(tmp_path, capsys):
     assert main(["eval", "traj", "--gt", str(bad), "--est", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert "bad.txt" in err and "line 1" in err and "\n" not in err
+
+
+def test_cli_choices_match_the_library():
+    # The CLI repeats these names so that --help never imports cv2/torch; they must not drift apart.
+    import typing
+
+    from pow3rmap import cli
+    from pow3rmap.config import ModelConfig
+    from pow3rmap.io.datasets import FORMATS
+
+    assert set(cli.FORMATS) == set(FORMATS)
+    assert set(cli.MODELS) == set(typing.get_args(typing.get_type_hints(ModelConfig)["name"]))
