@@ -5,6 +5,7 @@ Lives in the package so every test module, and downstream tests, import the same
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -17,4 +18,7 @@ DTYPES = [pytest.param(F64, id="f64"), pytest.param(F32, id="f32")]
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED_SAMPLE = Path(__file__).resolve().parent / "data" / "sample_icl_livingroom1"
-SHARED_DATA = REPO.parent / "shared" / "data"  # ../shared/data beside a checkout, as in CI
+# ../shared beside a checkout, as in CI; POW3RMAP_SHARED points elsewhere (e.g. a copy on a GPU machine).
+SHARED = Path(os.environ.get("POW3RMAP_SHARED") or REPO.parent / "shared")
+SHARED_DATA = SHARED / "data"
+SHARED_FIXTURES = SHARED / "fixtures"

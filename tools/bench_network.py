@@ -32,8 +32,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # run from a checkout without installing
 
 from pow3rmap.models.pow3r import RELEASE_DEFINITION, Pow3R, make_priors  # noqa: E402
+from pow3rmap.testing import SHARED_FIXTURES  # noqa: E402
 
-UPSTREAM_TIMING = REPO.parent / "shared" / "fixtures" / "pow3r_reference" / "timing_cpu_real_config.json"
+UPSTREAM_TIMING = SHARED_FIXTURES / "pow3r_reference" / "timing_cpu_real_config.json"
 H, W = 384, 512
 
 

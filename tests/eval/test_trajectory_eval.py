@@ -22,8 +22,9 @@ from scipy.spatial.transform import Rotation
 from pow3rmap.errors import TrajectoryError
 from pow3rmap.eval.trajectory import ApeResult, ape, associate, umeyama
 from pow3rmap.io.trajectory import Trajectory, read_tum, write_tum
+from pow3rmap.testing import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = SHARED_DATA
 TUM_GT = DATA / "tum_fr1_rpy_first30" / "groundtruth.txt"
 needs_data = pytest.mark.skipif(not TUM_GT.is_file(), reason=f"shared test data not found at {DATA}")
 

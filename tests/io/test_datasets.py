@@ -26,8 +26,9 @@ from pow3rmap.errors import (
 from pow3rmap.frames import Frame
 from pow3rmap.io.datasets import FORMATS, detect_format, open_sequence
 from pow3rmap.io.preprocess import Calibration, Resampler
+from pow3rmap.testing import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = SHARED_DATA
 TUM = DATA / "tum_fr1_rpy_first30"
 ICL = DATA / "icl_nuim_livingroom1_clean_first100"
 REDWOOD = DATA / "open3d_sample_redwood_livingroom1_noisy5"

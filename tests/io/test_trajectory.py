@@ -17,8 +17,9 @@ from pow3rmap.io.trajectory import (
     read_tum,
     write_tum,
 )
+from pow3rmap.testing import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = SHARED_DATA
 TUM_GT = DATA / "tum_fr1_rpy_first30" / "groundtruth.txt"
 REDWOOD_LOG = DATA / "open3d_sample_redwood_livingroom1_noisy5" / "trajectory.log"
 ICL_GT_LOG = DATA / "icl_nuim_livingroom1_clean_first100" / "trajectory_gt_frames0-4.log"

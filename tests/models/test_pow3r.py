@@ -4,7 +4,6 @@ batching, portrait inputs, and one clear error per bad input."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +11,9 @@ import torch
 
 from pow3rmap.errors import Pow3rmapError
 from pow3rmap.models.pow3r import CheckpointError, NetworkInputError, Pow3R, make_priors
+from pow3rmap.testing import SHARED_FIXTURES
 
-FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "pow3r_reference"
+FIXTURES = SHARED_FIXTURES / "pow3r_reference"
 needs_fixtures = pytest.mark.skipif(
     not (FIXTURES / "inputs.npz").exists(), reason=f"Pow3R reference fixtures not found at {FIXTURES}"
 )

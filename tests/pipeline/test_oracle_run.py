@@ -12,8 +12,9 @@ import pytest
 from pow3rmap.cli import main
 from pow3rmap.eval.trajectory import ape
 from pow3rmap.io.trajectory import read_tum
+from pow3rmap.testing import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+DATA = SHARED_DATA
 TUM = DATA / "tum_fr1_rpy_first30"
 pytestmark = pytest.mark.skipif(not TUM.is_dir(), reason="../shared/data/tum_fr1_rpy_first30 is not present")
 

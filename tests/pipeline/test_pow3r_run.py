@@ -10,9 +10,9 @@ import json
 import pytest
 
 from pow3rmap.cli import main
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO
+from pow3rmap.testing import BUNDLED_SAMPLE, SHARED_FIXTURES
 
-TINY = REPO.parent / "shared" / "fixtures" / "pow3r_reference" / "tiny_inject0_cls.pth"
+TINY = SHARED_FIXTURES / "pow3r_reference" / "tiny_inject0_cls.pth"
 
 
 @pytest.mark.skipif(not TINY.is_file(), reason="../shared/fixtures/pow3r_reference is not present")

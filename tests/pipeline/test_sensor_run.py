@@ -9,10 +9,11 @@ import pytest
 from pow3rmap.cli import main
 from pow3rmap.eval.trajectory import ape
 from pow3rmap.io.trajectory import read_open3d_log, read_tum
+from pow3rmap.testing import SHARED_DATA
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "pow3rmap" / "data" / "sample_icl_livingroom1"
-DATA = REPO.parent / "shared" / "data"
+DATA = SHARED_DATA
 TUM = DATA / "tum_fr1_rpy_first30"
 ICL = DATA / "icl_nuim_livingroom1_clean_first100"
 needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is not present (fresh clone)")

@@ -20,10 +20,11 @@ from pow3rmap.geometry.camera import backproject_depth, in_image, project, proje
 from pow3rmap.geometry.lie import Sim3, quat_conjugate, quat_multiply, so3_log
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.tracking.sim3_solver import PROJECTION_MARGIN_PX, Sim3Solution, solve_frame_to_keyframe
+from pow3rmap.testing import SHARED_DATA
 
 REPO = Path(__file__).resolve().parents[2]
 ICL = REPO / "pow3rmap" / "data" / "sample_icl_livingroom1"
-TUM = REPO.parent / "shared" / "data" / "tum_fr1_rpy_first30"
+TUM = SHARED_DATA / "tum_fr1_rpy_first30"
 FRAME_SCALE = 1.3  # the frame's points are this much larger than metric: true s_kf = 1/1.3
 # The result does not depend on check_every (test_result_does_not_depend_on_how_often_convergence_is_
 # checked); 1 skips the frozen iterations that exist only to save CUDA syncs, so the suite runs faster.
