@@ -121,6 +121,10 @@ def test_icl_first100_against_open3d_reference(tmp_path):
     assert summary["frames"] == 100 and summary["lost_frames"] == 0
     ref = read_open3d_log(ICL / "trajectory_open3d_estimated_211.log")
     assert ape(ref, read_tum(out / "trajectory.txt"), align="se3").rmse < 0.01
+    # The true GT covers frames 0-4 only (dataset README); clean depth makes ICP exact there (< 1 mm).
+    gt = read_open3d_log(ICL / "trajectory_gt_frames0-4.log")
+    result = ape(gt, read_tum(out / "trajectory.txt"), align="se3")
+    assert result.matched == 5 and result.rmse < 0.001
 
 
 def test_ctrl_c_keeps_what_was_processed(tmp_path, monkeypatch):
