@@ -90,21 +90,11 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
     t0 = time.perf_counter()
     try:
         for i in range(len(sequence)):
-            try:
-                frame = sequence[i]
-            except (ImageReadError, DepthError) as exc:  # one broken frame does not end the run
-                skipped += 1
-                log.warning("skipping frame %d: %s", i, exc)
-                continue
-            if np.count_nonzero(frame.depth) < MIN_VALID_DEPTH_PIXELS:
-                skipped += 1
-                log.warning("skipping frame %d (%s): fewer than %d pixels with valid depth",
-                            frame.index, frame.name, MIN_VALID_DEPTH_PIXELS)
-                continue
-            res = pipeline.step(frame)
+            state = _step_one(sequence, i, pipeline)
+            skipped += state == "skipped"
             if progress is not None:
                 progress.update(1)
-                progress.set_postfix(kf=len(pipeline.map), lost=pipeline.lost_frames, state=res.status)
+                progress.set_postfix(kf=len(pipeline.map), lost=pipeline.lost_frames, state=state)
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: writing the %d frames processed so far", len(pipeline.results))
@@ -164,6 +154,24 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
             os.replace(staging / name, out_dir / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _step_one(sequence, i: int, pipeline) -> str:
+    """Read frame ``i`` and feed it to the pipeline; returns its status, or ``skipped``.
+
+    One broken frame (unreadable image, depth that is invalid or nearly empty) does not end the run:
+    it is skipped with a warning and counted.
+    """
+    try:
+        frame = sequence[i]
+    except (ImageReadError, DepthError) as exc:
+        log.warning("skipping frame %d: %s", i, exc)
+        return "skipped"
+    if np.count_nonzero(frame.depth) < MIN_VALID_DEPTH_PIXELS:
+        log.warning("skipping frame %d (%s): fewer than %d pixels with valid depth",
+                    frame.index, frame.name, MIN_VALID_DEPTH_PIXELS)
+        return "skipped"
+    return pipeline.step(frame).status
 
 
 def _require_gt_everywhere(sequence) -> None:
