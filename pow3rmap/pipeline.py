@@ -154,6 +154,7 @@ class Pipeline:
     def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float) -> StepResult:
         self.lost_frames += 1
         self._consecutive_lost += 1
+        self.frontend.on_lost()
         T_WC = keyframe.T_WC @ self._T_kf_prev  # no better guess: stay at the last tracked pose
         if self.lost_frames == 1 or self.lost_frames % 50 == 0:
             log.warning("frame %d: tracking lost (%s); %d lost so far", frame.index, reason, self.lost_frames)

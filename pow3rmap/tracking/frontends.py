@@ -73,6 +73,9 @@ class IcpFrontEnd:
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """ICP-tracked frames add nothing to the keyframe."""
 
+    def on_lost(self) -> None:
+        """ICP keeps no per-frame state."""
+
 
 class PointmapFrontEnd:
     """Two-view passes, the scale site, projective matching and Sim(3) tracking (paper Sec. III-B–D)."""
@@ -113,6 +116,10 @@ class PointmapFrontEnd:
         pm = keyframe.pointmap
         X, C = fuse_most_confident(pm.X, pm.C, track.detail.X_kk, track.detail.C_kk)
         keyframe.pointmap = Pointmap(X=X, C=C, rgb=pm.rgb)
+
+    def on_lost(self) -> None:
+        """A lost frame's matches are no warm start for the next one: start from the identity again."""
+        self.tracker.reset()
 
     @staticmethod
     def _depth(frame: Frame, like: torch.Tensor) -> torch.Tensor:
