@@ -46,6 +46,10 @@ tracking:
 keyframes:
   min_overlap: 0.75
   omega_threshold: 0.333
+  map_only: true
+  map_only_omega: 0.45
+  map_only_min_gap: 5
+  map_only_max: 200
   reinit_after_lost: 3
 map:
   conf_threshold: 0.5

@@ -162,6 +162,13 @@ class KeyframeConfig:
         "and the fraction of distinct frame pixels they hit) drops below this.",
         default=0.333,
     )
+    map_only: bool = _doc(
+        "Two-view front ends: store map-only keyframes (geometry for the map, no estimator state; paper III-F).",
+        default=True,
+    )
+    map_only_omega: float = _doc("A tracked frame with omega_threshold <= ω_k < this becomes map-only.", default=0.45)
+    map_only_min_gap: int = _doc("At least this many input frames between two map-only keyframes.", default=5)
+    map_only_max: int = _doc("At most this many map-only keyframes per sequence.", default=200)
     reinit_after_lost: int = _doc(
         "After this many consecutive lost frames, the next frame with valid depth starts a new keyframe "
         "at the predicted pose (frames).",

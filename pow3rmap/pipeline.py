@@ -24,7 +24,7 @@ import torch
 
 from .config import Config
 from .frames import Frame
-from .mapping.keyframes import Keyframe, KeyframeMap
+from .mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
 from .models import Predictor, make_predictor
 from .tracking.frontends import make_frontend
 
@@ -121,6 +121,7 @@ class Pipeline:
             else:
                 self.frontend.update_keyframe(keyframe, track)
                 self._T_kf_prev = track.T_kf
+                self._maybe_add_map_only(frame, prediction, track)
         return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, new_keyframe, track.score))
 
     def run(self, frames: Iterable[Frame], on_step: Callable[[StepResult], None] | None = None) -> list[StepResult]:
@@ -150,6 +151,18 @@ class Pipeline:
         pointmap = self.frontend.start_keyframe(frame, prediction)
         self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame))
         self._T_kf_prev = np.eye(4)
+
+    def _maybe_add_map_only(self, frame: Frame, prediction, track) -> None:
+        """Keep a map-only keyframe (paper III-F): it densifies the map and never touches the estimator."""
+        kf = self.cfg.keyframes
+        if len(self.map.map_only) >= kf.map_only_max:
+            return
+        if self.map.map_only and frame.index - self.map.map_only[-1].frame_index < kf.map_only_min_gap:
+            return
+        pointmap = self.frontend.map_only_pointmap(frame, prediction, track)
+        if pointmap is not None:
+            self.map.map_only.append(MapOnlyKeyframe(len(self.map) - 1, track.T_kf.copy(), frame.index,
+                                                     frame.timestamp, frame.K.copy(), pointmap))
 
     def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float) -> StepResult:
         self.lost_frames += 1

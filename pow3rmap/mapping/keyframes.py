@@ -34,12 +34,38 @@ class Keyframe:
     frame: Frame | None = None
 
 
+@dataclass
+class MapOnlyKeyframe:
+    """A tracked frame kept for the map only (paper Sec. III-F): geometry, no estimator state.
+
+    Its world pose is recomposed from its keyframe's final pose, ``T_WC = T_WC[keyframe] · T_kf``, so
+    backend corrections move it too.
+
+    Attributes:
+        keyframe: index of the keyframe it was tracked against.
+        T_kf: (4, 4) float64 Sim(3) pose relative to that keyframe.
+        frame_index, timestamp, K: as for `Keyframe`.
+        pointmap: its (scaled) self-view pointmap X^f_f with confidence and colour.
+    """
+
+    keyframe: int
+    T_kf: np.ndarray
+    frame_index: int
+    timestamp: float
+    K: np.ndarray
+    pointmap: Pointmap
+
+    def T_WC(self, keyframes: "KeyframeMap") -> np.ndarray:
+        return keyframes.keyframes[self.keyframe].T_WC @ self.T_kf
+
+
 class KeyframeMap:
     """Ordered keyframes; index 0 is the first keyframe, which defines the world frame."""
 
     def __init__(self) -> None:
         self.keyframes: list[Keyframe] = []
         self.edges: list[tuple[int, int]] = []  # (i, j) keyframe pairs the backend optimises, both directions
+        self.map_only: list[MapOnlyKeyframe] = []
 
     def add(self, keyframe: Keyframe) -> int:
         """Append a keyframe; it is connected to the previous one by a bidirectional edge (paper III-D)."""

@@ -5,8 +5,12 @@ Format (a NumPy ``.npz``, written atomically; ``N`` keyframes at ``H×W``):
 ==================  =====================  ===================================================
 key                 shape, dtype           meaning
 ==================  =====================  ===================================================
-``format_version``  (), int64              1
-``T_WC``            (N, 4, 4) float64      final camera-to-world pose (Sim(3) as a matrix: s·R | t)
+``format_version``  (), int64              2
+``T_WC``            (N, 4, 4) float64      final camera-to-world pose (Sim(3) as a matrix: s·R | t);
+                                           for map-only entries recomposed as T_WC[parent] · T_parent
+``kind``            (N,) int8              0 = keyframe, 1 = map-only keyframe (paper Sec. III-F)
+``parent``          (N,) int64             map-only: index of its keyframe among the entries; -1 otherwise
+``T_parent``        (N, 4, 4) float64      map-only: pose relative to that keyframe; identity otherwise
 ``K``               (N, 3, 3) float64      intrinsics at H×W
 ``depth``           (N, H, W) float32      canonical pointmap depth along the pixel rays, metres
                                            (pointmaps are ray-constrained, so z is all that is kept)
@@ -33,8 +37,10 @@ from ..errors import Pow3rmapError
 from ..geometry.camera import backproject_depth
 from .keyframes import KeyframeMap
 
-FORMAT_VERSION = 1
-_KEYS = ("format_version", "T_WC", "K", "depth", "conf", "rgb", "frame_index", "timestamp", "config_yaml")
+FORMAT_VERSION = 2
+_KEYS = ("format_version", "T_WC", "K", "depth", "conf", "rgb", "frame_index", "timestamp", "kind", "parent",
+         "T_parent", "config_yaml")
+KEYFRAME, MAP_ONLY = 0, 1
 
 
 class MapFileError(Pow3rmapError):
@@ -52,6 +58,9 @@ class MapSnapshot:
     rgb: np.ndarray
     frame_index: np.ndarray
     timestamp: np.ndarray
+    kind: np.ndarray
+    parent: np.ndarray
+    T_parent: np.ndarray
     config_yaml: str = ""
 
     def __len__(self) -> int:
@@ -59,17 +68,23 @@ class MapSnapshot:
 
     @classmethod
     def from_keyframes(cls, keyframes: KeyframeMap, config_yaml: str = "") -> "MapSnapshot":
-        kfs = list(keyframes)
+        """Keyframes, then map-only keyframes with world poses recomposed from their keyframe's final pose."""
+        kfs, extra = list(keyframes), keyframes.map_only
         if not kfs:
             raise ValueError("no keyframes to store")
+        pointmaps = [k.pointmap for k in kfs] + [m.pointmap for m in extra]
+        eye = np.eye(4)
         return cls(
-            T_WC=np.stack([k.T_WC for k in kfs]).astype(np.float64),
-            K=np.stack([k.K for k in kfs]).astype(np.float64),
-            depth=np.stack([k.pointmap.X[..., 2].float().cpu().numpy() for k in kfs]),
-            conf=np.stack([k.pointmap.C.float().cpu().numpy() for k in kfs]),
-            rgb=np.stack([k.pointmap.rgb.cpu().numpy() for k in kfs]).astype(np.uint8),
-            frame_index=np.array([k.frame_index for k in kfs], dtype=np.int64),
-            timestamp=np.array([k.timestamp for k in kfs], dtype=np.float64),
+            T_WC=np.stack([k.T_WC for k in kfs] + [m.T_WC(keyframes) for m in extra]).astype(np.float64),
+            K=np.stack([k.K for k in kfs] + [m.K for m in extra]).astype(np.float64),
+            depth=np.stack([p.X[..., 2].float().cpu().numpy() for p in pointmaps]),
+            conf=np.stack([p.C.float().cpu().numpy() for p in pointmaps]),
+            rgb=np.stack([p.rgb.cpu().numpy() for p in pointmaps]).astype(np.uint8),
+            frame_index=np.array([k.frame_index for k in kfs] + [m.frame_index for m in extra], dtype=np.int64),
+            timestamp=np.array([k.timestamp for k in kfs] + [m.timestamp for m in extra], dtype=np.float64),
+            kind=np.array([KEYFRAME] * len(kfs) + [MAP_ONLY] * len(extra), dtype=np.int8),
+            parent=np.array([-1] * len(kfs) + [m.keyframe for m in extra], dtype=np.int64),
+            T_parent=np.stack([eye] * len(kfs) + [m.T_kf for m in extra]).astype(np.float64),
             config_yaml=config_yaml,
         )
 
@@ -81,7 +96,8 @@ class MapSnapshot:
         try:
             np.savez_compressed(tmp, format_version=np.int64(FORMAT_VERSION), T_WC=self.T_WC, K=self.K,
                                 depth=self.depth, conf=self.conf, rgb=self.rgb, frame_index=self.frame_index,
-                                timestamp=self.timestamp, config_yaml=np.array(self.config_yaml))
+                                timestamp=self.timestamp, kind=self.kind, parent=self.parent,
+                                T_parent=self.T_parent, config_yaml=np.array(self.config_yaml))
             os.chmod(tmp, 0o644)  # mkstemp creates 0600; a map is meant to be shared
             os.replace(tmp, path)
         finally:

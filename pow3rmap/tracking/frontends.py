@@ -76,6 +76,10 @@ class IcpFrontEnd:
     def on_lost(self) -> None:
         """ICP keeps no per-frame state."""
 
+    def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
+        """ICP-tracked frames never add points to the map."""
+        return None
+
 
 class PointmapFrontEnd:
     """Two-view passes, the scale site, projective matching and Sim(3) tracking (paper Sec. III-B–D)."""
@@ -120,6 +124,13 @@ class PointmapFrontEnd:
     def on_lost(self) -> None:
         """A lost frame's matches are no warm start for the next one: start from the identity again."""
         self.tracker.reset()
+
+    def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
+        """The frame's (scaled) self-view pointmap when ω_k says it overlaps its keyframe only partly."""
+        kf = self.cfg.keyframes
+        if not kf.map_only or not (kf.omega_threshold <= track.score < kf.map_only_omega):
+            return None
+        return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
 
     @staticmethod
     def _depth(frame: Frame, like: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,7 @@ def test_store_round_trip(run_dir, tmp_path):
     assert "data:" in snap.config_yaml
     snap.save(tmp_path / "copy.npz")
     again = MapSnapshot.load(tmp_path / "copy.npz")
-    for name in ("T_WC", "K", "depth", "conf", "rgb", "frame_index", "timestamp"):
+    for name in ("T_WC", "K", "depth", "conf", "rgb", "frame_index", "timestamp", "kind", "parent", "T_parent"):
         assert np.array_equal(getattr(snap, name), getattr(again, name)), name
 
 
