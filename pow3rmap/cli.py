@@ -90,6 +90,41 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling in metres (0 = none)")
     exp.set_defaults(handler=_cmd_export)
 
+    geo = ev_sub.add_parser(
+        "geometry",
+        parents=[common],
+        help="accuracy, completion, Chamfer and F-score of a map against a reference cloud",
+        description="Compare an estimated cloud with a reference: both are subsampled with a fixed seed, "
+        "nearest neighbours come from Open3D. With --est-traj and --gt-traj the estimate is first moved "
+        "by the Sim(3) that aligns its (keyframe) trajectory to the ground truth, as the paper does.",
+    )
+    geo.add_argument("--est", required=True, metavar="PLY", help="estimated cloud (e.g. a run's pointcloud.ply)")
+    geo.add_argument("--ref", required=True, metavar="PLY", help="reference cloud (e.g. from `eval reference`)")
+    geo.add_argument("--est-traj", metavar="FILE", help="estimated trajectory (keyframes.txt) for alignment")
+    geo.add_argument("--gt-traj", metavar="FILE", help="ground-truth trajectory for alignment")
+    geo.add_argument("--samples", type=int, default=200_000, metavar="N", help="points per cloud (200000)")
+    geo.add_argument("--threshold", type=float, default=0.05, metavar="M", help="F-score threshold in m (0.05)")
+    geo.add_argument("--seed", type=int, default=0, help="subsampling seed (0)")
+    geo.add_argument("--error-cloud", metavar="PLY", help="also write the estimate coloured by its error (cap 10 cm)")
+    geo.add_argument("--topview", metavar="PNG", help="also plot the aligned trajectory over the GT, seen from above")
+    geo.add_argument("--json", action="store_true", help="print one JSON object")
+    geo.set_defaults(handler=_cmd_eval_geometry)
+
+    ref = ev_sub.add_parser(
+        "reference",
+        parents=[common],
+        help="build a reference cloud from GT depth and GT poses",
+        description="The paper's reference cloud: the sensor depth of every N-th frame at its ground-truth "
+        "pose, culled at a maximum depth (4 m; use 8 for Replica).",
+    )
+    ref.add_argument("seq", metavar="SEQ", help="sequence folder with GT poses")
+    ref.add_argument("--out", required=True, metavar="PLY", help="reference cloud to write")
+    ref.add_argument("--every", type=int, default=20, metavar="N", help="use every N-th frame (20)")
+    ref.add_argument("--depth-max", type=float, default=4.0, metavar="M", help="cull beyond this depth (4 m)")
+    ref.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
+    ref.add_argument("--calib", metavar="YAML", help="calibration file")
+    ref.set_defaults(handler=_cmd_eval_reference)
+
     cfg = sub.add_parser(
         "config", parents=[common], help="print the resolved configuration", description="Print the resolved "
         "configuration (defaults < --config < --set) as YAML, or every key with its meaning (--list)."
@@ -174,6 +209,69 @@ def _cmd_eval_traj(args: argparse.Namespace) -> int:
         print(f"APE w.r.t. translation part (m), alignment {args.align}, {d['matched']} matched poses")
         for key in ("rmse", "mean", "median", "std", "min", "max", "sse", "scale"):
             print(f"{key:>8s}  {d[key]:.6f}")
+    return 0
+
+
+def _cmd_eval_geometry(args: argparse.Namespace) -> int:
+    from .eval.geometry import align_points, evaluate_geometry, read_cloud, write_cloud
+    from .eval.trajectory import ape
+    from .io.trajectory import read_trajectory
+
+    if (args.est_traj is None) != (args.gt_traj is None):
+        raise Pow3rmapError("--est-traj and --gt-traj go together (they give the alignment)")
+    if args.topview and args.est_traj is None:
+        raise Pow3rmapError("--topview needs --est-traj and --gt-traj")
+    est, est_colours = read_cloud(args.est)
+    ref, _ = read_cloud(args.ref)
+    alignment = None
+    if args.est_traj is not None:
+        gt_traj, est_traj = read_trajectory(args.gt_traj), read_trajectory(args.est_traj)
+        alignment = ape(gt_traj, est_traj, align="sim3")
+        est = align_points(est, alignment)
+    result = evaluate_geometry(est, ref, samples=args.samples, threshold=args.threshold, seed=args.seed,
+                               est_path=args.est, ref_path=args.ref)
+    if args.error_cloud:
+        from .eval.plots import error_colours
+
+        write_cloud(args.error_cloud, est, error_colours(est, ref))
+    if args.topview:
+        from .eval.plots import plot_trajectories_topview
+        from .io.trajectory import Trajectory
+
+        aligned = Trajectory.from_matrices(est_traj.stamps, _aligned_poses(est_traj, alignment))
+        plot_trajectories_topview(gt_traj, aligned, args.topview, title=f"ATE {alignment.rmse * 100:.2f} cm (Sim3)")
+    d = result.to_dict()
+    if alignment is not None:
+        d["alignment_scale"] = alignment.scale
+    if args.json:
+        print(json.dumps(d))
+    else:
+        print(f"geometry of {args.est} against {args.ref} ({d['samples_est']} / {d['samples_ref']} points)")
+        for key in ("accuracy", "completion", "chamfer", "chamfer_rmse"):
+            print(f"{key:>13s}  {d[key] * 100:.3f} cm")
+        for key in ("precision", "recall", "fscore"):
+            print(f"{key:>13s}  {d[key]:.4f}  (threshold {args.threshold * 100:.1f} cm)")
+    return 0
+
+
+def _aligned_poses(traj, alignment):
+    """Camera centres of ``traj`` moved by the Sim(3) alignment (rotations turned with it)."""
+    T = traj.matrices().copy()
+    T[:, :3, 3] = alignment.scale * T[:, :3, 3] @ alignment.rotation.T + alignment.translation
+    T[:, :3, :3] = alignment.rotation @ T[:, :3, :3]
+    return T
+
+
+def _cmd_eval_reference(args: argparse.Namespace) -> int:
+    from .eval.geometry import build_reference, write_cloud
+    from .io.datasets import open_sequence
+
+    if args.every < 1 or args.depth_max <= 0:
+        raise Pow3rmapError("--every must be >= 1 and --depth-max > 0")
+    sequence = open_sequence(args.seq, format=args.format, calib=args.calib)
+    points, colours = build_reference(sequence, every=args.every, depth_max=args.depth_max)
+    write_cloud(args.out, points, colours)
+    print(f"pow3rmap: reference cloud of {len(points)} points from every {args.every}-th frame written to {args.out}")
     return 0
 
 

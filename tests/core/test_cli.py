@@ -19,7 +19,7 @@ def _cli(*args, cwd=None):
                           cwd=cwd or REPO, timeout=300)
 
 
-@pytest.mark.parametrize("argv", [[], ["run"], ["eval"], ["eval", "traj"], ["export"], ["config"]])
+@pytest.mark.parametrize("argv", [[], ["run"], ["eval"], ["eval", "traj"], ["eval", "geometry"], ["eval", "reference"], ["export"], ["config"]])
 def test_help_everywhere(argv, capsys):
     with pytest.raises(SystemExit) as info:
         main([*argv, "--help"])
