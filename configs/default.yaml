@@ -55,6 +55,15 @@ map:
   conf_threshold: 0.5
   voxel_size: 0.01
   depth_max: 6.0
+tsdf:
+  voxel_size: 0.01
+  trunc_voxels: 4.0
+  depth_max: 4.0
+  conf_threshold: 0.5
+  weight_threshold: 0.5
+  block_count: 4000
+  clean: true
+  decimate_to_faces: null
 oracle:
   confidence: 2.0
   global_scale: 1.0

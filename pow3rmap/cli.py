@@ -81,13 +81,15 @@ def build_parser() -> argparse.ArgumentParser:
         "export",
         parents=[common],
         help="rebuild maps from a finished run",
-        description="Rebuild the fused point cloud of a finished run from its map.npz, without re-running "
-        "SLAM. Defaults come from the run's own config.yaml.",
+        description="Rebuild the fused point cloud (and with --mesh a TSDF mesh) of a finished run from its "
+        "map.npz, without re-running SLAM. Defaults come from the run's own config.yaml.",
     )
     exp.add_argument("run_dir", metavar="RUN_DIR", help="output folder of `pow3rmap run`")
     exp.add_argument("--pcd", metavar="PATH", help="point cloud to write (default: RUN_DIR/pointcloud.ply)")
     exp.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C")
     exp.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling in metres (0 = none)")
+    exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh (.ply/.obj); "
+                     "settings in the tsdf config section")
     exp.set_defaults(handler=_cmd_export)
 
     geo = ev_sub.add_parser(
@@ -192,7 +194,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from .runner import export_command
 
-    return export_command(args.run_dir, args.pcd, args.conf_threshold, args.voxel)
+    return export_command(args.run_dir, args.pcd, args.conf_threshold, args.voxel, args.mesh)
 
 
 def _cmd_eval_traj(args: argparse.Namespace) -> int:

@@ -186,6 +186,27 @@ class MapConfig:
 
 
 @dataclass(frozen=True)
+class TsdfConfig:
+    """TSDF fusion of the map for mesh export (Open3D VoxelBlockGrid, marching cubes)."""
+
+    voxel_size: float = _doc("Voxel edge (metres).", default=0.01)
+    trunc_voxels: float = _doc("Truncation distance in voxels.", default=4.0)
+    depth_max: float = _doc("Depth beyond this is not fused (metres).", default=4.0)
+    conf_threshold: float = _doc("Pixels with confidence at or below this are not fused.", default=0.5)
+    weight_threshold: float = _doc(
+        "Marching cubes keeps voxels whose weight exceeds this; each fused view adds 1, so 0.5 keeps surface "
+        "seen once and 1.5 only surface seen twice.",
+        default=0.5,
+    )
+    block_count: int = _doc("Voxel blocks allocated up front (16³ voxels, ~80 KiB each); the hash map grows "
+                            "beyond it when needed.", default=4000)
+    clean: bool = _doc("Clean the mesh with pymeshlab (duplicates, small components) when it is installed.",
+                       default=True)
+    decimate_to_faces: int | None = _doc("Quadric decimation to at most this many faces; null = none.",
+                                         default=None)
+
+
+@dataclass(frozen=True)
 class OracleConfig:
     """Perturbations of the oracle predictor (exact pointmaps from sensor depth and GT poses)."""
 
@@ -220,6 +241,7 @@ class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     map: MapConfig = field(default_factory=MapConfig)
+    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 

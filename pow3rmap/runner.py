@@ -206,9 +206,32 @@ def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: 
     return write_point_cloud(path, points, colours, voxel_size)
 
 
-def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None) -> int:
-    """``pow3rmap export``: rebuild the point cloud of a finished run from its ``map.npz``."""
+def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device) -> int:
+    """TSDF fusion of a map snapshot, marching cubes, optional clean-up; returns the number of faces."""
+    from .device import open3d_device
+    from .mapping.tsdf import clean_mesh, extract_mesh, integrate_tsdf, write_mesh
+
+    if path.suffix.lower() not in (".ply", ".obj"):
+        raise OutputError("a mesh is written as .ply or .obj", path)
+    vbg = integrate_tsdf(snapshot, voxel_size=cfg.voxel_size, trunc_voxels=cfg.trunc_voxels,
+                         depth_max=cfg.depth_max, conf_threshold=conf_threshold, block_count=cfg.block_count,
+                         device=open3d_device(device))
+    mesh = extract_mesh(vbg, weight_threshold=cfg.weight_threshold)
+    faces = int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
+    if faces == 0:
+        raise OutputError("the TSDF holds no surface (lower tsdf.weight_threshold or the confidence threshold)",
+                          path)
+    if cfg.clean or cfg.decimate_to_faces:
+        mesh = clean_mesh(mesh, decimate_to_faces=cfg.decimate_to_faces)
+    write_mesh(path, mesh)
+    return int(mesh.triangle.indices.shape[0])
+
+
+def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None,
+                   mesh: str | None = None) -> int:
+    """``pow3rmap export``: rebuild the point cloud (and optionally a TSDF mesh) of a finished run."""
     from .config import load_config
+    from .device import resolve_device
     from .mapping.store import MapSnapshot
 
     run = Path(run_dir)
@@ -216,12 +239,21 @@ def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, 
         raise OutputError("not a run folder", run)
     snapshot = MapSnapshot.load(run / "map.npz")
     cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
+    if mesh is not None:
+        target = Path(mesh)
+        _existing_parent(target.parent)
+        device = resolve_device("auto" if cfg.runtime.device == "auto" else cfg.runtime.device)
+        threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
+        faces = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
+        print(f"pow3rmap: mesh of {faces} faces from {len(snapshot)} map entries written to {target}")
+        if pcd is None:
+            return 0
     target = Path(pcd) if pcd is not None else run / "pointcloud.ply"
     _existing_parent(target.parent)
     n = export_point_cloud(snapshot, target,
                            cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
                            cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max)
-    print(f"pow3rmap: {n} points from {len(snapshot)} keyframes written to {target}")
+    print(f"pow3rmap: {n} points from {len(snapshot)} map entries written to {target}")
     return 0
 
 

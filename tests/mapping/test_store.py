@@ -79,3 +79,24 @@ def test_foreign_npz_is_rejected(tmp_path):
     np.savez(tmp_path / "map.npz", a=np.zeros(3))
     with pytest.raises(MapFileError, match="missing"):
         MapSnapshot.load(tmp_path / "map.npz")
+
+
+def test_export_mesh_from_a_run(run_dir, tmp_path):
+    import open3d as o3d
+
+    target = tmp_path / "mesh.ply"
+    assert main(["-q", "export", str(run_dir), "--mesh", str(target)]) == 0
+    mesh = o3d.t.io.read_triangle_mesh(str(target))
+    assert mesh.triangle.indices.shape[0] > 10000
+    # The mesh lies on the mapped surfaces: its vertices are within 2 voxels (2 cm) of the fused cloud.
+    cloud = o3d.t.io.read_point_cloud(str(run_dir / "pointcloud.ply"))
+    nns = o3d.core.nns.NearestNeighborSearch(cloud.point.positions.to(o3d.core.float64))
+    nns.knn_index()
+    _, d2 = nns.knn_search(mesh.vertex.positions.to(o3d.core.float64), 1)
+    assert np.percentile(np.sqrt(d2.numpy()), 95) < 0.02
+    assert not (run_dir / "pointcloud.ply").read_bytes() == b""  # the cloud was not touched
+
+
+def test_export_mesh_rejects_other_formats(run_dir, tmp_path, capsys):
+    assert main(["export", str(run_dir), "--mesh", str(tmp_path / "mesh.xyz")]) == 2
+    assert ".ply or .obj" in capsys.readouterr().err
