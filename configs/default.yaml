@@ -56,6 +56,7 @@ map:
   voxel_size: 0.01
   depth_max: 6.0
 tsdf:
+  mesh_at_end: false
   voxel_size: 0.01
   trunc_voxels: 4.0
   depth_max: 4.0

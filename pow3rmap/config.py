@@ -189,6 +189,8 @@ class MapConfig:
 class TsdfConfig:
     """TSDF fusion of the map for mesh export (Open3D VoxelBlockGrid, marching cubes)."""
 
+    mesh_at_end: bool = _doc("`run` also writes mesh.ply (TSDF of the final map) into its output folder.",
+                             default=False)
     voxel_size: float = _doc("Voxel edge (metres).", default=0.01)
     trunc_voxels: float = _doc("Truncation distance in voxels.", default=4.0)
     depth_max: float = _doc("Depth beyond this is not fused (metres).", default=4.0)

@@ -147,10 +147,15 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
         snapshot.save(staging / "map.npz")
         summary["map_points"] = export_point_cloud(snapshot, staging / "pointcloud.ply", cfg.map.conf_threshold,
                                                    cfg.map.voxel_size, cfg.map.depth_max)
+        names = list(OUTPUT_FILES)
+        if cfg.tsdf.mesh_at_end:
+            summary["mesh_faces"] = export_mesh(snapshot, staging / "mesh.ply", cfg.tsdf, cfg.tsdf.conf_threshold,
+                                                pipeline.device)
+            names.append("mesh.ply")
         (staging / "config.yaml").write_text(cfg.to_yaml(), encoding="utf-8")
         (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         out_dir.mkdir(parents=True, exist_ok=True)
-        for name in OUTPUT_FILES:
+        for name in names:
             os.replace(staging / name, out_dir / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

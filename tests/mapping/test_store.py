@@ -100,3 +100,12 @@ def test_export_mesh_from_a_run(run_dir, tmp_path):
 def test_export_mesh_rejects_other_formats(run_dir, tmp_path, capsys):
     assert main(["export", str(run_dir), "--mesh", str(tmp_path / "mesh.xyz")]) == 2
     assert ".ply or .obj" in capsys.readouterr().err
+
+
+def test_run_can_write_the_mesh_at_the_end(tmp_path):
+    import json
+
+    out = tmp_path / "out"
+    assert main(["-q", "run", str(SAMPLE), "--out", str(out), "--max-frames", "3", "--set", "tsdf.mesh_at_end=true"]) == 0
+    assert (out / "mesh.ply").stat().st_size > 0
+    assert json.loads((out / "summary.json").read_text())["mesh_faces"] > 1000
