@@ -122,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("seq", metavar="SEQ", help="sequence folder with GT poses")
     ref.add_argument("--out", required=True, metavar="PLY", help="reference cloud to write")
     ref.add_argument("--every", type=int, default=20, metavar="N", help="use every N-th frame (20)")
-    ref.add_argument("--depth-max", type=float, default=4.0, metavar="M", help="cull beyond this depth (4 m)")
+    ref.add_argument("--depth-max", type=float, metavar="M",
+                     help="cull beyond this depth (default 4 m, 8 m for Replica as in the paper)")
     ref.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
     ref.add_argument("--calib", metavar="YAML", help="calibration file")
     ref.set_defaults(handler=_cmd_eval_reference)
@@ -268,10 +269,11 @@ def _cmd_eval_reference(args: argparse.Namespace) -> int:
     from .eval.geometry import build_reference, write_cloud
     from .io.datasets import open_sequence
 
-    if args.every < 1 or args.depth_max <= 0:
+    if args.every < 1 or (args.depth_max is not None and args.depth_max <= 0):
         raise Pow3rmapError("--every must be >= 1 and --depth-max > 0")
     sequence = open_sequence(args.seq, format=args.format, calib=args.calib)
-    points, colours = build_reference(sequence, every=args.every, depth_max=args.depth_max)
+    depth_max = args.depth_max if args.depth_max is not None else (8.0 if sequence.format == "replica" else 4.0)
+    points, colours = build_reference(sequence, every=args.every, depth_max=depth_max)
     write_cloud(args.out, points, colours)
     print(f"pow3rmap: reference cloud of {len(points)} points from every {args.every}-th frame written to {args.out}")
     return 0
