@@ -259,8 +259,10 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
 
 def _aligned_poses(traj, alignment):
     """Camera centres of ``traj`` moved by the Sim(3) alignment (rotations turned with it)."""
+    from .eval.geometry import align_points
+
     T = traj.matrices().copy()
-    T[:, :3, 3] = alignment.scale * T[:, :3, 3] @ alignment.rotation.T + alignment.translation
+    T[:, :3, 3] = align_points(T[:, :3, 3], alignment)
     T[:, :3, :3] = alignment.rotation @ T[:, :3, :3]
     return T
 

@@ -257,23 +257,11 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 def write_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray | None = None) -> None:
     """Write (N, 3) points (and optional (N, 3) uint8 colours) as a binary PLY, atomically."""
-    import os
-    import tempfile
-
-    import open3d as o3d
+    from ..io.ply import write_point_cloud
 
     p = Path(path)
-    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
-    if colours is not None:
-        pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(colours, dtype=np.uint8))
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix or ".ply", dir=p.parent)
-    os.close(fd)
     try:
-        if not o3d.t.io.write_point_cloud(tmp, pcd):
-            raise GeometryError("cannot write point cloud", p)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        write_point_cloud(p, np.asarray(points), None if colours is None else np.asarray(colours))
+    except OSError as exc:
+        raise GeometryError(f"cannot write point cloud ({exc})", p) from None

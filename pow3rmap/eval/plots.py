@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from ..io.atomic import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover
     from pow3rmap.io.trajectory import Trajectory
@@ -92,13 +92,6 @@ def plot_trajectories_topview(
         ax.set_title(title)
     fig.tight_layout()
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=".png", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(p, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
     return p

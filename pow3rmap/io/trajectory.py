@@ -15,11 +15,9 @@ line and the rule; a `ValueError` means the calling code passed inconsistent arr
 
 from __future__ import annotations
 
-import contextlib
 import math
 import numbers
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pow3rmap.errors import TrajectoryError
+from pow3rmap.io.atomic import atomic_path
 
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
 _POSE_COLUMNS = 8
@@ -163,25 +162,12 @@ def _format_stamp(stamp: float) -> str:
 def _atomic_write_text(path: Path, text: str) -> None:
     """Write `text` to `path` so that readers see either the old file or the whole new one."""
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise TrajectoryError(f"cannot write trajectory: {exc.strerror or exc}", path) from exc
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+        with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
-        # mkstemp creates 0600 files; a trajectory is an ordinary, shareable output.
-        os.chmod(tmp_name, 0o644)
-        os.replace(tmp_name, path)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp_name)
         raise TrajectoryError(f"cannot write trajectory: {exc.strerror or exc}", path) from exc
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp_name)
-        raise
 
 
 def _read_pose_rows(path: str | Path, layout: str) -> tuple[np.ndarray, np.ndarray]:

@@ -24,8 +24,6 @@ key                 shape, dtype           meaning
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +33,7 @@ import torch
 
 from ..errors import Pow3rmapError
 from ..geometry.camera import backproject_depth
+from ..io.atomic import atomic_path
 from .keyframes import KeyframeMap
 
 FORMAT_VERSION = 2
@@ -90,19 +89,11 @@ class MapSnapshot:
 
     def save(self, path: str | Path) -> None:
         """Write ``path`` atomically (temporary file in the same folder, then rename)."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.npz", dir=path.parent)
-        os.close(fd)
-        try:
+        with atomic_path(path, suffix=".tmp.npz") as tmp:
             np.savez_compressed(tmp, format_version=np.int64(FORMAT_VERSION), T_WC=self.T_WC, K=self.K,
                                 depth=self.depth, conf=self.conf, rgb=self.rgb, frame_index=self.frame_index,
                                 timestamp=self.timestamp, kind=self.kind, parent=self.parent,
                                 T_parent=self.T_parent, config_yaml=np.array(self.config_yaml))
-            os.chmod(tmp, 0o644)  # mkstemp creates 0600; a map is meant to be shared
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
 
     @classmethod
     def load(cls, path: str | Path) -> "MapSnapshot":
