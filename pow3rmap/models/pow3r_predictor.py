@@ -2,9 +2,9 @@
 
 For a pass F(I^f, I^k, Ω) the images are normalised to [-1, 1] and the priors Ω are built from the
 frames' own sensor depth and K (`make_priors`): ``model.priors`` selects ``cond`` (depth + rays, the
-paper's setting), ``intrinsics`` (rays only) or ``none`` — the paper's ablation rows L1–L3. The
-keyframe's encoder tokens depend only on the keyframe, so they are computed once and reused for every
-frame tracked against it. The decoders run under autocast in reduced precision where configured; the
+paper's setting), ``intrinsics`` (rays only) or ``none`` — the paper's ablation rows L1–L3. Encoder
+tokens depend only on their frame, so each frame is encoded once: the keyframe's tokens serve every
+frame tracked against it, and a frame that becomes a keyframe keeps those of its own pass. The decoders run under autocast in reduced precision where configured; the
 heads always run in float32 (their exp overflows in fp16).
 
 The checkpoint is the user's own download (`Pow3R_ViTLarge_BaseDecoder_512_linear.pth`, from the Pow3R
@@ -26,7 +26,7 @@ from .base import PairPrediction, Pointmap
 from .pow3r import Pow3R, make_priors
 
 CHECKPOINT_NAME = "Pow3R_ViTLarge_BaseDecoder_512_linear.pth"
-_KEYFRAME_CACHE = 4  # encoder outputs kept: the current keyframe and a few before it
+_TOKEN_CACHE = 4  # encoder outputs kept: the current keyframe and the most recent frames
 
 
 def checkpoint_missing_message() -> str:
@@ -71,8 +71,8 @@ class Pow3rPredictor:
     @torch.inference_mode()
     def predict_pair(self, frame: Frame, keyframe: Frame) -> PairPrediction:
         grid = self._grid(frame)
-        f_tokens = self._encode(frame)
-        k_tokens = self._keyframe_tokens(keyframe)
+        f_tokens = self._tokens_of(frame)
+        k_tokens = self._tokens_of(keyframe)
         with self._autocast():
             dec1, dec2 = self.model.decode(f_tokens, k_tokens, grid)
         pred1, pred2 = self.model.heads(dec1.float(), dec2.float(), grid)
@@ -95,13 +95,21 @@ class Pow3rPredictor:
 
     # -- helpers --------------------------------------------------------------------------------
 
-    def _keyframe_tokens(self, keyframe: Frame) -> torch.Tensor:
-        tokens = self._tokens.get(keyframe.index)
-        if tokens is None:
-            tokens = self._encode(keyframe)
-            self._tokens[keyframe.index] = tokens
-            while len(self._tokens) > _KEYFRAME_CACHE:
-                self._tokens.popitem(last=False)
+    def _tokens_of(self, frame: Frame) -> torch.Tensor:
+        """Encoder tokens of a frame, from a small most-recently-used cache.
+
+        Encoder tokens depend on the frame alone, so the keyframe (used by every pass) is encoded once,
+        a single-view pass F(I, I) encodes once, and a tracked frame that becomes the next keyframe is
+        not encoded again.
+        """
+        tokens = self._tokens.get(frame.index)
+        if tokens is not None:
+            self._tokens.move_to_end(frame.index)
+            return tokens
+        tokens = self._encode(frame)
+        self._tokens[frame.index] = tokens
+        while len(self._tokens) > _TOKEN_CACHE:
+            self._tokens.popitem(last=False)
         return tokens
 
     def _encode(self, frame: Frame) -> torch.Tensor:

@@ -46,3 +46,28 @@ def test_a_file_that_is_not_a_checkpoint_is_one_line(tmp_path, capsys):
                  "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "weights.pth" in err and "\n" not in err
+
+
+@pytest.mark.skipif(not TINY.is_file(), reason="../shared/fixtures/pow3r_reference is not present")
+def test_each_frame_is_encoded_once():
+    # The encoder is two thirds of a pass: the keyframe's tokens must be reused, a single-view pass
+    # must encode its frame once, and a tracked frame that becomes a keyframe must not be re-encoded.
+    import torch
+
+    from pow3rmap.config import ModelConfig
+    from pow3rmap.io.datasets import open_sequence
+    from pow3rmap.models.pow3r_predictor import Pow3rPredictor
+
+    predictor = Pow3rPredictor.from_config(ModelConfig(name="pow3r", checkpoint=str(TINY)), torch.device("cpu"))
+    calls = []
+    encode = predictor.model.encode
+    predictor.model.encode = lambda *a, **k: calls.append(1) or encode(*a, **k)
+    seq = open_sequence(BUNDLED_SAMPLE, max_frames=3)
+    f0, f1, f2 = seq[0], seq[1], seq[2]
+    predictor.keyframe_pointmap(f0)
+    assert len(calls) == 1
+    predictor.predict_pair(f1, f0)
+    predictor.predict_pair(f2, f0)
+    assert len(calls) == 3
+    predictor.predict_pair(f2, f1)  # f1 became the keyframe: its tokens are still there
+    assert len(calls) == 3
