@@ -247,7 +247,7 @@ def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, 
     if mesh is not None:
         target = Path(mesh)
         _existing_parent(target.parent)
-        device = resolve_device("auto" if cfg.runtime.device == "auto" else cfg.runtime.device)
+        device = resolve_device(cfg.runtime.device)
         threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
         faces = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
         print(f"pow3rmap: mesh of {faces} faces from {len(snapshot)} map entries written to {target}")
