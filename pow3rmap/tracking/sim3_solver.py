@@ -45,6 +45,8 @@ import torch
 from ..config import TrackingConfig
 from ..geometry.camera import project
 from ..geometry.lie import Sim3
+from ..geometry.measurement_rows import entry_selection_matrix, write_weighted_jacobian
+from ..geometry.robust import huber_cost, huber_sqrt_weight
 
 Tensor = torch.Tensor
 
@@ -231,36 +233,6 @@ def _vector3(a: float, b: float, c: float, like: Tensor) -> Tensor:
 # product (a (n, 6)-strided layout measured 2x slower to fill).
 
 
-def _huber_sqrt_weight(abs_whitened: Tensor, k: float) -> Tensor:
-    """IRLS Huber: w = 1 for |r̂| <= k else k/|r̂|; returns sqrt(w) (same shape).
-
-    sqrt(k / max(|r̂|, k)) in place on one buffer (``k / x`` is ``x.reciprocal() * k`` in torch).
-    """
-    return abs_whitened.clamp_min(k).reciprocal_().mul_(k).sqrt_()
-
-
-def _huber_cost(abs_whitened: Tensor, k: float) -> Tensor:
-    """Σρ with the Huber ρ(a) = a²/2 (a <= k) or k·a − k²/2 (a > k), summed in float64. (...) -> () float64.
-
-    Written as inlier part m = min(a, k) plus the linear tail, so no branch is evaluated twice.
-    """
-    m = abs_whitened.clamp_max(k)
-    tail = (abs_whitened - m).mul_(k)  # k·(a − m)
-    rho = m.mul(0.5).mul_(m).add_(tail)  # 0.5·m·m + k·(a − m), in place
-    return rho.sum(dtype=torch.float64)
-
-
-# Layout of the float64 matrix E (3, 6, n) of `_Problem.linearise`: for residual row r (u, v, log z)
-# and pixel p, E[r, :, p] holds that row's non-zero Jacobian entries (robustly weighted), then b = s'·r.
-# _XI_OF_ENTRY[r][j] is the tangent index (τx τy τz ωx ωy ωz σ = 0..6) of entry j, 7 for b, and
-# None for the unused slot of the log z row.
-_XI_OF_ENTRY = (
-    (0, 2, 3, 4, 5, 7),  # u: τx, τz, ωx, ωy, ωz, b
-    (1, 2, 3, 4, 5, 7),  # v: τy, τz, ωx, ωy, ωz, b
-    (2, 3, 4, 6, None, 7),  # log z: τz, ωx, ωy, σ, -, b
-)
-
-
 # Pixels per chunk of the per-pixel work on the CPU (see `_Problem`): small enough that the ~20
 # intermediates of one chunk stay in the L2 cache (the full 512×384 image's do not, and every kernel
 # then streams from memory), large enough that the per-kernel overhead does not dominate.
@@ -304,17 +276,7 @@ class _Problem:
         # is zeroed once.
         self._E = torch.empty(3, 6, step, dtype=torch.float64, device=X_f.device)
         self._E[2, 4] = 0.0
-        self._select = self._selection_matrix(X_f.device)
-
-    @staticmethod
-    def _selection_matrix(device: torch.device) -> Tensor:
-        """(3, 6, 8) float64 0/1 matrix mapping the entries of E to [ξ (7), b], by fill kernels only."""
-        S = torch.zeros(3, 6, 8, dtype=torch.float64, device=device)
-        for r, row in enumerate(_XI_OF_ENTRY):
-            for j, xi in enumerate(row):
-                if xi is not None:
-                    S[r, j, xi] = 1.0
-        return S
+        self._select = entry_selection_matrix(X_f.device)
 
     def _residuals(self, M: Tensor, chunk: slice) -> tuple[Tensor, Tensor, Tensor]:
         """Residuals r = m − h of the pixels ``chunk`` at the pose M = [[sR, t], [0, 1]] (zero where
@@ -352,7 +314,7 @@ class _Problem:
         cost, count = 0.0, 0
         for chunk in self._chunks:
             used, residual, _ = self._residuals(M, chunk)
-            cost = cost + _huber_cost((self.sqrt_info * residual).abs_(), self.huber)
+            cost = cost + huber_cost((self.sqrt_info * residual).abs_(), self.huber)
             count = count + used.sum(dtype=torch.int64)
         return cost, count
 
@@ -362,7 +324,7 @@ class _Problem:
         With A = s'·J_h (J_h = ∂h/∂ξ of the prediction h = (u, v, log z), s' the robust sqrt-
         information, zero on unused pixels) and b = s'·r, the residual's Jacobian is −A, so GN solves
         (AᵀA)·δ = Aᵀb. Both come out of one Gram matrix EᵀE of the float64 entries (see
-        `_write_weighted_jacobian`), accumulated in float64 like A·Aᵀ before.
+        `write_weighted_jacobian`), accumulated in float64 like A·Aᵀ before.
         """
         M = self._pose_matrix(T)
         gram, cost = 0.0, 0.0
@@ -370,46 +332,14 @@ class _Problem:
             used, residual, geometry = self._residuals(M, chunk)
             abs_whitened = (self.sqrt_info * residual).abs_()
             # unused pixels have r = 0, which alone gives weight 1: the 0/1 mask zeroes them
-            robust = _huber_sqrt_weight(abs_whitened, self.huber).mul_(self.sqrt_info).mul_(used)  # (3, n)
+            robust = huber_sqrt_weight(abs_whitened, self.huber).mul_(self.sqrt_info).mul_(used)  # (3, n)
             E = self._E[..., : residual.shape[1]]
-            _write_weighted_jacobian(E, geometry, robust * self.focal3)
+            write_weighted_jacobian(E, geometry, robust * self.focal3)
             torch.mul(robust, residual, out=E[:, 5])  # b = s'·r
             gram = gram + torch.bmm(E, E.transpose(1, 2))  # (3, 6, 6): Σ_p E[r, :, p] E[r, :, p]ᵀ
-            cost = cost + _huber_cost(abs_whitened, self.huber)
+            cost = cost + huber_cost(abs_whitened, self.huber)
         full = torch.einsum("rai,rab,rbj->ij", self._select, gram, self._select)  # (8, 8) over [ξ, b]
         return full[:7, :7], full[:7, 7], cost
-
-
-def _write_weighted_jacobian(E: Tensor, geometry: Tensor, s: Tensor) -> None:
-    """Write s'·∂(u, v, log z)/∂ξ for a LEFT Sim3 perturbation ξ = [τ, ω, σ] into E (3, 6, n) float64.
-
-    Rows of spec §2.3 (= project_log_depth_jacobian_left_sim3) with x̄ = x/z, ȳ = y/z:
-    u: [fx/z, 0, −fx·x̄/z, −fx·x̄ȳ, fx(1+x̄²), −fx·ȳ, 0], v: [0, fy/z, −fy·ȳ/z, −fy(1+ȳ²), fy·x̄ȳ, fy·x̄, 0],
-    log z: [0, 0, 1/z, ȳ, −x̄, 0, 1]. Each weighted by its row's robust sqrt-information. Only the
-    non-zero entries are stored, in the order of `_XI_OF_ENTRY`.
-    geometry (3, n) = (x̄, ȳ, 1/z), s (3, n) = (s'_u·fx, s'_v·fy, s'_z).
-
-    Each entry is computed in the inputs' dtype exactly as ``−su * xb * inv_z`` etc. (same operands,
-    same order) and only widened to float64 on the store, so E holds the values the stacked float32
-    Jacobian held (and the float64 products of two float32 values in the Gram matrix are exact).
-    """
-    xb, yb, inv_z = geometry
-    su, sv, sz = s
-    nsu, nsv = -su, -sv
-    xy = xb * yb
-    Eu, Ev, Ez = E
-    torch.mul(s, inv_z, out=E[:, 0])  # τx (u), τy (v), τz (log z)
-    torch.mul(nsu * xb, inv_z, out=Eu[1])  # τz
-    torch.mul(nsu, xy, out=Eu[2])  # ωx
-    torch.mul(su, 1.0 + xb * xb, out=Eu[3])  # ωy
-    torch.mul(nsu, yb, out=Eu[4])  # ωz
-    torch.mul(nsv * yb, inv_z, out=Ev[1])  # τz
-    torch.mul(nsv, 1.0 + yb * yb, out=Ev[2])  # ωx
-    torch.mul(sv, xy, out=Ev[3])  # ωy
-    torch.mul(sv, xb, out=Ev[4])  # ωz
-    torch.mul(sz, yb, out=Ez[1])  # ωx
-    torch.mul(-sz, xb, out=Ez[2])  # ωy
-    Ez[3] = sz  # σ: scale leaves u, v unchanged and shifts log z by σ
 
 
 def _solve_normal_equations(H: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
