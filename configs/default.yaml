@@ -27,6 +27,7 @@ icp:
 sites:
   scale: true
   scale_min_pixels: 50
+  anchor: true
 matching:
   max_iter: 10
   lambda_init: 1.0e-08
@@ -74,6 +75,32 @@ oracle:
   outlier_distance: 0.5
   hole_fraction: 0.0
   seed: 0
+backend:
+  enabled: true
+  mode: single
+  sigma_pixel: 1.0
+  sigma_log_depth: 0.1
+  huber: 1.345
+  max_iter: 10
+  step_tol: 1.0e-06
+  q_min: 1.5
+  confidence_map: null
+  min_match_fraction: 0.25
+  pixel_stride: 1
+  min_depth: 1.0e-06
+  edge_chunk: 16
+retrieval:
+  enabled: true
+  features: auto
+  codebook: null
+  k: 3
+  min_score: 0.005
+  max_features: 300
+  min_gap: 1
+reloc:
+  enabled: true
+  min_match_fraction: 0.3
+  strict: true
 runtime:
   device: auto
   threads: null

@@ -110,6 +110,16 @@ class SitesConfig:
 
     scale: bool = _doc("Scale site: rescale every pass to the sensor depth (paper Eq. 1).", default=True)
     scale_min_pixels: int = _doc("Passes with fewer valid depth pixels than this stay unscaled.", default=50)
+    anchor: bool = _doc(
+        "Anchor site: before each backend solve, keyframe depths are replaced along their rays by the sensor "
+        "depth where it has data (paper Sec. III-E); needs the scale site.",
+        default=True,
+    )
+
+    def __post_init__(self) -> None:
+        if self.anchor and not self.scale:
+            raise ConfigError("sites.anchor needs sites.scale (the paper disables anchoring when scale is disabled); "
+                              "set sites.anchor=false as well")
 
 
 @dataclass(frozen=True)
@@ -224,6 +234,82 @@ class OracleConfig:
 
 
 @dataclass(frozen=True)
+class BackendConfig:
+    """The global Sim(3) optimisation over keyframes (paper Sec. III-E, Eq. 5-7, spec §7)."""
+
+    enabled: bool = _doc("Run the backend after every new keyframe (false = front end only).", default=True)
+    mode: Literal["single", "thread"] = _doc(
+        "single = the front end waits for each solve (deterministic, the paper's evaluation mode); "
+        "thread = solves run on a background thread behind the same interface.",
+        default="single",
+    )
+    sigma_pixel: float = _doc("Reprojection residual std. dev. (pixels).", default=1.0)
+    sigma_log_depth: float = _doc("Log-depth residual std. dev. σ_z^g (dimensionless; 10 in tracking).", default=0.1)
+    huber: float = _doc("Huber threshold on whitened residuals.", default=1.345)
+    max_iter: int = _doc("Gauss-Newton iterations per solve (per new keyframe).", default=10)
+    step_tol: float = _doc("Stop when the update's norm over all poses is below this (tangent units).", default=1e-6)
+    q_min: float = _doc("Correspondences are kept when their calibrated confidence Q exceeds this (Eq. 7).",
+                        default=1.5)
+    confidence_map: str | None = _doc(
+        "File with the 1024-knot quantile map φ of Eq. 7 (tools/fit_confidence_map.py); null = the shipped default.",
+        default=None,
+    )
+    min_match_fraction: float = _doc(
+        "A loop edge is added when the smaller of its two match fractions is at least this (ω_l).", default=0.25
+    )
+    pixel_stride: int = _doc(
+        "Keep the correspondences of every stride-th pixel row and column in the backend (1 = all pixels).",
+        default=1,
+    )
+    min_depth: float = _doc("Points closer than this are not used (metres).", default=1e-6)
+    edge_chunk: int = _doc("Directed edges linearised together (bounds the solve's working memory).", default=16)
+
+    def __post_init__(self) -> None:
+        if self.max_iter < 0 or self.pixel_stride < 1 or self.edge_chunk < 1:
+            raise ConfigError("backend.max_iter must be >= 0, backend.pixel_stride and backend.edge_chunk >= 1")
+        if self.sigma_pixel <= 0 or self.sigma_log_depth <= 0 or self.huber <= 0:
+            raise ConfigError("backend.sigma_pixel, backend.sigma_log_depth and backend.huber must be > 0")
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    """Image retrieval for loop closure and relocalisation (ASMK over local features, spec §8)."""
+
+    enabled: bool = _doc("Query the keyframe database for loop candidates on every new keyframe.", default=True)
+    features: Literal["auto", "tokens", "sift"] = _doc(
+        "Local features indexed: tokens = Pow3R encoder tokens of an unconditioned pass (needs a codebook fitted "
+        "with `pow3rmap fit-codebook`), sift = OpenCV SIFT (a codebook ships with pow3rmap); auto = tokens for "
+        "the pow3r model, sift otherwise.",
+        default="auto",
+    )
+    codebook: str | None = _doc(
+        "Codebook file from `pow3rmap fit-codebook`; null = the shipped SIFT codebook (tokens need one).",
+        default=None,
+    )
+    k: int = _doc("Candidates retrieved per query.", default=3)
+    min_score: float = _doc("Minimum ASMK similarity score of a candidate.", default=0.005)
+    max_features: int = _doc("Local features kept per image (strongest first).", default=300)
+    min_gap: int = _doc(
+        "Loop candidates must be at least this many keyframes older than the query (the previous keyframe is "
+        "always connected).",
+        default=1,
+    )
+
+    def __post_init__(self) -> None:
+        if self.k < 1 or self.max_features < 1 or self.min_gap < 1:
+            raise ConfigError("retrieval.k, retrieval.max_features and retrieval.min_gap must be >= 1")
+
+
+@dataclass(frozen=True)
+class RelocConfig:
+    """Relocalisation when tracking is lost (paper Sec. III-E)."""
+
+    enabled: bool = _doc("Try to relocalise lost frames against the keyframe database.", default=True)
+    min_match_fraction: float = _doc("Every (strict) candidate must clear this match fraction.", default=0.3)
+    strict: bool = _doc("true = every retrieved candidate must pass; false = at least one (ETH3D).", default=True)
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     """Where and how the computation runs."""
 
@@ -245,6 +331,9 @@ class Config:
     map: MapConfig = field(default_factory=MapConfig)
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    reloc: RelocConfig = field(default_factory=RelocConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:

@@ -47,7 +47,7 @@ def test_scale_site_restores_metric_scale(tmp_path):
     _, gt, _, traj = _run(tmp_path, "oracle.global_scale=0.3")
     assert ape(gt, traj, align="se3", max_diff=0.02).rmse < 0.003
     # ... and without the site the trajectory keeps the 0.3 scale: Sim3 alignment must scale it by 1/0.3.
-    _, gt, _, traj = _run(tmp_path / "off", "oracle.global_scale=0.3", "sites.scale=false")
+    _, gt, _, traj = _run(tmp_path / "off", "oracle.global_scale=0.3", "sites.scale=false", "sites.anchor=false")
     off = ape(gt, traj, align="sim3", max_diff=0.02)
     assert abs(off.scale - 1 / 0.3) < 0.1 and off.rmse < 0.003
 

@@ -1,0 +1,110 @@
+"""The factor graph over keyframes: directed correspondence sets, frozen when an edge is created.
+
+An undirected edge (i, j) of the paper (the consecutive edge, a loop edge, a relocalisation edge) is
+stored as its two directions (Eq. 5-6 traverse E±). Direction ``i ← j`` holds, for pixels m of
+keyframe j, the pixel n of keyframe i that matched it and the calibrated confidence Q_mn of Eq. 7:
+
+    residual(m) = [Π(ŷ_n) − Π(T_ij · x̂_m);  log z(ŷ_n) − log z(T_ij · x̂_m)],   T_ij = T_WCi⁻¹ · T_WCj
+
+where x̂ and ŷ are the keyframes' (anchored) ray-constrained pointmaps. Only correspondences that
+passed matching and the Q gate are kept (compacted), so memory is what the matches need: 20 bytes
+per correspondence (two int64 pixels and a float32 Q), no fixed per-keyframe buffer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+Tensor = torch.Tensor
+
+# Edge kinds, recorded for summaries and the viewer.
+CONSECUTIVE = "consecutive"
+LOOP = "loop"
+RELOC = "reloc"
+
+
+@dataclass(frozen=True)
+class DirectedEdge:
+    """Correspondences from keyframe ``j`` into keyframe ``i`` (direction i ← j).
+
+    Attributes:
+        i, j: keyframe indices (measurement side i, moved side j).
+        pix_j: (L,) int64 pixels m of keyframe j (n = v·W + u convention).
+        pix_i: (L,) int64 matched pixels n of keyframe i.
+        q: (L,) float32 calibrated confidence Q_mn (> the gate), frozen at creation.
+    """
+
+    i: int
+    j: int
+    pix_j: Tensor
+    pix_i: Tensor
+    q: Tensor
+
+    def __len__(self) -> int:
+        return int(self.pix_j.shape[0])
+
+
+@dataclass(frozen=True)
+class Edge:
+    """An undirected edge: both directions, how it came about, and its match fractions."""
+
+    i: int
+    j: int
+    kind: str
+    forward: DirectedEdge  # i ← j
+    backward: DirectedEdge  # j ← i
+    match_fraction: float  # min of the two directions' match fractions
+
+
+@dataclass
+class FactorGraph:
+    """Edges between keyframes; never pruned (the paper keeps every edge)."""
+
+    edges: list[Edge] = field(default_factory=list)
+
+    def add(self, edge: Edge) -> None:
+        self.edges.append(edge)
+
+    def directed(self) -> list[DirectedEdge]:
+        """Every direction of every edge that carries correspondences."""
+        out = []
+        for e in self.edges:
+            out.extend(d for d in (e.forward, e.backward) if len(d) > 0)
+        return out
+
+    def has_edge(self, i: int, j: int) -> bool:
+        return any({e.i, e.j} == {i, j} for e in self.edges)
+
+    def neighbours(self, k: int) -> set[int]:
+        return {e.j if e.i == k else e.i for e in self.edges if k in (e.i, e.j)}
+
+    def count(self, kind: str) -> int:
+        return sum(e.kind == kind for e in self.edges)
+
+    def __len__(self) -> int:
+        return len(self.edges)
+
+
+def gauge_keyframes(num_keyframes: int, directed: list[DirectedEdge]) -> list[int]:
+    """The keyframes held fixed: the lowest index of every connected component.
+
+    Keyframe 0 fixes the world (all 7 gauge DoF, scale included). A component that is not connected
+    to keyframe 0 (tracking was re-initialised after a loss with no usable edge) has its own free
+    gauge; fixing its first keyframe keeps the system non-singular and leaves that part of the map
+    where the front end put it. Keyframes without correspondences are their own component.
+    """
+    parent = list(range(num_keyframes))
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for d in directed:
+        ra, rb = root(d.i), root(d.j)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)  # the root is always the component's lowest index
+    return sorted({root(k) for k in range(num_keyframes)})

@@ -1,0 +1,311 @@
+"""Global Sim(3) Gauss-Newton over keyframe poses (paper Sec. III-E, Eq. 5-6; spec §7.3-7.5).
+
+Unknowns: the world poses T_WC of all keyframes, LEFT updates ``T ← Exp(δ)·T``; the gauge keyframes
+(`graph.gauge_keyframes`: keyframe 0, and the first of any component cut off from it) are fixed.
+For every directed edge i ← j and correspondence (m, n), with x̂_m = z_j[m]·ray[m] and ŷ_n the
+anchored points (ray-constrained: Π(ŷ_n) is pixel n itself):
+
+    r = [(u_n, v_n) − Π(T_ij·x̂_m);  log z_i[n] − log z(T_ij·x̂_m)],   T_ij = T_i⁻¹·T_j
+
+whitened by √w/σ_px on the pixel rows and √w/σ_z^g on the log-depth row, w = Q_mn·C̃_i[n]·C̃_j[m]
+(Eq. 7), with an IRLS Huber weight per component (threshold 1.345). Invalid (weight 0): T_ij·x̂_m
+behind the camera or more than `PROJECTION_MARGIN_PX` outside the image, z below ``min_depth``.
+
+Linearisation: per directed edge the 7×7 ``M = Σ J_hᵀΩJ_h`` and ``v = Σ J_hᵀΩr`` in the relative
+tangent space (J_h = ∂(u, v, log z)/∂ξ of the prediction, spec §2.3), batched over chunks of edges
+padded to a common length (sorted by length, so little padding). Chained to world poses with
+A = Adj(T_i⁻¹): H_jj = H_ii = AᵀMA, H_ij = H_ji = −AᵀMA, g_j = Aᵀv, g_i = −g_j (spec §7.5).
+
+Solve: the block-sparse system goes to CHOLMOD through ``cholespy`` in float64 (measured faster than
+a dense Cholesky from 50 keyframes up, and than SciPy's SuperLU: ``tools/bench_backend.py``). A
+system that does not factorise is the status ``singular`` (poses left at the last good iterate)
+and a warning, never an exception.
+
+Precision: per-correspondence work in float32 (the pointmaps' precision), the 8×8 Gram matrices
+accumulated in float64, poses and the linear system in float64.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ..config import BackendConfig
+from ..geometry.lie import Sim3
+from ..geometry.measurement_rows import entry_selection_matrix, write_weighted_jacobian
+from ..geometry.robust import huber_cost, huber_sqrt_weight
+from .graph import DirectedEdge
+
+log = logging.getLogger(__name__)
+
+Tensor = torch.Tensor
+
+# As in tracking: a prediction may land this far outside the image and still count; the
+# measurement is the matched pixel itself, nothing is sampled at the predicted location.
+PROJECTION_MARGIN_PX = 10.0
+
+# Relative diagonal loading of the normal matrix before factorisation: far below any observable
+# curvature, it only keeps rounding from turning an exactly flat direction (e.g. a pure-rotation
+# edge's depth) into a failed factorisation. An unconstrained pose is fixed instead (graph.py).
+DIAGONAL_LOADING = 1e-9
+
+OK, SINGULAR, NO_EDGES = "", "singular", "no edges"
+
+
+@dataclass(frozen=True)
+class KeyframeData:
+    """What the solve reads of the keyframes, fixed during one solve (the anchored copy, spec §7.2).
+
+    Attributes:
+        depth: (N, P) float32 anchored depths z along each pixel's ray (0 = no point).
+        confidence: (N, P) float32 canonical confidences C̃ (0 = no point).
+        rays: (P, 3) float32 K⁻¹·[u, v, 1] of every pixel (all keyframes share K).
+        K: (3, 3) float32 intrinsics at (H, W).
+        H, W: pointmap size; P = H·W.
+    """
+
+    depth: Tensor
+    confidence: Tensor
+    rays: Tensor
+    K: Tensor
+    H: int
+    W: int
+
+
+@dataclass(frozen=True)
+class GraphSolution:
+    """Outcome of one backend solve.
+
+    Attributes:
+        poses: (N, 8) float64 Sim(3) T_WC of every keyframe (fixed ones unchanged).
+        status: '' (ok), 'singular' or 'no edges'.
+        iterations: Gauss-Newton steps applied.
+        initial_cost, final_cost: robust cost Σρ at the first and the returned poses.
+        fixed: keyframes held fixed (the gauge).
+        correspondences: number of directed correspondences in the problem.
+    """
+
+    poses: Tensor
+    status: str
+    iterations: int
+    initial_cost: float
+    final_cost: float
+    fixed: tuple[int, ...]
+    correspondences: int
+
+    @property
+    def ok(self) -> bool:
+        return self.status == OK
+
+
+class _Chunk:
+    """Directed edges padded to a common length L, with everything that stays fixed during a solve.
+
+    Structure of arrays (every elementwise op runs over contiguous (E, L) planes): x̂_m as (E, 3, L),
+    the target pixel and log z_i[n] as (3, E, L) measurement rows, the base information w (E, L)
+    (0 on padding and on pixels without a point).
+    """
+
+    def __init__(self, edges: list[DirectedEdge], data: KeyframeData, min_depth: float):
+        device = data.depth.device
+        L = max(len(e) for e in edges)
+        E = len(edges)
+        self.i = torch.tensor([e.i for e in edges], device=device)
+        self.j = torch.tensor([e.j for e in edges], device=device)
+        pix_j = torch.zeros(E, L, dtype=torch.int64, device=device)
+        pix_i = torch.zeros(E, L, dtype=torch.int64, device=device)
+        q = torch.zeros(E, L, dtype=torch.float32, device=device)
+        for k, e in enumerate(edges):
+            n = len(e)
+            pix_j[k, :n], pix_i[k, :n], q[k, :n] = e.pix_j, e.pix_i, e.q
+        z_j = torch.gather(data.depth[self.j], 1, pix_j)
+        z_i = torch.gather(data.depth[self.i], 1, pix_i)
+        w = q * torch.gather(data.confidence[self.i], 1, pix_i) * torch.gather(data.confidence[self.j], 1, pix_j)
+        present = (z_j > min_depth) & (z_i > min_depth) & (w > 0)
+        self.weight = torch.where(present, w, torch.zeros_like(w))
+        self.points_j = (data.rays[pix_j] * z_j[..., None]).transpose(1, 2).contiguous()  # x̂_m in camera j
+        self.measurement = torch.stack([(pix_i % data.W).float(),
+                                        torch.div(pix_i, data.W, rounding_mode="floor").float(),
+                                        torch.log(torch.where(present, z_i, torch.ones_like(z_i)))])
+        self.count = int(sum(len(e) for e in edges))
+        # Jacobian entries (see measurement_rows), stored edge-major so that each (edge, row) block is
+        # contiguous for the Gram products; written through the (3, 6, E, L) view.
+        self.entries = torch.empty(E, 3, 6, L, dtype=torch.float64, device=device)
+        self.entries[:, 2, 4] = 0.0
+
+
+class _Problem:
+    """The fixed data of one solve and its linearisation at given poses."""
+
+    def __init__(self, edges: list[DirectedEdge], data: KeyframeData, cfg: BackendConfig):
+        self.cfg = cfg
+        self.data = data
+        ordered = sorted(edges, key=len)  # similar lengths share a chunk: little padding
+        self.chunks = [_Chunk(ordered[k:k + cfg.edge_chunk], data, cfg.min_depth)
+                       for k in range(0, len(ordered), cfg.edge_chunk)]
+        self.correspondences = sum(c.count for c in self.chunks)
+        K, device = data.K, data.K.device
+        self.focal = torch.stack([K[0, 0], K[1, 1]])[:, None, None]  # (2, 1, 1)
+        self.centre = torch.stack([K[0, 2], K[1, 2]])[:, None, None]
+        self.focal3 = torch.cat([self.focal, torch.ones_like(self.focal[:1])])  # (3, 1, 1) = (fx, fy, 1)
+        self.hi = (torch.tensor([data.W - 1.0, data.H - 1.0], device=device) + PROJECTION_MARGIN_PX)[:, None, None]
+        self.sqrt_info = torch.tensor([1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_log_depth],
+                                      device=device)[:, None, None]
+        self.select = entry_selection_matrix(device)
+
+    def _residuals(self, chunk: _Chunk, poses: Sim3):
+        """-> geometry (3, E, L) = (x̄, ȳ, 1/z), r (3, E, L), √w·√info (3, E, L); all 0 where invalid."""
+        M = (poses[chunk.i].inv() * poses[chunk.j]).to(torch.float32).matrix()  # T_ij (E, 4, 4)
+        P = torch.baddbmm(M[:, :3, 3:], M[:, :3, :3], chunk.points_j).transpose(0, 1)  # (3, E, L)
+        z = P[2]
+        inv_z = 1.0 / z
+        xy = P[:2] * inv_z
+        uv = xy * self.focal + self.centre
+        inside = ((uv > -PROJECTION_MARGIN_PX) & (uv < self.hi)).all(0)
+        valid = (z > self.cfg.min_depth) & inside & (chunk.weight > 0)
+        prediction = torch.cat([uv, torch.log(z)[None]])
+        r = torch.where(valid, chunk.measurement - prediction, torch.zeros_like(prediction))
+        s = torch.where(valid, chunk.weight, torch.zeros_like(chunk.weight)).sqrt() * self.sqrt_info
+        geometry = torch.where(valid, torch.cat([xy, inv_z[None]]), torch.zeros_like(P))
+        return geometry, r, s
+
+    def cost(self, poses: Sim3) -> float:
+        total = torch.zeros((), dtype=torch.float64, device=self.data.K.device)
+        for chunk in self.chunks:
+            _, r, s = self._residuals(chunk, poses)
+            total = total + huber_cost((s * r).abs(), self.cfg.huber)
+        return float(total)
+
+    def linearise(self, poses: Sim3):
+        """-> per directed edge (i, j, M (7, 7), v (7,)) stacked: i (D,), j (D,), M (D, 7, 7), v (D, 7)
+        float64, and the robust cost () float64 (device tensors)."""
+        Is, Js, Ms, vs = [], [], [], []
+        cost = torch.zeros((), dtype=torch.float64, device=self.data.K.device)
+        for chunk in self.chunks:
+            geometry, r, s = self._residuals(chunk, poses)
+            abs_whitened = (s * r).abs()
+            cost = cost + huber_cost(abs_whitened, self.cfg.huber)
+            robust = s * huber_sqrt_weight(abs_whitened, self.cfg.huber)  # √Ω per component (3, E, L)
+            E = chunk.entries.permute(1, 2, 0, 3)  # (3, 6, E, L) view
+            write_weighted_jacobian(E, geometry, robust * self.focal3)  # entries of ∂(u, v, log z)/∂ξ
+            torch.mul(robust, r, out=E[:, 5])  # b = √Ω·r
+            rows = chunk.entries.view(-1, 6, E.shape[-1])  # (E·3, 6, L), no copy
+            gram = (rows @ rows.transpose(1, 2)).reshape(-1, 3, 6, 6)
+            G = torch.einsum("rai,erab,rbj->eij", self.select, gram, self.select)  # (E, 8, 8) over [ξ, b]
+            Is.append(chunk.i)
+            Js.append(chunk.j)
+            Ms.append(G[:, :7, :7])
+            vs.append(G[:, :7, 7])
+        return torch.cat(Is), torch.cat(Js), torch.cat(Ms), torch.cat(vs), cost
+
+
+def _assemble(i: Tensor, j: Tensor, M: Tensor, v: Tensor, poses: Sim3, variable: np.ndarray):
+    """World-pose normal equations H δ = g as a SciPy CSR matrix and a vector (float64, host).
+
+    ``variable[k]`` is keyframe k's block index in the system, −1 for fixed keyframes.
+    """
+    A = poses[i].inv().adjoint()  # (D, 7, 7) = Adj(T_i⁻¹)
+    H_blk = (A.transpose(1, 2) @ M @ A).cpu().numpy()  # AᵀMA
+    g_blk = (A.transpose(1, 2) @ v[..., None])[..., 0].cpu().numpy()  # Aᵀv
+    vi, vj = variable[i.cpu().numpy()], variable[j.cpu().numpy()]
+    n = int(variable.max()) + 1
+    rows, cols, vals = [], [], []
+    offs = np.arange(7)
+    for a, b, sign in ((vi, vi, 1.0), (vj, vj, 1.0), (vi, vj, -1.0), (vj, vi, -1.0)):
+        keep = (a >= 0) & (b >= 0)
+        if not keep.any():
+            continue
+        r = (7 * a[keep])[:, None, None] + offs[None, :, None]
+        c = (7 * b[keep])[:, None, None] + offs[None, None, :]
+        rows.append(np.broadcast_to(r, (keep.sum(), 7, 7)).ravel())
+        cols.append(np.broadcast_to(c, (keep.sum(), 7, 7)).ravel())
+        vals.append(sign * H_blk[keep].ravel())
+    g = np.zeros(7 * n)
+    np.add.at(g, (7 * vj[vj >= 0])[:, None] + offs, g_blk[vj >= 0])
+    np.add.at(g, (7 * vi[vi >= 0])[:, None] + offs, -g_blk[vi >= 0])
+    if not vals:
+        return sp.csr_matrix((7 * n, 7 * n)), g
+    H = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(7 * n, 7 * n))
+    return H.tocsr(), g
+
+
+def _unconstrained(H: sp.csr_matrix) -> np.ndarray:
+    """Block indices whose 7×7 diagonal block is zero (no valid residual touches that pose)."""
+    return np.flatnonzero(H.diagonal().reshape(-1, 7).sum(axis=1) <= 0.0)
+
+
+def _sparse_cholesky_solve(H: sp.csr_matrix, g: np.ndarray) -> np.ndarray | None:
+    """x with H·x = g by CHOLMOD (cholespy); None when H is not positive definite."""
+    from cholespy import CholeskySolverD, MatrixType  # a compiled extension: imported where used
+
+    if not (np.isfinite(H.data).all() and np.isfinite(g).all()):
+        return None
+    H = (H + sp.diags(DIAGONAL_LOADING * np.maximum(H.diagonal(), 0.0))).tocoo()
+    H.sum_duplicates()
+    try:
+        solver = CholeskySolverD(H.shape[0], torch.from_numpy(H.row.astype(np.int32)),
+                                 torch.from_numpy(H.col.astype(np.int32)), torch.from_numpy(H.data),
+                                 MatrixType.COO)
+    except ValueError:  # cholespy's report of a failed factorisation ("not positive definite")
+        return None
+    x = torch.zeros(H.shape[0], dtype=torch.float64)
+    solver.solve(torch.from_numpy(np.ascontiguousarray(g)), x)
+    x = x.numpy()
+    return x if np.isfinite(x).all() else None
+
+
+@torch.no_grad()
+def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fixed: list[int],
+                cfg: BackendConfig) -> GraphSolution:
+    """Gauss-Newton over all keyframe poses, at most ``cfg.max_iter`` steps.
+
+    Args:
+        poses: (N, 8) float64 Sim(3) storage of T_WC (device of ``data``).
+        data: the keyframes' anchored depths, confidences and rays.
+        edges: directed edges (only those with correspondences).
+        fixed: keyframe indices held fixed (the gauge; see `graph.gauge_keyframes`).
+        cfg: σ's, Huber threshold, iterations, tolerances.
+
+    Returns:
+        GraphSolution; a non-factorising system is a status, not an exception.
+    """
+    N = poses.shape[0]
+    fixed = sorted(set(fixed))
+    T = Sim3(poses.clone())
+    if not edges or len(fixed) == N:
+        return GraphSolution(T.data, NO_EDGES if not edges else OK, 0, 0.0, 0.0, tuple(fixed), 0)
+    problem = _Problem(edges, data, cfg)
+    status, iterations, initial = OK, 0, None
+    for _ in range(cfg.max_iter):
+        i, j, M, v, cost = problem.linearise(T)
+        if initial is None:
+            initial = float(cost)
+        while True:  # a pose that no valid residual touches is held fixed, not solved for
+            free = [k for k in range(N) if k not in fixed]
+            variable = np.full(N, -1, dtype=np.int64)
+            variable[free] = np.arange(len(free))
+            H, g = _assemble(i, j, M, v, T, variable)
+            loose = _unconstrained(H) if free else []
+            if len(loose) == 0:
+                break
+            fixed = sorted(set(fixed) | {free[b] for b in loose})
+        if not free:
+            break
+        x = _sparse_cholesky_solve(H, g)
+        if x is None:
+            status = SINGULAR
+            log.warning("backend: the normal equations of %d keyframes did not factorise; poses kept", N)
+            break
+        delta = torch.zeros(N, 7, dtype=torch.float64, device=poses.device)
+        delta[torch.as_tensor(free, device=poses.device)] = torch.from_numpy(x.reshape(-1, 7)).to(poses.device)
+        T = T.retr(delta)
+        iterations += 1
+        if float(np.linalg.norm(x)) < cfg.step_tol:
+            break
+    final = problem.cost(T)
+    return GraphSolution(T.data, status, iterations, initial if initial is not None else final, final,
+                         tuple(fixed), problem.correspondences)
