@@ -128,6 +128,31 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("--calib", metavar="YAML", help="calibration file")
     ref.set_defaults(handler=_cmd_eval_reference)
 
+    fit = sub.add_parser(
+        "fit-codebook",
+        parents=[common],
+        help="fit the ASMK codebook that loop-closure retrieval needs",
+        description="Fit an ASMK codebook (PCA whitening + k-means visual words) on the local features of the "
+        "frames of one or more sequences: RootSIFT, or the Pow3R encoder tokens of an unconditioned pass "
+        "(--features tokens, needs --checkpoint). Set retrieval.codebook to the file to use it.",
+    )
+    fit.add_argument("seq", nargs="+", metavar="SEQ", help="sequence folder(s)")
+    fit.add_argument("--out", required=True, metavar="FILE", help="codebook file to write (.npz)")
+    fit.add_argument("--features", choices=("sift", "tokens"), default="sift", help="local features (default sift)")
+    fit.add_argument("--size", type=int, metavar="N", help="visual words (default 1024 for sift, 16384 for tokens)")
+    fit.add_argument("--max-features", type=int, metavar="N",
+                     help="features per frame (default retrieval.max_features)")
+    fit.add_argument("--pca-dim", type=int, metavar="D", help="whitened dimension, a multiple of 32 (default 128)")
+    fit.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
+    fit.add_argument("--max-frames", type=int, metavar="N", help="at most N frames per sequence")
+    fit.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
+    fit.add_argument("--calib", metavar="YAML", help="calibration file (for every SEQ)")
+    fit.add_argument("--checkpoint", metavar="PTH", help="Pow3R checkpoint for --features tokens")
+    fit.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device for tokens (default auto)")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the PCA subsample and k-means (0)")
+    _add_config_args(fit)
+    fit.set_defaults(handler=_cmd_fit_codebook)
+
     cfg = sub.add_parser(
         "config", parents=[common], help="print the resolved configuration", description="Print the resolved "
         "configuration (defaults < --config < --set) as YAML, or every key with its meaning (--list)."
@@ -190,6 +215,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = _resolve_config(args)
     return run_command(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite)
+
+
+def _cmd_fit_codebook(args: argparse.Namespace) -> int:
+    from .retrieval.fit import fit_codebook_command
+
+    return fit_codebook_command(args, _resolve_config(args))
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
