@@ -23,6 +23,7 @@ icp:
   normal_filter: 5
   normal_sigma: 0.05
   max_cost_rise: 0.05
+  cost_floor: 0.0001
   min_inlier_fraction: 0.3
 sites:
   scale: true
@@ -78,6 +79,7 @@ oracle:
 backend:
   enabled: true
   mode: single
+  solve: auto
   sigma_pixel: 1.0
   sigma_log_depth: 0.1
   huber: 1.345

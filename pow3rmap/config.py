@@ -95,6 +95,11 @@ class IcpConfig:
     max_cost_rise: float = _doc(
         "Lost when the finest-level RMSE rises by more than this fraction over its iterations.", default=0.05
     )
+    cost_floor: float = _doc(
+        "A cost rise counts only when the finest-level RMSE ends above this (metres): on clean synthetic depth the "
+        "RMSE is float32 rounding (~1e-7 m) and its jitter is no sign of divergence.",
+        default=1e-4,
+    )
     min_inlier_fraction: float = _doc("Lost when fewer valid pixels than this fraction are inliers.", default=0.30)
 
     def __post_init__(self) -> None:
@@ -242,6 +247,12 @@ class BackendConfig:
         "single = the front end waits for each solve (deterministic, the paper's evaluation mode); "
         "thread = solves run on a background thread behind the same interface.",
         default="single",
+    )
+    solve: Literal["auto", "every_keyframe", "on_loop"] = _doc(
+        "When to solve: every_keyframe (the paper), on_loop (only when a loop or relocalisation edge arrives); "
+        "auto = every_keyframe for network front ends, on_loop for the sensor front end, whose consecutive edges "
+        "already hold the ICP estimates (a solve would only re-fit them from pixel correspondences).",
+        default="auto",
     )
     sigma_pixel: float = _doc("Reprojection residual std. dev. (pixels).", default=1.0)
     sigma_log_depth: float = _doc("Log-depth residual std. dev. σ_z^g (dimensionless; 10 in tracking).", default=0.1)

@@ -4,10 +4,15 @@
     scale    → the scale site (paper Eq. 1; identity for the sensor front end, whose depth is metric)
     track    → frame → current keyframe (Sim(3) from matched pointmaps, or ICP for the sensor)
     decide   → does the frame become a keyframe? (ω_k, or the ICP overlap)
-    map      → add the keyframe, or fuse the pass into the current one (the backend joins here later)
+    map      → add the keyframe, or fuse the pass into the current one
+    backend  → on a new keyframe: consecutive and loop edges, the global solve (`pow3rmap.backend`);
+               on a lost frame: relocalisation against the keyframe database
 
-One process, one thread of control; the pipeline holds no global state and is driven by `run` or by
-a caller feeding frames one at a time.
+One process; the backend may run its solves on one background thread (``backend.mode: thread``).
+The pipeline holds no global state and is driven by `run` or by a caller feeding frames one at a time.
+
+Every frame's pose is stored relative to a keyframe (`StepResult.reference`, ``T_ref``), so backend
+corrections and loop closures move all frames: `Pipeline.poses` recomposes them.
 """
 
 from __future__ import annotations
@@ -22,10 +27,12 @@ from typing import Callable, Iterable, Iterator
 import numpy as np
 import torch
 
+from .backend.backend import Backend
 from .config import Config
 from .frames import Frame
 from .mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
 from .models import Predictor, make_predictor
+from .retrieval import make_retrieval
 from .tracking.frontends import make_frontend
 
 log = logging.getLogger(__name__)
@@ -34,6 +41,7 @@ log = logging.getLogger(__name__)
 INIT = "init"  # the first keyframe, at the origin
 TRACKED = "tracked"
 LOST = "lost"  # tracking failed; the pose is the motion prior's prediction
+RELOCALISED = "relocalised"  # lost, then placed against the map by retrieval; a new keyframe
 
 
 @dataclass(frozen=True)
@@ -43,11 +51,16 @@ class StepResult:
     Attributes:
         index: the frame's index in its sequence.
         timestamp: seconds.
-        T_WC: (4, 4) float64 camera-to-world pose (world = first keyframe's camera).
-        status: ``init``, ``tracked`` or ``lost``.
+        T_WC: (4, 4) float64 camera-to-world pose when the frame was processed (world = first keyframe's
+            camera); later backend corrections are in `Pipeline.poses`.
+        status: ``init``, ``tracked``, ``lost`` or ``relocalised``.
         keyframe: True when the frame became a keyframe.
         inlier_fraction: tracking overlap with the keyframe (0..1; nan for the first frame).
         reason: why tracking was lost ('' otherwise).
+        reference: index of the keyframe the pose is relative to.
+        T_ref: (4, 4) float64 Sim(3) pose relative to that keyframe (T_WC = T_WC[reference] · T_ref).
+        tracked_against: the keyframe the frame was tracked against (−1: not tracked).
+        T_tracked: (4, 4) the tracker's pose relative to it (differs from T_ref for new keyframes).
     """
 
     index: int
@@ -57,6 +70,18 @@ class StepResult:
     keyframe: bool
     inlier_fraction: float = float("nan")
     reason: str = ""
+    reference: int = 0
+    T_ref: np.ndarray = field(default_factory=lambda: np.eye(4))
+    tracked_against: int = -1
+    T_tracked: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def pose_relative_to(self, keyframe: int) -> np.ndarray | None:
+        """The pose relative to ``keyframe`` from tracking alone (no backend correction), or None."""
+        if self.reference == keyframe:
+            return self.T_ref
+        if self.tracked_against == keyframe:
+            return self.T_tracked
+        return None
 
 
 @dataclass
@@ -91,66 +116,132 @@ class Pipeline:
         self.results: list[StepResult] = []
         self.timer = StageTimer()
         self.lost_frames = 0
+        self.relocalisations = 0
         self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
         self._consecutive_lost = 0
+        needs_retrieval = cfg.retrieval.enabled and (cfg.backend.enabled or cfg.reloc.enabled)
+        self.retrieval = make_retrieval(cfg.retrieval, self.predictor, device) if needs_retrieval else None
+        self.backend = (Backend(cfg, self.frontend, self.map, self.retrieval, device)
+                        if cfg.backend.enabled else None)
 
     # -- the paper's Fig. 2, one frame ---------------------------------------------------------
 
     def step(self, frame: Frame) -> StepResult:
         """Process one frame and return its pose and status."""
         if not self.map:
-            with self.timer("map"):
-                self._add_keyframe(frame, np.eye(4))
+            self._add_keyframe(frame, np.eye(4))
             return self._record(StepResult(frame.index, frame.timestamp, np.eye(4), INIT, True))
         keyframe = self.map.latest
+        reference = len(self.map) - 1
         with self.timer("predict"):
             prediction = self.frontend.predict(frame, keyframe)
         with self.timer("scale"):
             prediction = self.frontend.scale(prediction, frame)
         with self.timer("track"):
-            track = self.frontend.track(prediction, keyframe, self._initial_T_kf_f(keyframe))
+            track = self._track(prediction, keyframe)
         if not track.ok:
             return self._record(self._lost(frame, keyframe, track.reason, track.score))
         self._consecutive_lost = 0
-        T_WC = keyframe.T_WC @ track.T_kf
+        T_WC = self._keyframe_pose(reference) @ track.T_kf
         with self.timer("decide"):
             new_keyframe = self.frontend.is_new_keyframe(track)
+        if new_keyframe:
+            self._add_keyframe(frame, T_WC, prediction)
+            return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, True, track.score,
+                                           reference=len(self.map) - 1, tracked_against=reference,
+                                           T_tracked=track.T_kf.copy()))
         with self.timer("map"):
-            if new_keyframe:
-                self._add_keyframe(frame, T_WC, prediction)
-            else:
-                self.frontend.update_keyframe(keyframe, track)
-                self._T_kf_prev = track.T_kf
-                self._maybe_add_map_only(frame, prediction, track)
-        return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, new_keyframe, track.score))
+            self.frontend.update_keyframe(keyframe, track)
+            self._T_kf_prev = track.T_kf
+            self._maybe_add_map_only(frame, prediction, track)
+        return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, False, track.score,
+                                       reference=reference, T_ref=track.T_kf.copy(), tracked_against=reference,
+                                       T_tracked=track.T_kf.copy()))
 
     def run(self, frames: Iterable[Frame], on_step: Callable[[StepResult], None] | None = None) -> list[StepResult]:
         """Feed every frame to `step`; ``on_step`` sees each result (progress bars, viewers)."""
-        for frame in frames:
-            res = self.step(frame)
-            if on_step is not None:
-                on_step(res)
+        try:
+            for frame in frames:
+                res = self.step(frame)
+                if on_step is not None:
+                    on_step(res)
+        finally:
+            self.finish()
         return self.results
 
+    def finish(self) -> None:
+        """Let a background solve finish (poses are final afterwards). Safe to call more than once."""
+        if self.backend is not None:
+            self.backend.close()
+
+    def poses(self) -> list[np.ndarray]:
+        """(4, 4) float64 T_WC of every processed frame, recomposed from the keyframes' current poses."""
+        return [self._keyframe_pose(r.reference) @ r.T_ref for r in self.results]
+
+    def summary(self) -> dict:
+        """Backend and relocalisation counters for summary.json."""
+        out = {"relocalisations": self.relocalisations}
+        if self.backend is not None:
+            out["backend"] = self.backend.summary()
+        return out
+
     # -- helpers --------------------------------------------------------------------------------
+
+    def _track(self, prediction, keyframe: Keyframe):
+        """Track from the motion prior; ICP, which converges only locally, gets a second try from the last
+        frame's pose when the first one is lost or would make a keyframe (a wrong velocity, e.g. after a
+        gap in the input, otherwise sends every later frame into a poor local optimum)."""
+        T_init = self._initial_T_kf_f(keyframe)
+        track = self.frontend.track(prediction, keyframe, T_init)
+        if self.frontend.name != "icp" or np.array_equal(T_init, self._T_kf_prev):
+            return track
+        if track.ok and not self.frontend.is_new_keyframe(track):
+            return track
+        retry = self.frontend.track(prediction, keyframe, self._T_kf_prev)
+        if retry.ok and (not track.ok or retry.score > track.score):
+            return retry
+        return track
+
+    def _keyframe_pose(self, k: int) -> np.ndarray:
+        if self.backend is not None:
+            return self.backend.pose(k)  # under the backend's lock: a solve may be writing poses
+        return self.map.keyframes[k].T_WC
 
     def _initial_T_kf_f(self, keyframe: Keyframe) -> np.ndarray:
         """The tracker's starting pose for the new frame, relative to the keyframe.
 
         ``previous``: the last frame's relative pose. ``constant_velocity``: that pose moved on by the
-        last inter-frame motion, which halves the residual motion to recover on fast rotations.
+        last inter-frame motion, which halves the residual motion to recover on fast rotations. The
+        motion is taken from the tracker's relative poses alone, never from world poses the backend may
+        have corrected in between (a correction is no motion, and feeding it to ICP as one derails it).
         """
         if self.cfg.tracking.init == "previous" or len(self.results) < 2:
             return self._T_kf_prev
-        T_prev2, T_prev = self.results[-2].T_WC, self.results[-1].T_WC
-        predicted = T_prev @ np.linalg.inv(T_prev2) @ T_prev  # T_WC(f-1) · motion(f-2 → f-1)
-        return np.linalg.inv(keyframe.T_WC) @ predicted
+        r2, r1 = self.results[-2], self.results[-1]
+        if r1.status not in (INIT, TRACKED) or r2.status not in (INIT, TRACKED):
+            return self._T_kf_prev  # a lost or relocalised frame: the last motion is not a velocity
+        base = r1.tracked_against if r1.tracked_against >= 0 else r1.reference
+        A, B = r2.pose_relative_to(base), r1.pose_relative_to(base)
+        if A is None or B is None:
+            return self._T_kf_prev
+        predicted = B @ np.linalg.inv(A) @ B  # relative to ``base``
+        current = len(self.map) - 1
+        if base == current:
+            return predicted
+        if r1.reference == current:  # r1 became the current keyframe, tracked against ``base``
+            return np.linalg.inv(r1.T_tracked) @ predicted
+        return self._T_kf_prev
 
-    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None) -> None:
-        """Make ``frame`` the current keyframe (from its tracking pass, or a fresh single-view pass)."""
-        pointmap = self.frontend.start_keyframe(frame, prediction)
-        self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame))
+    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> None:
+        """Make ``frame`` the current keyframe (from its tracking pass, a fresh single-view pass, or an
+        accepted relocalisation) and hand it to the backend."""
+        with self.timer("map"):
+            pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
+            k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame))
         self._T_kf_prev = np.eye(4)
+        if self.backend is not None:
+            with self.timer("backend"):
+                self.backend.add_keyframe(k, reloc)
 
     def _maybe_add_map_only(self, frame: Frame, prediction, track) -> None:
         """Keep a map-only keyframe (paper III-F): it densifies the map and never touches the estimator."""
@@ -168,18 +259,33 @@ class Pipeline:
         self.lost_frames += 1
         self._consecutive_lost += 1
         self.frontend.on_lost()
-        T_WC = keyframe.T_WC @ self._T_kf_prev  # no better guess: stay at the last tracked pose
+        reference = len(self.map) - 1
+        T_ref = self._T_kf_prev.copy()
+        T_WC = self._keyframe_pose(reference) @ T_ref  # no better guess: stay at the last tracked pose
         if self.lost_frames == 1 or self.lost_frames % 50 == 0:
             log.warning("frame %d: tracking lost (%s); %d lost so far", frame.index, reason, self.lost_frames)
+        if self.backend is not None:
+            with self.timer("reloc"):
+                reloc = self.backend.relocalise(frame)
+            if reloc is not None:
+                # Continue from the relocalised pose, not the stale pre-loss one (spec §14 item 4).
+                self.relocalisations += 1
+                log.info("frame %d: relocalised against keyframe %d", frame.index, reloc.edges[0].i)
+                self._add_keyframe(frame, reloc.T_WC, reloc=reloc)
+                self._consecutive_lost = 0
+                return StepResult(frame.index, frame.timestamp, reloc.T_WC, RELOCALISED, True, score, reason,
+                                  reference=len(self.map) - 1)
         reinit = self._consecutive_lost >= self.cfg.keyframes.reinit_after_lost
         if reinit:
             # Re-anchor tracking on this frame so that the run continues (drift is accepted).
             log.warning("frame %d: %d frames lost in a row, new keyframe at the last pose",
                         frame.index, self._consecutive_lost)
-            with self.timer("map"):
-                self._add_keyframe(frame, T_WC)
+            self._add_keyframe(frame, T_WC)
             self._consecutive_lost = 0
-        return StepResult(frame.index, frame.timestamp, T_WC, LOST, reinit, score, reason)
+            return StepResult(frame.index, frame.timestamp, T_WC, LOST, True, score, reason,
+                              reference=len(self.map) - 1)
+        return StepResult(frame.index, frame.timestamp, T_WC, LOST, False, score, reason,
+                          reference=reference, T_ref=T_ref)
 
     def _record(self, res: StepResult) -> StepResult:
         self.results.append(res)

@@ -101,6 +101,7 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
     finally:
         if progress is not None:
             progress.close()
+        pipeline.finish()  # a background solve completes: the written poses are final
     wall_s = time.perf_counter() - t0
     if not pipeline.results:
         raise DatasetError("no frame of the sequence has valid depth; nothing to map", seq_path)
@@ -121,6 +122,7 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
         "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
         "stage_ms": pipeline.timer.means_ms(),
         "image_size": list(sequence.out_shape),
+        **pipeline.summary(),
     }
     write_outputs(out_dir, cfg, pipeline, summary)
     print(f"pow3rmap: {summary['frames']} frames, {summary['keyframes']} keyframes, "
@@ -139,7 +141,7 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
     try:
         res = pipeline.results
         write_tum(staging / "trajectory.txt",
-                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part([r.T_WC for r in res])))
+                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part(pipeline.poses())))
         kfs = list(pipeline.map)
         write_tum(staging / "keyframes.txt",
                   Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs])))

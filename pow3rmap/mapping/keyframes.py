@@ -64,16 +64,13 @@ class KeyframeMap:
 
     def __init__(self) -> None:
         self.keyframes: list[Keyframe] = []
-        self.edges: list[tuple[int, int]] = []  # (i, j) keyframe pairs the backend optimises, both directions
+        self.edges: list[tuple[int, int]] = []  # (i, j) keyframe pairs joined by the backend (both directions)
         self.map_only: list[MapOnlyKeyframe] = []
 
     def add(self, keyframe: Keyframe) -> int:
-        """Append a keyframe; it is connected to the previous one by a bidirectional edge (paper III-D)."""
+        """Append a keyframe and return its index (the backend adds its edges)."""
         self.keyframes.append(keyframe)
-        index = len(self.keyframes) - 1
-        if index > 0:
-            self.edges.append((index - 1, index))
-        return index
+        return len(self.keyframes) - 1
 
     @property
     def latest(self) -> Keyframe:

@@ -14,14 +14,21 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..backend.edges import PairPass
 from ..config import Config
 from ..device import open3d_device
+from ..eval.trajectory import umeyama
+from ..errors import TrajectoryError
 from ..frames import Frame
 from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
 from ..mapping.keyframes import Keyframe
 from ..models.base import Pointmap, Predictor
 from .icp import ProjectiveIcp
 from .pointmap_tracker import PointmapTracker
+
+
+# Points used to align two views of one keyframe for a relative pose (plenty for 6 DoF, cheap on a CPU).
+RELATIVE_POSE_POINTS = 20000
 
 
 @dataclass(frozen=True)
@@ -46,16 +53,42 @@ class Track:
 class IcpFrontEnd:
     """Sensor depth tracked by coarse-to-fine point-to-plane ICP against the keyframe's depth."""
 
+    name = "icp"
+    learned_confidence = False  # C is a valid-depth indicator: the backend weights matches by q ≡ 1
+    needs_initial_pose = True  # keyframe pairs are matched from a relative pose (no two-view pass)
+
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):
         self.cfg = cfg
         self.predictor = predictor
         self.icp = ProjectiveIcp(cfg.icp, open3d_device(device))
         self._keyframe_pyramid = None
 
-    def start_keyframe(self, frame: Frame, prediction=None) -> Pointmap:
+    def fresh_pointmap(self, frame: Frame) -> Pointmap:
+        return self.predictor.keyframe_pointmap(frame)
+
+    def start_keyframe(self, frame: Frame, prediction=None, pointmap: Pointmap | None = None) -> Pointmap:
         """The pointmap of a frame that becomes a keyframe; remembers its pyramid as the ICP target."""
         self._keyframe_pyramid = prediction if prediction is not None else self.icp.pyramid(frame.depth, frame.K)
-        return self.predictor.keyframe_pointmap(frame)
+        return pointmap if pointmap is not None else self.fresh_pointmap(frame)
+
+    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray) -> PairPass:
+        """No network: keyframe j's sensor points moved into camera i by the current estimate T_ij."""
+        pm_i, pm_j = kf_i.pointmap, kf_j.pointmap
+        T = torch.as_tensor(T_ij, dtype=pm_j.X.dtype, device=pm_j.X.device)
+        X_ji = pm_j.X @ T[:3, :3].T + T[:3, 3]
+        X_ji = torch.where(pm_j.C[..., None] > 0, X_ji, torch.zeros_like(X_ji))  # no depth, no point
+        return PairPass(pm_i.X, pm_i.C, X_ji, pm_j.C)
+
+    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, retrieval, features_c, features_k) -> np.ndarray | None:
+        """T_ck from feature matches + depth (RANSAC), refined by ICP; None when either fails."""
+        if retrieval is None or features_c is None or features_k is None:
+            return None
+        guess = retrieval.relative_pose(features_c, kf_c.frame, features_k, kf_k.frame)
+        if guess is None:
+            return None
+        r = self.icp.align(self.icp.pyramid(kf_k.frame.depth, kf_k.frame.K),
+                           self.icp.pyramid(kf_c.frame.depth, kf_c.frame.K), guess.T_ab)
+        return r.T_target_source if r.ok else None
 
     def predict(self, frame: Frame, keyframe: Keyframe):
         return self.icp.pyramid(frame.depth, frame.K)
@@ -84,20 +117,53 @@ class IcpFrontEnd:
 class PointmapFrontEnd:
     """Two-view passes, the scale site, projective matching and Sim(3) tracking (paper Sec. III-B–D)."""
 
+    name = "pointmap"
+    learned_confidence = True  # the backend's Q = φ(√(C·C)) of Eq. 7
+    needs_initial_pose = False  # a two-view pass relates any two keyframes by itself
+
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):
         self.cfg = cfg
         self.predictor = predictor
         self.tracker = PointmapTracker(cfg)
 
-    def start_keyframe(self, frame: Frame, prediction=None) -> Pointmap:
-        self.tracker.reset()
-        if prediction is not None:  # a tracked frame: its own self-view X^f_f of the (scaled) pass
-            return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
-        pm = self.predictor.keyframe_pointmap(frame)  # a fresh start: the predictor's single-view pass
+    def fresh_pointmap(self, frame: Frame) -> Pointmap:
+        """The predictor's single-view pass, scaled by the scale site."""
+        pm = self.predictor.keyframe_pointmap(frame)
         if self.cfg.sites.scale:
             pm = Pointmap(X=pm.X * depth_scale_factor(pm.X, self._depth(frame, pm.X), self.cfg.sites.scale_min_pixels),
                           C=pm.C, rgb=pm.rgb)
         return pm
+
+    def start_keyframe(self, frame: Frame, prediction=None, pointmap: Pointmap | None = None) -> Pointmap:
+        self.tracker.reset()
+        if pointmap is not None:
+            return pointmap
+        if prediction is not None:  # a tracked frame: its own self-view X^f_f of the (scaled) pass
+            return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
+        return self.fresh_pointmap(frame)  # a fresh start
+
+    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray | None = None) -> PairPass:
+        """The scaled pass F(I^i, I^j) (the pose estimate is not needed: the network relates the views)."""
+        pred = self.scale(self.predictor.predict_pair(kf_i.frame, kf_j.frame), kf_i.frame)
+        return PairPass(pred.X_ii, pred.C_ii, pred.X_ji, pred.C_ji)
+
+    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, retrieval=None, features_c=None,
+                      features_k=None) -> np.ndarray | None:
+        """T_ck from one pass F(I^c, I^k): k's points in both cameras (X_jj, X_ji), rigidly aligned."""
+        pred = self.scale(self.predictor.predict_pair(kf_c.frame, kf_k.frame), kf_c.frame)
+        usable = ((pred.C_ji > 0) & (pred.C_jj > 0) & torch.isfinite(pred.X_ji).all(-1)
+                  & torch.isfinite(pred.X_jj).all(-1)).reshape(-1)
+        idx = torch.nonzero(usable)[:, 0]
+        idx = idx[:: max(1, idx.numel() // RELATIVE_POSE_POINTS)]
+        src = pred.X_jj.reshape(-1, 3)[idx].double().cpu().numpy()
+        dst = pred.X_ji.reshape(-1, 3)[idx].double().cpu().numpy()
+        try:
+            R, t, _ = umeyama(src, dst, with_scale=False)
+        except TrajectoryError:  # fewer than three usable points, or degenerate ones
+            return None
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, t
+        return T
 
     def predict(self, frame: Frame, keyframe: Keyframe):
         return self.predictor.predict_pair(frame, keyframe.frame)

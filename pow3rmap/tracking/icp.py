@@ -141,7 +141,8 @@ class ProjectiveIcp:
         reason = ""
         if not np.all(np.isfinite(T_np)):
             reason = "pose not finite"
-        elif len(finest_costs) > 1 and finest_costs[-1] > finest_costs[0] * (1.0 + self.cfg.max_cost_rise):
+        elif (len(finest_costs) > 1 and finest_costs[-1] > self.cfg.cost_floor
+              and finest_costs[-1] > finest_costs[0] * (1.0 + self.cfg.max_cost_rise)):
             reason = f"finest-level cost rose from {finest_costs[0]:.4g} to {finest_costs[-1]:.4g} m"
         elif inlier_fraction < self.cfg.min_inlier_fraction:
             reason = f"only {inlier_fraction:.0%} of valid pixels are inliers"

@@ -104,7 +104,7 @@ def test_a_non_finite_system_is_a_singular_status_and_a_warning(caplog):
     G = make_graph(5, H=48, W=64, loop_pairs=[], seed=0)
     P = G.poses.clone()
     P[2, 0] = float("nan")
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.WARNING, logger="pow3rmap"):
         sol = solve_graph(P, G.data, G.edges, [0], BackendConfig())
     assert sol.status == SINGULAR and not sol.ok
     assert "did not factorise" in caplog.text

@@ -1,0 +1,86 @@
+"""From a two-view pass to a frozen edge direction: projective matching, Eq. 7's Q and its gate.
+
+For the direction i ← j the pass over (i, j) gives keyframe i's self-view X_ii and keyframe j's
+pointmap in camera i, X_ji. Projective matching (Sec. III-C) finds for every pixel m of j the pixel n
+of i whose ray explains X_ji[m]. The correspondence carries Q_mn = φ(√(C_ii[n]·C_ji[m])) (Eq. 7,
+predictors with learned confidences) or Q ≡ 1 (the sensor front end, whose confidence is an
+indicator of valid depth, as q ≡ 1 in tracking). It is kept when the match is valid, Q passes the
+gate and both keyframes have a point there; the match fraction is the share of j's pixels that pass.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..config import MatchingConfig
+from ..tracking.matching import match_projective
+from .confidence_map import ConfidenceMap
+from .graph import DirectedEdge
+
+Tensor = torch.Tensor
+
+
+@dataclass(frozen=True)
+class PairPass:
+    """What one pass over keyframes (i, j) says about the direction i ← j.
+
+    Attributes:
+        X_ii: (H, W, 3) keyframe i's pointmap in camera i; C_ii (H, W) its confidence.
+        X_ji: (H, W, 3) keyframe j's pointmap in camera i; C_ji (H, W) its confidence.
+    """
+
+    X_ii: Tensor
+    C_ii: Tensor
+    X_ji: Tensor
+    C_ji: Tensor
+
+
+class MatchWeights:
+    """Q of a correspondence and the gate it must pass (Eq. 7)."""
+
+    def __init__(self, confidence_map: ConfidenceMap | None, gate: float):
+        self.confidence_map = confidence_map  # None: Q ≡ 1 (sensor depth, no learned confidence)
+        self.gate = gate if confidence_map is not None else 0.0
+
+    def __call__(self, C_i_at_match: Tensor, C_j: Tensor) -> Tensor:
+        if self.confidence_map is None:
+            return torch.ones_like(C_j)
+        return self.confidence_map(torch.sqrt(C_i_at_match * C_j))
+
+
+def grid_mask(H: int, W: int, stride: int, device) -> Tensor:
+    """(H·W,) bool, True on every stride-th row and column (all pixels when stride is 1)."""
+    v, u = torch.meshgrid(torch.arange(H, device=device), torch.arange(W, device=device), indexing="ij")
+    return ((v % stride == 0) & (u % stride == 0)).reshape(-1)
+
+
+def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canonical_C_j: Tensor,
+                    weights: MatchWeights, matching: MatchingConfig, stride: int = 1) -> tuple[DirectedEdge, float]:
+    """The direction i ← j of an edge and its match fraction (0..1).
+
+    Args:
+        i, j: keyframe indices.
+        pair: the pass over (i, j).
+        canonical_C_i, canonical_C_j: (H, W) the keyframes' canonical confidences (0 = no point).
+        weights: Q and its gate.
+        matching: projective matching settings.
+        stride: keep the correspondences of every stride-th pixel row and column only.
+
+    Returns:
+        (DirectedEdge with compacted correspondences, match fraction over all of j's pixels).
+    """
+    H, W = pair.X_ii.shape[:2]
+    P = H * W
+    matches = match_projective(pair.X_ii[None].float(), pair.X_ji[None].float(), matching)
+    n, valid = matches.idx[0], matches.valid[0]  # for each pixel m of j
+    Q = weights(pair.C_ii.reshape(P)[n], pair.C_ji.reshape(P))
+    passed = valid & (Q > weights.gate)
+    fraction = passed.float().mean()
+    keep = passed & (canonical_C_j.reshape(P) > 0) & (canonical_C_i.reshape(P)[n] > 0)
+    if stride > 1:
+        keep &= grid_mask(H, W, stride, keep.device)
+    m = torch.nonzero(keep)[:, 0]  # one host sync per direction: edges are built once per keyframe
+    edge = DirectedEdge(i, j, m, n[m], Q[m].float())
+    return edge, float(fraction)
