@@ -96,7 +96,7 @@ retrieval:
   features: auto
   codebook: null
   k: 3
-  min_score: 0.005
+  min_score: null
   max_features: 300
   min_gap: 1
 reloc:

@@ -298,7 +298,12 @@ class RetrievalConfig:
         default=None,
     )
     k: int = _doc("Candidates retrieved per query.", default=3)
-    min_score: float = _doc("Minimum ASMK similarity score of a candidate.", default=0.005)
+    min_score: float | None = _doc(
+        "Minimum ASMK similarity score of a candidate; null = 0.005 for tokens (the paper) and 0.002 for SIFT, "
+        "whose scores run lower (views 10 frames apart score 0.003-0.015 with the shipped codebook, unrelated "
+        "datasets at most 0.0023); candidates are verified geometrically (match fractions) either way.",
+        default=None,
+    )
     max_features: int = _doc("Local features kept per image (strongest first).", default=300)
     min_gap: int = _doc(
         "Loop candidates must be at least this many keyframes older than the query (the previous keyframe is "

@@ -137,7 +137,7 @@ class Backend:
         self.wait()
         self.stats.reloc_attempts += 1
         features = self.retrieval.describe(frame)
-        hits = self.retrieval.query(features, k=self.cfg.retrieval.k, min_score=self.cfg.retrieval.min_score)
+        hits = self.retrieval.query(features)  # retrieval.k candidates above retrieval.min_score
         if not hits:
             return None
         n = len(self.map)
@@ -209,8 +209,7 @@ class Backend:
         kf = self.map.keyframes[k]
         features = self.retrieval.describe(kf.frame)
         too_recent = set(range(max(0, k - self.cfg.retrieval.min_gap), k + 1))
-        hits = self.retrieval.query(features, k=self.cfg.retrieval.k, min_score=self.cfg.retrieval.min_score,
-                                    exclude=too_recent)
+        hits = self.retrieval.query(features, exclude=too_recent)
         self._remember(k, features)
         for c, _score in hits:
             if self.graph.has_edge(c, k):

@@ -29,6 +29,9 @@ from .relative_pose import RelativePose, relative_pose
 
 log = logging.getLogger(__name__)
 
+# retrieval.min_score when it is null, per feature kind (see RetrievalConfig.min_score).
+DEFAULT_MIN_SCORE = {TOKENS: 0.005, SIFT: 0.002}
+
 __all__ = [
     "Codebook", "CodebookError", "LocalFeatures", "RelativePose", "Retrieval", "RetrievalDatabase",
     "extract_sift", "make_retrieval", "relative_pose", "token_features",
@@ -113,4 +116,5 @@ def make_retrieval(cfg: RetrievalConfig, predictor, device=None) -> Retrieval | 
     else:
         codebook = Codebook.default_sift() if cfg.codebook is None else Codebook.load(cfg.codebook)
         codebook.check_compatible(SIFT, SIFT_DIM)
-    return Retrieval(codebook, max_features=cfg.max_features, k=cfg.k, min_score=cfg.min_score, predictor=predictor)
+    min_score = cfg.min_score if cfg.min_score is not None else DEFAULT_MIN_SCORE[codebook.kind]
+    return Retrieval(codebook, max_features=cfg.max_features, k=cfg.k, min_score=min_score, predictor=predictor)
