@@ -90,7 +90,7 @@ backend:
   min_match_fraction: 0.25
   pixel_stride: 1
   min_depth: 1.0e-06
-  edge_chunk: 16
+  edge_chunk: 64
 retrieval:
   enabled: true
   features: auto

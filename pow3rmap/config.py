@@ -273,7 +273,8 @@ class BackendConfig:
         default=1,
     )
     min_depth: float = _doc("Points closer than this are not used (metres).", default=1e-6)
-    edge_chunk: int = _doc("Directed edges linearised together (bounds the solve's working memory).", default=16)
+    edge_chunk: int = _doc("Most directed edges linearised together (bounds the solve's working memory).",
+                           default=64)
 
     def __post_init__(self) -> None:
         if self.max_iter < 0 or self.pixel_stride < 1 or self.edge_chunk < 1:

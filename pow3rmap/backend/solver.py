@@ -55,6 +55,13 @@ DIAGONAL_LOADING = 1e-9
 
 OK, SINGULAR, NO_EDGES = "", "singular", "no edges"
 
+# Padded correspondences per chunk of edges (edges × longest edge). On the CPU small enough for the
+# chunk's planes to stay in cache, and large enough that ~40 kernel launches per chunk do not dominate
+# short edges (measured 163 → 100 ns per correspondence at 600 correspondences per edge); on a GPU
+# large, to fill the device. ``backend.edge_chunk`` caps the edges per chunk either way.
+_CPU_CHUNK_BUDGET = 1 << 16
+_GPU_CHUNK_BUDGET = 1 << 22
+
 
 @dataclass(frozen=True)
 class KeyframeData:
@@ -122,9 +129,12 @@ class _Chunk:
         for k, e in enumerate(edges):
             n = len(e)
             pix_j[k, :n], pix_i[k, :n], q[k, :n] = e.pix_j, e.pix_i, e.q
-        z_j = torch.gather(data.depth[self.j], 1, pix_j)
-        z_i = torch.gather(data.depth[self.i], 1, pix_i)
-        w = q * torch.gather(data.confidence[self.i], 1, pix_i) * torch.gather(data.confidence[self.j], 1, pix_j)
+        P = data.depth.shape[1]
+        flat_j = self.j[:, None] * P + pix_j  # into the flattened (N·P,) planes: no (E, P) row copies
+        flat_i = self.i[:, None] * P + pix_i
+        depth, conf = data.depth.reshape(-1), data.confidence.reshape(-1)
+        z_j, z_i = depth[flat_j], depth[flat_i]
+        w = q * conf[flat_i] * conf[flat_j]
         present = (z_j > min_depth) & (z_i > min_depth) & (w > 0)
         self.weight = torch.where(present, w, torch.zeros_like(w))
         self.points_j = (data.rays[pix_j] * z_j[..., None]).transpose(1, 2).contiguous()  # x̂_m in camera j
@@ -145,8 +155,8 @@ class _Problem:
         self.cfg = cfg
         self.data = data
         ordered = sorted(edges, key=len)  # similar lengths share a chunk: little padding
-        self.chunks = [_Chunk(ordered[k:k + cfg.edge_chunk], data, cfg.min_depth)
-                       for k in range(0, len(ordered), cfg.edge_chunk)]
+        budget = _CPU_CHUNK_BUDGET if data.depth.device.type == "cpu" else _GPU_CHUNK_BUDGET
+        self.chunks = [_Chunk(group, data, cfg.min_depth) for group in _chunks(ordered, cfg.edge_chunk, budget)]
         self.correspondences = sum(c.count for c in self.chunks)
         K, device = data.K, data.K.device
         self.focal = torch.stack([K[0, 0], K[1, 1]])[:, None, None]  # (2, 1, 1)
@@ -201,6 +211,19 @@ class _Problem:
             Ms.append(G[:, :7, :7])
             vs.append(G[:, :7, 7])
         return torch.cat(Is), torch.cat(Js), torch.cat(Ms), torch.cat(vs), cost
+
+
+def _chunks(ordered: list[DirectedEdge], max_edges: int, budget: int) -> list[list[DirectedEdge]]:
+    """Consecutive groups of length-sorted edges: at most ``max_edges`` each, and more than one edge only
+    while edges × longest edge stays within ``budget``."""
+    groups: list[list[DirectedEdge]] = []
+    for e in ordered:
+        g = groups[-1] if groups else None
+        if g is not None and len(g) < max_edges and (len(g) + 1) * max(len(e), 1) <= budget:
+            g.append(e)
+        else:
+            groups.append([e])
+    return groups
 
 
 def _assemble(i: Tensor, j: Tensor, M: Tensor, v: Tensor, poses: Sim3, variable: np.ndarray):

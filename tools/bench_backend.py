@@ -1,0 +1,105 @@
+#!/usr/bin/env python3
+"""Benchmark: the backend's global Sim(3) solve vs the number of keyframes and edges.
+
+Synthetic keyframe graphs (`pow3rmap.backend.synthetic`: a box room, consecutive edges plus random loop
+edges between keyframes up to a quarter lap apart) at the network resolution (default 384×512), with
+the correspondences of every ``--stride``-th pixel row and column per edge direction (the backend's
+``pixel_stride``; the paper uses every pixel, which only a GPU affords at these graph sizes). For each
+size: the median wall time of one solve from perturbed poses (10 Gauss-Newton iterations at most),
+split into linearisation (per-correspondence work) and the linear solves, and peak RSS. Baselines run
+in the same process on the same normal equations: a dense float64 Cholesky of the full system
+(torch) and SciPy's SuperLU, against CHOLMOD through cholespy, which the solver uses.
+
+    python tools/bench_backend.py [--sizes 50 200 500] [--stride 8] [--repeats 3] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse.linalg as spla
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # run from a checkout without installing
+
+from pow3rmap.backend.solver import _assemble, _Problem, _sparse_cholesky_solve, solve_graph  # noqa: E402
+from pow3rmap.backend.synthetic import make_graph, perturb  # noqa: E402
+from pow3rmap.config import BackendConfig  # noqa: E402
+from pow3rmap.geometry.lie import Sim3  # noqa: E402
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_size(N: int, args) -> dict:
+    device = torch.device(args.device)
+    G = make_graph(N, H=args.height, W=args.width, loops=N // 4, seed=0, stride=args.stride, device=device)
+    cfg = BackendConfig(max_iter=10, step_tol=0.0)  # always 10 iterations: comparable work per size
+    P = perturb(G.poses, rotation=0.01, translation=0.02, log_scale=0.01, seed=1)
+    directed = [e for e in G.edges if len(e) > 0]
+    correspondences = sum(len(e) for e in directed)
+
+    solution = solve_graph(P, G.data, directed, [0], cfg)  # warm-up, and the result reported
+    solve_s = median_time(lambda: solve_graph(P, G.data, directed, [0], cfg), args.repeats)
+
+    problem = _Problem(directed, G.data, cfg)
+    lin_s = median_time(lambda: problem.linearise(Sim3(P)), args.repeats)
+    i, j, M, v, _ = problem.linearise(Sim3(P))
+    variable = np.arange(N) - 1  # keyframe 0 fixed
+    H, g = _assemble(i, j, M, v, Sim3(P), variable)
+    chol_s = median_time(lambda: _sparse_cholesky_solve(H, g), args.repeats)
+    lu_s = median_time(lambda: spla.splu(H.tocsc()).solve(g), args.repeats)
+    Hd = torch.from_numpy(H.toarray())
+    gd = torch.from_numpy(g)[:, None]
+    dense_s = median_time(lambda: torch.cholesky_solve(gd, torch.linalg.cholesky(Hd)), args.repeats)
+    return dict(N=N, edges=len(G.pairs), directed=len(directed), corr=correspondences, solve_s=solve_s,
+                iterations=solution.iterations, lin_ms=lin_s * 1e3, chol_ms=chol_s * 1e3, lu_ms=lu_s * 1e3,
+                dense_ms=dense_s * 1e3, cost_ratio=solution.final_cost / solution.initial_cost, rss=peak_rss_mb())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 200, 500])
+    ap.add_argument("--stride", type=int, default=8, help="correspondence grid stride (backend.pixel_stride)")
+    ap.add_argument("--height", type=int, default=384)
+    ap.add_argument("--width", type=int, default=512)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args(argv)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}, "
+          f"{args.width}x{args.height}, correspondences on every {args.stride}th pixel row/column")
+    print(f"{'KF':>5} {'edges':>6} {'corr':>9} {'solve s':>8} {'it':>3} {'lin ms':>8} {'CHOLMOD ms':>10} "
+          f"{'SuperLU ms':>10} {'dense ms':>9} {'dense/CHOLMOD':>13} {'cost ratio':>10} {'peak RSS MB':>11}")
+    rows = []
+    for N in args.sizes:
+        r = bench_size(N, args)
+        rows.append(r)
+        print(f"{r['N']:>5} {r['edges']:>6} {r['corr']:>9} {r['solve_s']:>8.2f} {r['iterations']:>3} {r['lin_ms']:>8.1f} "
+              f"{r['chol_ms']:>10.2f} {r['lu_ms']:>10.2f} {r['dense_ms']:>9.1f} {r['dense_ms'] / r['chol_ms']:>13.1f} "
+              f"{r['cost_ratio']:>10.2e} {r['rss']:>11.0f}", flush=True)
+    if len(rows) > 1:
+        per_corr = [r["lin_ms"] / r["corr"] * 1e6 for r in rows]
+        print("linearisation per correspondence (ns): " + ", ".join(f"{x:.0f}" for x in per_corr)
+              + "  (flat = cost linear in edges)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
