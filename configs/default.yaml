@@ -88,7 +88,7 @@ backend:
   q_min: 1.5
   confidence_map: null
   min_match_fraction: 0.25
-  pixel_stride: 1
+  pixel_stride: null
   min_depth: 1.0e-06
   edge_chunk: 64
 retrieval:

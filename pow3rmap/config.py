@@ -268,16 +268,19 @@ class BackendConfig:
     min_match_fraction: float = _doc(
         "A loop edge is added when the smaller of its two match fractions is at least this (ω_l).", default=0.25
     )
-    pixel_stride: int = _doc(
-        "Keep the correspondences of every stride-th pixel row and column in the backend (1 = all pixels).",
-        default=1,
+    pixel_stride: int | None = _doc(
+        "Keep the correspondences of every stride-th pixel row and column in the backend (1 = all pixels); "
+        "null = 1 for network front ends (the paper) and 4 for the sensor front end, whose CPU users would "
+        "otherwise wait seconds per loop closure (12k correspondences per edge direction still over-determine "
+        "7 DoF).",
+        default=None,
     )
     min_depth: float = _doc("Points closer than this are not used (metres).", default=1e-6)
     edge_chunk: int = _doc("Most directed edges linearised together (bounds the solve's working memory).",
                            default=64)
 
     def __post_init__(self) -> None:
-        if self.max_iter < 0 or self.pixel_stride < 1 or self.edge_chunk < 1:
+        if self.max_iter < 0 or (self.pixel_stride is not None and self.pixel_stride < 1) or self.edge_chunk < 1:
             raise ConfigError("backend.max_iter must be >= 0, backend.pixel_stride and backend.edge_chunk >= 1")
         if self.sigma_pixel <= 0 or self.sigma_log_depth <= 0 or self.huber <= 0:
             raise ConfigError("backend.sigma_pixel, backend.sigma_log_depth and backend.huber must be > 0")

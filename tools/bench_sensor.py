@@ -28,19 +28,24 @@ from pow3rmap.config import load_config  # noqa: E402
 from pow3rmap.device import open3d_device, resolve_device  # noqa: E402
 from pow3rmap.eval.trajectory import ape  # noqa: E402
 from pow3rmap.io.datasets import open_sequence  # noqa: E402
+from pow3rmap.runner import rigid_part  # noqa: E402
 from pow3rmap.io.trajectory import Trajectory, read_trajectory  # noqa: E402
 from pow3rmap.pipeline import Pipeline  # noqa: E402
 
 
 def run_pow3rmap(frames, cfg, device):
     pipeline = Pipeline(cfg, device)
-    times, poses = [], []
+    times = []
     for frame in frames:
         t0 = time.perf_counter()
-        res = pipeline.step(frame)
+        pipeline.step(frame)
         times.append(time.perf_counter() - t0)
-        poses.append(res.T_WC)
-    return np.stack(poses), times, {"keyframes": len(pipeline.map), "lost": pipeline.lost_frames}
+    pipeline.finish()
+    # Final poses: every frame recomposed from its keyframe after the backend's corrections, rigid part.
+    poses = rigid_part(pipeline.poses())
+    backend = pipeline.summary().get("backend", {})
+    return poses, times, {"keyframes": len(pipeline.map), "lost": pipeline.lost_frames,
+                          "solves": backend.get("solves", 0), "loop_edges": backend.get("loop_edges", 0)}
 
 
 def run_open3d_slam(frames, device, voxel_size=3.0 / 512, depth_max=3.0, depth_min=0.1, odometry_thr=0.07):
@@ -130,7 +135,8 @@ def main() -> int:
         r = report[name]
         a = r["ate"]
         ate_txt = f"ATE sim3 {a['sim3'] * 100:.2f} cm, se3 {a['se3'] * 100:.2f} cm" if a else "no GT"
-        print(f"  {name:16s} median {r['median_ms']:7.1f} ms/frame  {r['fps']:6.1f} FPS  {ate_txt}")
+        extra = f"  ({r['keyframes']} keyframes, {r['solves']} backend solves, {r['loop_edges']} loop edges)" if "solves" in r else ""
+        print(f"  {name:16s} median {r['median_ms']:7.1f} ms/frame  {r['fps']:6.1f} FPS  {ate_txt}{extra}")
     print(f"  FPS ratio pow3rmap / Open3D = {report['fps_ratio']:.2f}; peak RSS {report['peak_rss_mib']:.0f} MiB")
     return 0
 

@@ -42,6 +42,8 @@ from .solver import KeyframeData, solve_graph
 
 log = logging.getLogger(__name__)
 
+SENSOR_PIXEL_STRIDE = 4  # backend.pixel_stride when null, for the sensor front end (see BackendConfig)
+
 
 @dataclass
 class BackendStats:
@@ -98,6 +100,8 @@ class Backend:
         if policy == "auto":
             policy = "on_loop" if frontend.name == "icp" else "every_keyframe"
         self._solve_every_keyframe = policy == "every_keyframe"
+        stride = cfg.backend.pixel_stride
+        self._pixel_stride = stride if stride is not None else (SENSOR_PIXEL_STRIDE if frontend.name == "icp" else 1)
         self._features: dict[int, object] = {}
         self._unbuilt: list[tuple[int, int]] = []  # consecutive edges deferred by the on_loop policy
         self._lock = threading.Lock()  # keyframe poses: written by the solve, read by the front end
@@ -232,7 +236,7 @@ class Backend:
         """Both directions of (i, j) from the front end's passes; the initial T_ij from the current poses."""
         kf_i, kf_j = self._keyframe(i, extra), self._keyframe(j, extra)
         T_ij = np.linalg.inv(kf_i.T_WC) @ kf_j.T_WC
-        stride = self.cfg.backend.pixel_stride
+        stride = self._pixel_stride
         fwd, f_fwd = match_direction(i, j, self.frontend.pair_pass(kf_i, kf_j, T_ij), kf_i.pointmap.C,
                                      kf_j.pointmap.C, self.weights, self.cfg.matching, stride)
         bwd, f_bwd = match_direction(j, i, self.frontend.pair_pass(kf_j, kf_i, np.linalg.inv(T_ij)), kf_j.pointmap.C,

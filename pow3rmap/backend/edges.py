@@ -35,6 +35,7 @@ class PairPass:
     C_ii: Tensor
     X_ji: Tensor
     C_ji: Tensor
+    K: Tensor | None = None  # set when X_ii lies exactly on its pixel rays (sensor depth): see project_match
 
 
 class MatchWeights:
@@ -73,8 +74,11 @@ def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canon
     """
     H, W = pair.X_ii.shape[:2]
     P = H * W
-    matches = match_projective(pair.X_ii[None].float(), pair.X_ji[None].float(), matching)
-    n, valid = matches.idx[0], matches.valid[0]  # for each pixel m of j
+    if pair.K is not None:
+        n, valid = project_match(pair.X_ii, pair.X_ji, pair.K, matching.max_distance)
+    else:
+        matches = match_projective(pair.X_ii[None].float(), pair.X_ji[None].float(), matching)
+        n, valid = matches.idx[0], matches.valid[0]  # for each pixel m of j
     Q = weights(pair.C_ii.reshape(P)[n], pair.C_ji.reshape(P))
     passed = valid & (Q > weights.gate)
     fraction = passed.float().mean()
@@ -84,3 +88,23 @@ def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canon
     m = torch.nonzero(keep)[:, 0]  # one host sync per direction: edges are built once per keyframe
     edge = DirectedEdge(i, j, m, n[m], Q[m].float())
     return edge, float(fraction)
+
+
+def project_match(X_ii: Tensor, X_ji: Tensor, K: Tensor, max_distance: float) -> tuple[Tensor, Tensor]:
+    """Projective matching when X_ii is ray-constrained by construction (back-projected sensor depth):
+    the pixel whose ray explains X_ji[m] is then the rounded projection of X_ji[m], so the ray-space
+    Levenberg-Marquardt of `match_projective` reduces to one projection (same pixel up to its
+    convergence tolerance, ~100x cheaper). Same 3D gate at the final pixel.
+
+    X_ii, X_ji (H, W, 3), K (3, 3) -> n (P,) int64 pixel of i for every pixel m of j, valid (P,) bool.
+    """
+    H, W = X_ii.shape[:2]
+    Xj = X_ji.reshape(-1, 3)
+    z = Xj[:, 2]
+    K = K.to(Xj)
+    u = torch.round(K[0, 0] * Xj[:, 0] / z + K[0, 2])
+    v = torch.round(K[1, 1] * Xj[:, 1] / z + K[1, 2])
+    inside = (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)  # NaN fails every test
+    n = (torch.where(inside, v, torch.zeros_like(v)) * W + torch.where(inside, u, torch.zeros_like(u))).long()
+    near = torch.linalg.vector_norm(X_ii.reshape(-1, 3)[n] - Xj, dim=-1) < max_distance
+    return n, inside & near & (X_ii.reshape(-1, 3)[n, 2] > 0)

@@ -77,7 +77,8 @@ class IcpFrontEnd:
         T = torch.as_tensor(T_ij, dtype=pm_j.X.dtype, device=pm_j.X.device)
         X_ji = pm_j.X @ T[:3, :3].T + T[:3, 3]
         X_ji = torch.where(pm_j.C[..., None] > 0, X_ji, torch.zeros_like(X_ji))  # no depth, no point
-        return PairPass(pm_i.X, pm_i.C, X_ji, pm_j.C)
+        K = torch.as_tensor(kf_i.K, dtype=pm_i.X.dtype, device=pm_i.X.device)
+        return PairPass(pm_i.X, pm_i.C, X_ji, pm_j.C, K=K)  # sensor points lie on their pixel rays
 
     def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, retrieval, features_c, features_k) -> np.ndarray | None:
         """T_ck from feature matches + depth (RANSAC), refined by ICP; None when either fails."""

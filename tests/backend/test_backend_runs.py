@@ -171,9 +171,14 @@ def test_relocalisation_recovers_after_dropped_frames():
     # Measured 0.2 mm: the same images relocalise onto the same place (ICP on exact synthetic depth).
     assert max(revisit) < 0.01
     # Without relocalisation the lost frames stay at the pre-loss pose, 53 cm away (measured).
-    _, results_off, revisit_off = _run_kidnapped(("reloc.enabled=false",))
+    pipeline_off, results_off, revisit_off = _run_kidnapped(("reloc.enabled=false",))
     assert [r.status for r in results_off[:3]] == [LOST] * 3
     assert max(revisit_off[:3]) > 0.2
+    # ... until the keyframe re-initialised there at the stale pose finds keyframe 0 again by SIFT
+    # retrieval: the loop edge (sensor loop closure, CPU only) pulls the frames after it back
+    # (measured median 0.27 cm).
+    assert pipeline_off.summary()["backend"]["loop_edges"] >= 1
+    assert np.median(revisit_off[3:]) < 0.01
 
 
 @needs_tum
