@@ -1,0 +1,43 @@
+"""Edge directions from passes: the projection shortcut for sensor depth agrees with projective matching."""
+
+import numpy as np
+import torch
+
+from pow3rmap.backend.edges import MatchWeights, PairPass, match_direction
+from pow3rmap.config import MatchingConfig
+from pow3rmap.geometry.camera import backproject_depth
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.io.trajectory import read_open3d_log_matrices
+from pow3rmap.testing import BUNDLED_SAMPLE
+
+
+def _pair(i: int, j: int, with_K: bool) -> tuple[PairPass, torch.Tensor, torch.Tensor]:
+    seq = open_sequence(BUNDLED_SAMPLE)
+    _, gt = read_open3d_log_matrices(BUNDLED_SAMPLE / "trajectory.log")
+    fi, fj = seq[i], seq[j]
+    K = torch.from_numpy(fi.K).float()
+    X_i = backproject_depth(torch.from_numpy(fi.depth), K)
+    X_j = backproject_depth(torch.from_numpy(fj.depth), K)
+    C_i, C_j = (X_i[..., 2] > 0).float(), (X_j[..., 2] > 0).float()
+    T = torch.from_numpy(np.linalg.inv(gt[i]) @ gt[j]).float()
+    X_ji = torch.where(C_j[..., None] > 0, X_j @ T[:3, :3].T + T[:3, 3], torch.zeros_like(X_j))
+    return PairPass(X_i, C_i, X_ji, C_j, K=K if with_K else None), C_i, C_j
+
+
+def test_projection_shortcut_matches_projective_matching_on_sensor_depth():
+    # Sensor points lie on their pixel rays, so the pixel whose ray explains X_ji[m] is its rounded
+    # projection. Frames 0 and 4 of the bundled sample (GT relative pose): the two must pick the same
+    # pixel almost everywhere both match (measured 99.98 %; the LM stops within its 1e-6 tolerance,
+    # which can leave a point a rounding boundary away) and keep similar fractions (0.941 vs 0.935).
+    weights = MatchWeights(None, 1.5)
+    cfg = MatchingConfig()
+    fast, C_i, C_j = _pair(0, 4, with_K=True)
+    slow, _, _ = _pair(0, 4, with_K=False)
+    e_fast, f_fast = match_direction(0, 1, fast, C_i, C_j, weights, cfg)
+    e_slow, f_slow = match_direction(0, 1, slow, C_i, C_j, weights, cfg)
+    assert f_fast > 0.9 and abs(f_fast - f_slow) < 0.02
+    a = dict(zip(e_fast.pix_j.tolist(), e_fast.pix_i.tolist()))
+    b = dict(zip(e_slow.pix_j.tolist(), e_slow.pix_i.tolist()))
+    common = a.keys() & b.keys()
+    assert len(common) > 0.9 * len(b)
+    assert np.mean([a[m] == b[m] for m in common]) > 0.999
