@@ -86,7 +86,8 @@ def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canon
     if stride > 1:
         keep &= grid_mask(H, W, stride, keep.device)
     m = torch.nonzero(keep)[:, 0]  # one host sync per direction: edges are built once per keyframe
-    edge = DirectedEdge(i, j, m, n[m], Q[m].float())
+    # Stored narrow (10 bytes per correspondence): pixel indices fit int32, Q needs no more than fp16.
+    edge = DirectedEdge(i, j, m.to(torch.int32), n[m].to(torch.int32), Q[m].to(torch.float16))
     return edge, float(fraction)
 
 

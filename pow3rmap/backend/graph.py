@@ -7,8 +7,9 @@ keyframe j, the pixel n of keyframe i that matched it and the calibrated confide
     residual(m) = [Π(ŷ_n) − Π(T_ij · x̂_m);  log z(ŷ_n) − log z(T_ij · x̂_m)],   T_ij = T_WCi⁻¹ · T_WCj
 
 where x̂ and ŷ are the keyframes' (anchored) ray-constrained pointmaps. Only correspondences that
-passed matching and the Q gate are kept (compacted), so memory is what the matches need: 20 bytes
-per correspondence (two int64 pixels and a float32 Q), no fixed per-keyframe buffer.
+passed matching and the Q gate are kept (compacted), so memory is what the matches need: 10 bytes
+per correspondence (two int32 pixels and a float16 Q, as `edges.match_direction` stores them), no
+fixed per-keyframe buffer.
 """
 
 from __future__ import annotations
@@ -31,9 +32,9 @@ class DirectedEdge:
 
     Attributes:
         i, j: keyframe indices (measurement side i, moved side j).
-        pix_j: (L,) int64 pixels m of keyframe j (n = v·W + u convention).
-        pix_i: (L,) int64 matched pixels n of keyframe i.
-        q: (L,) float32 calibrated confidence Q_mn (> the gate), frozen at creation.
+        pix_j: (L,) integer pixels m of keyframe j (n = v·W + u convention; int32 as built by the backend).
+        pix_i: (L,) integer matched pixels n of keyframe i.
+        q: (L,) floating calibrated confidence Q_mn (> the gate), frozen at creation (float16 as built).
     """
 
     i: int
