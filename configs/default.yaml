@@ -76,6 +76,21 @@ oracle:
   outlier_distance: 0.5
   hole_fraction: 0.0
   seed: 0
+hybrid:
+  enabled: false
+  every: 2
+  iterations:
+  - 6
+  - 4
+  - 3
+  huber: 0.02
+  gate: 0.1
+  depth_max: 6.0
+  normal_filter: 5
+  normal_sigma: 0.05
+  max_cost_rise: 0.05
+  cost_floor: 0.0001
+  min_inlier_fraction: 0.3
 backend:
   enabled: true
   mode: single

@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--overwrite", action="store_true", help="replace a previous run in --out")
     run.add_argument("--model", choices=MODELS, help="front end (default from config: sensor)")
     run.add_argument("--checkpoint", metavar="PTH", help="Pow3R checkpoint for --model pow3r")
+    run.add_argument("--mode", choices=("default", "hybrid"),
+                     help="hybrid = alternate frames tracked by ICP instead of a network pass (paper Sec. III-G)")
     _add_config_args(run)
     run.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
     run.add_argument("--max-frames", type=int, metavar="N", help="stop after N processed frames")
@@ -199,6 +201,7 @@ def _resolve_config(args: argparse.Namespace):
         "model.name": getattr(args, "model", None),
         "model.checkpoint": getattr(args, "checkpoint", None) or os.environ.get("POW3RMAP_CHECKPOINT"),
         "runtime.device": getattr(args, "device", None),
+        "hybrid.enabled": None if getattr(args, "mode", None) is None else args.mode == "hybrid",
     }
     return load_config(args.config, args.set, flags)
 

@@ -110,6 +110,39 @@ class IcpConfig:
 
 
 @dataclass(frozen=True)
+class HybridConfig:
+    """The hybrid variant (paper Sec. III-G): every ``every``-th processed frame is tracked by point-to-plane
+    ICP of its sensor depth against the current keyframe's canonical pointmap instead of a network pass.
+    Defaults are the paper's ICP settings."""
+
+    enabled: bool = _doc("Track alternate frames by ICP (two-view front ends only; CLI --mode hybrid).", default=False)
+    every: int = _doc("Every every-th processed frame is an ICP frame (2 = alternate frames).", default=2)
+    iterations: tuple[int, ...] = _doc("Gauss-Newton iterations per pyramid level, coarse to fine.", default=(6, 4, 3))
+    huber: float = _doc("Huber threshold on the point-to-plane distance (metres).", default=0.02)
+    gate: float = _doc("Associations whose depth differs by more than this are rejected (metres).", default=0.10)
+    depth_max: float = _doc("Sensor depth beyond this is ignored (metres).", default=6.0)
+    normal_filter: int = _doc("Bilateral kernel for the depth normals are computed from (pixels).", default=5)
+    normal_sigma: float = _doc("Range sigma of that bilateral filter (metres).", default=0.05)
+    max_cost_rise: float = _doc("Fall back to the network when the finest-level RMSE rises by more than this.",
+                                default=0.05)
+    cost_floor: float = _doc("Cost rises below this RMSE (metres) are rounding, not divergence.", default=1e-4)
+    min_inlier_fraction: float = _doc("Fall back to the network below this fraction of inlier pixels.", default=0.30)
+
+    def __post_init__(self) -> None:
+        if self.every < 2:
+            raise ConfigError(f"hybrid.every must be >= 2 (every-th frame by ICP), got {self.every}")
+        if not self.iterations or min(self.iterations) < 1:
+            raise ConfigError(f"hybrid.iterations must be a non-empty list of positive integers, got {self.iterations}")
+
+    def icp(self) -> IcpConfig:
+        """These settings as the ICP tracker's configuration."""
+        return IcpConfig(iterations=self.iterations, huber=self.huber, gate=self.gate, depth_max=self.depth_max,
+                         normal_filter=self.normal_filter, normal_sigma=self.normal_sigma,
+                         max_cost_rise=self.max_cost_rise, cost_floor=self.cost_floor,
+                         min_inlier_fraction=self.min_inlier_fraction)
+
+
+@dataclass(frozen=True)
 class SitesConfig:
     """Where sensor depth enters the estimator (paper Sec. III-B); each site is an ablation switch."""
 
@@ -351,10 +384,17 @@ class Config:
     map: MapConfig = field(default_factory=MapConfig)
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
+    hybrid: HybridConfig = field(default_factory=HybridConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     reloc: RelocConfig = field(default_factory=RelocConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    def __post_init__(self) -> None:
+        # Rules across sections: rejected at start, with the reason.
+        if self.hybrid.enabled and self.model.name == "sensor":
+            raise ConfigError("hybrid mode alternates network passes with ICP frames; the sensor model has no "
+                              "network (use --model pow3r or oracle, or drop --mode hybrid)")
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (YAML/JSON serialisable)."""
@@ -408,6 +448,19 @@ def load_config(
     return _build(_deep_merge(_deep_merge(tree, set_tree), flag_tree), "command line")
 
 
+# Keys naming files: a relative path inside a configuration file is relative to that file (as base:
+# is), so presets can point at each other wherever the command is run from.
+_FILE_KEYS = (("data", "calib"), ("model", "checkpoint"), ("backend", "confidence_map"), ("retrieval", "codebook"))
+
+
+def _resolve_file_paths(tree: dict[str, Any], path: Path) -> None:
+    for section, key in _FILE_KEYS:
+        values = tree.get(section)
+        if isinstance(values, dict) and isinstance(values.get(key), str) and values[key]:
+            if not Path(values[key]).expanduser().is_absolute():
+                values[key] = str((path.parent / values[key]).resolve())
+
+
 def _load_yaml_chain(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
     resolved = path.resolve()
     if resolved in seen:
@@ -422,6 +475,7 @@ def _load_yaml_chain(path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
         raise ConfigError(f"not valid YAML ({getattr(exc, 'problem', exc)})", path) from None
     if not isinstance(tree, dict):
         raise ConfigError("a configuration file must hold a mapping of sections", path)
+    _resolve_file_paths(tree, path)
     base = tree.pop("base", None)
     if base is None:
         return tree

@@ -34,6 +34,7 @@ from .mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
 from .models import Predictor, make_predictor
 from .retrieval import make_retrieval
 from .tracking.frontends import make_frontend
+from .tracking.hybrid import HybridIcp
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +62,7 @@ class StepResult:
         T_ref: (4, 4) float64 Sim(3) pose relative to that keyframe (T_WC = T_WC[reference] · T_ref).
         tracked_against: the keyframe the frame was tracked against (−1: not tracked).
         T_tracked: (4, 4) the tracker's pose relative to it (differs from T_ref for new keyframes).
+        by_icp: True for a hybrid-mode frame tracked by ICP instead of a network pass.
     """
 
     index: int
@@ -74,6 +76,7 @@ class StepResult:
     T_ref: np.ndarray = field(default_factory=lambda: np.eye(4))
     tracked_against: int = -1
     T_tracked: np.ndarray = field(default_factory=lambda: np.eye(4))
+    by_icp: bool = False  # a hybrid-mode ICP frame
 
     def pose_relative_to(self, keyframe: int) -> np.ndarray | None:
         """The pose relative to ``keyframe`` from tracking alone (no backend correction), or None."""
@@ -123,6 +126,8 @@ class Pipeline:
         self.retrieval = make_retrieval(cfg.retrieval, self.predictor, device) if needs_retrieval else None
         self.backend = (Backend(cfg, self.frontend, self.map, self.retrieval, device)
                         if cfg.backend.enabled else None)
+        self.hybrid = HybridIcp(cfg.hybrid, device) if cfg.hybrid.enabled else None
+        self.hybrid_counts = {"icp_frames": 0, "icp_fallbacks": 0, "network_frames": 0}
 
     # -- the paper's Fig. 2, one frame ---------------------------------------------------------
 
@@ -133,6 +138,12 @@ class Pipeline:
             return self._record(StepResult(frame.index, frame.timestamp, np.eye(4), INIT, True))
         keyframe = self.map.latest
         reference = len(self.map) - 1
+        if self.hybrid is not None:
+            if self.hybrid.due(len(self.results)):
+                result = self._icp_frame(frame, keyframe, reference)
+                if result is not None:
+                    return result
+            self.hybrid_counts["network_frames"] += 1
         with self.timer("predict"):
             prediction = self.frontend.predict(frame, keyframe)
         with self.timer("scale"):
@@ -181,11 +192,30 @@ class Pipeline:
     def summary(self) -> dict:
         """Backend and relocalisation counters for summary.json."""
         out = {"relocalisations": self.relocalisations}
+        if self.hybrid is not None:
+            out["hybrid"] = dict(self.hybrid_counts)
         if self.backend is not None:
             out["backend"] = self.backend.summary()
         return out
 
     # -- helpers --------------------------------------------------------------------------------
+
+    def _icp_frame(self, frame: Frame, keyframe: Keyframe, reference: int) -> StepResult | None:
+        """A hybrid ICP frame: tracked without the network, or None (fall back to a pass) when refused."""
+        with self.timer("icp"):
+            r = self.hybrid.track(frame, keyframe, self._initial_T_kf_f(keyframe))
+        if not r.ok:
+            self.hybrid_counts["icp_fallbacks"] += 1
+            log.debug("frame %d: hybrid ICP refused (%s); network pass instead", frame.index, r.reason)
+            return None
+        self.hybrid_counts["icp_frames"] += 1
+        self._consecutive_lost = 0
+        self._T_kf_prev = r.T_target_source
+        T_WC = self._keyframe_pose(reference) @ r.T_target_source
+        return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, False, r.inlier_fraction,
+                                       reference=reference, T_ref=r.T_target_source.copy(),
+                                       tracked_against=reference, T_tracked=r.T_target_source.copy(),
+                                       by_icp=True))
 
     def _track(self, prediction, keyframe: Keyframe):
         """Track from the motion prior; ICP, which converges only locally, gets a second try from the last
