@@ -85,7 +85,7 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
         _require_gt_everywhere(sequence)
     pipeline = Pipeline(cfg, device)
 
-    skipped, interrupted = 0, False
+    skipped, interrupted, crash = 0, False, None
     progress = _progress(len(sequence), show_progress)
     t0 = time.perf_counter()
     try:
@@ -98,12 +98,18 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: writing the %d frames processed so far", len(pipeline.results))
+    except Exception as exc:  # noqa: BLE001 - kept, written down with the outputs, then raised again below
+        interrupted, crash = True, exc
+        log.error("run stopped by %s: %s; writing the %d frames processed so far", type(exc).__name__, exc,
+                  len(pipeline.results))
     finally:
         if progress is not None:
             progress.close()
         pipeline.finish()  # a background solve completes: the written poses are final
     wall_s = time.perf_counter() - t0
     if not pipeline.results:
+        if crash is not None:
+            raise crash
         raise DatasetError("no frame of the sequence has valid depth; nothing to map", seq_path)
 
     summary = {
@@ -124,7 +130,11 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
         "image_size": list(sequence.out_shape),
         **pipeline.summary(),
     }
+    if crash is not None:
+        summary["error"] = f"{type(crash).__name__}: {crash}"
     write_outputs(out_dir, cfg, pipeline, summary)
+    if crash is not None:
+        raise crash  # the outputs of the frames before it are in place
     print(f"pow3rmap: {summary['frames']} frames, {summary['keyframes']} keyframes, "
           f"{summary['lost_frames']} lost, {summary['fps']:.1f} FPS; outputs in {out_dir}")
     return 130 if interrupted else 0

@@ -145,3 +145,28 @@ def test_ctrl_c_keeps_what_was_processed(tmp_path, monkeypatch):
     assert len(read_tum(out / "trajectory.txt")) == 5
     for name in OUTPUTS:
         assert (out / name).is_file(), name
+
+
+def test_a_crash_after_some_frames_keeps_them_and_still_surfaces(tmp_path, monkeypatch):
+    # A bug at frame 7 (here a planted RuntimeError): the seven frames before it are written, the run is
+    # marked interrupted with the error, and the exception still reaches the caller (it is a bug, not
+    # bad input, so it must not be swallowed).
+    from pow3rmap.pipeline import Pipeline
+
+    real_step = Pipeline.step
+
+    def step(self, frame):
+        if frame.index == 7:
+            raise RuntimeError("planted failure")
+        return real_step(self, frame)
+
+    monkeypatch.setattr(Pipeline, "step", step)
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError, match="planted failure"):
+        main(["-q", "run", str(SAMPLE), "--out", str(out)])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["frames"] == 7
+    assert summary["error"] == "RuntimeError: planted failure"
+    assert len(read_tum(out / "trajectory.txt")) == 7
+    for name in OUTPUTS:
+        assert (out / name).is_file(), name
