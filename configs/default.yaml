@@ -7,6 +7,7 @@ data:
   max_frames: null
   long_side: 512
   multiple: 16
+  colour_calib: null
 model:
   name: sensor
   checkpoint: null

@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device (default auto)")
     run.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
     run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
+    run.add_argument("--colour-calib", metavar="YAML",
+                     help="colour camera calibration for unregistered colour (7-Scenes): resampled into the depth camera")
     run.set_defaults(handler=_cmd_run)
 
     ev = sub.add_parser("eval", parents=[common], help="evaluate trajectories", description="Evaluation tools.")
@@ -198,6 +200,7 @@ def _resolve_config(args: argparse.Namespace):
         "data.max_frames": getattr(args, "max_frames", None),
         "data.format": getattr(args, "format", None),
         "data.calib": getattr(args, "calib", None),
+        "data.colour_calib": getattr(args, "colour_calib", None),
         "model.name": getattr(args, "model", None),
         "model.checkpoint": getattr(args, "checkpoint", None) or os.environ.get("POW3RMAP_CHECKPOINT"),
         "runtime.device": getattr(args, "device", None),

@@ -43,6 +43,11 @@ class DataConfig:
     max_frames: int | None = _doc("Stop after this many processed frames; null = all.", default=None)
     long_side: int = _doc("Network input: the image's long side is resized to this (pixels).", default=512)
     multiple: int = _doc("Network input: both sides are centre-cropped to a multiple of this (pixels).", default=16)
+    colour_calib: str | None = _doc(
+        "Colour camera calibration YAML (fx fy cx cy [distortion] translation [rotation]) for datasets whose colour "
+        "is not registered to depth (7-Scenes): colour is resampled into the depth camera through the depth image.",
+        default=None,
+    )
 
     def __post_init__(self) -> None:
         if self.stride < 1:
@@ -450,7 +455,7 @@ def load_config(
 
 # Keys naming files: a relative path inside a configuration file is relative to that file (as base:
 # is), so presets can point at each other wherever the command is run from.
-_FILE_KEYS = (("data", "calib"), ("model", "checkpoint"), ("backend", "confidence_map"), ("retrieval", "codebook"))
+_FILE_KEYS = (("data", "calib"), ("data", "colour_calib"), ("model", "checkpoint"), ("backend", "confidence_map"), ("retrieval", "codebook"))
 
 
 def _resolve_file_paths(tree: dict[str, Any], path: Path) -> None:

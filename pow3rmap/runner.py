@@ -80,7 +80,7 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
         torch.set_num_threads(cfg.runtime.threads)
     d = cfg.data
     sequence = open_sequence(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
-                             long_side=d.long_side, multiple=d.multiple)
+                             long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib)
     if cfg.model.name == "oracle":
         _require_gt_everywhere(sequence)
     pipeline = Pipeline(cfg, device)

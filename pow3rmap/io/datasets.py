@@ -74,6 +74,7 @@ from pow3rmap.errors import (
 )
 from pow3rmap.frames import Frame
 from pow3rmap.io.preprocess import Calibration, Resampler, load_calibration_yaml
+from pow3rmap.io.registration import ColourCalibration, load_colour_calibration, register_colour
 from pow3rmap.io.trajectory import read_open3d_log_matrices, read_tum
 
 logger = logging.getLogger(__name__)
@@ -724,8 +725,10 @@ class Sequence:
         calibration: Calibration,
         calibration_source: str,
         resampler: Resampler,
+        colour: ColourCalibration | None = None,
     ):
         self.path = root
+        self.colour = colour
         self.format = fmt
         self.calibration = calibration
         self.calibration_source = calibration_source
@@ -784,6 +787,8 @@ class Sequence:
         rgb = _read_rgb(files.rgb)
         depth = _read_depth(files.depth, self.calibration.depth_scale, self._layout.depth_invalid_value)
         _check_frame_sizes(files, rgb, depth, self.raw_shape)
+        if self.colour is not None:  # colour not registered to depth (7-Scenes): resample it into the depth camera
+            rgb = register_colour(rgb, depth, self.calibration.K(), self.colour)
         pose = None
         if self.gt_poses is not None and np.isfinite(self.gt_poses[position]).all():
             pose = self.gt_poses[position].copy()
@@ -836,6 +841,7 @@ def open_sequence(
     max_frames: int | None = None,
     long_side: int = 512,
     multiple: int = 16,
+    colour_calib: str | Path | None = None,
 ) -> Sequence:
     """Open a sequence folder for streaming.
 
@@ -846,6 +852,9 @@ def open_sequence(
         stride: keep every ``stride``-th frame (``Frame.index`` keeps the source position).
         max_frames: keep at most this many frames (after stride).
         long_side, multiple: network resolution, see `pow3rmap.io.preprocess.network_shape`.
+        colour_calib: colour camera calibration YAML for datasets whose colour is not registered to
+            depth (7-Scenes): each colour image is resampled into the depth camera through the depth
+            image before anything else (`pow3rmap.io.registration`); ``calib`` is then the depth camera's.
 
     Raises:
         ConfigError: stride < 1 or max_frames < 1.
@@ -876,6 +885,7 @@ def open_sequence(
         resampler = Resampler(width, height, calibration, long_side, multiple)
     except CalibrationError as error:
         raise CalibrationError(f"{error.rule} (calibration from {source})", path=first.rgb) from None
-    sequence = Sequence(root, fmt, layout, kept, calibration, source, resampler)
+    colour = load_colour_calibration(colour_calib) if colour_calib is not None else None
+    sequence = Sequence(root, fmt, layout, kept, calibration, source, resampler, colour)
     _ = sequence.gt_poses  # parse GT now too, so that a malformed GT file also fails early
     return sequence
