@@ -120,6 +120,7 @@ class Pipeline:
         self.timer = StageTimer()
         self.lost_frames = 0
         self.relocalisations = 0
+        self.map_points = 0  # keyframe and map-only pixels above map.conf_threshold (before voxel down-sampling)
         self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
         self._consecutive_lost = 0
         needs_retrieval = cfg.retrieval.enabled and (cfg.backend.enabled or cfg.reloc.enabled)
@@ -232,6 +233,10 @@ class Pipeline:
             return retry
         return track
 
+    def _confident_points(self, pointmap) -> int:
+        """Pixels above the map's confidence threshold (one host read per keyframe, for the progress bar)."""
+        return int((pointmap.C > self.cfg.map.conf_threshold).sum())
+
     def _keyframe_pose(self, k: int) -> np.ndarray:
         if self.backend is not None:
             return self.backend.pose(k)  # under the backend's lock: a solve may be writing poses
@@ -268,6 +273,7 @@ class Pipeline:
         with self.timer("map"):
             pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
             k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame))
+            self.map_points += self._confident_points(pointmap)
         self._T_kf_prev = np.eye(4)
         if self.backend is not None:
             with self.timer("backend"):
@@ -284,6 +290,7 @@ class Pipeline:
         if pointmap is not None:
             self.map.map_only.append(MapOnlyKeyframe(len(self.map) - 1, track.T_kf.copy(), frame.index,
                                                      frame.timestamp, frame.K.copy(), pointmap))
+            self.map_points += self._confident_points(pointmap)
 
     def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float) -> StepResult:
         self.lost_frames += 1

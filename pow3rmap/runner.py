@@ -94,7 +94,8 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
             skipped += state == "skipped"
             if progress is not None:
                 progress.update(1)
-                progress.set_postfix(kf=len(pipeline.map), lost=pipeline.lost_frames, state=state)
+                progress.set_postfix(kf=len(pipeline.map), pts=_short(pipeline.map_points), lost=pipeline.lost_frames,
+                                     state=state)
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: writing the %d frames processed so far", len(pipeline.results))
@@ -274,9 +275,15 @@ def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, 
     return 0
 
 
+def _short(n: int) -> str:
+    """1234567 -> '1.2M' (progress-bar width)."""
+    return f"{n / 1e6:.1f}M" if n >= 1e6 else f"{n / 1e3:.0f}k" if n >= 1e3 else str(n)
+
+
 def _progress(total: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="frame", dynamic_ncols=True, leave=False, disable=None)  # None: off when not a TTY
+    # tqdm's rate is the FPS; None: off when stderr is not a terminal.
+    return tqdm(total=total, unit="frame", dynamic_ncols=True, leave=False, disable=None)

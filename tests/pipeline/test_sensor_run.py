@@ -170,3 +170,22 @@ def test_a_crash_after_some_frames_keeps_them_and_still_surfaces(tmp_path, monke
     assert len(read_tum(out / "trajectory.txt")) == 7
     for name in OUTPUTS:
         assert (out / name).is_file(), name
+
+
+def test_the_progress_bar_counts_map_points():
+    # The count shown as pts: keyframe and map-only pixels above map.conf_threshold, kept as frames arrive.
+    import torch
+
+    from pow3rmap.config import load_config
+    from pow3rmap.io.datasets import open_sequence
+    from pow3rmap.pipeline import Pipeline
+    from pow3rmap.runner import _short
+
+    seq = open_sequence(SAMPLE, max_frames=12)
+    pipeline = Pipeline(load_config(), torch.device("cpu"))
+    for i in range(len(seq)):
+        pipeline.step(seq[i])
+    expected = sum(int((k.pointmap.C > 0.5).sum()) for k in pipeline.map) + sum(
+        int((m.pointmap.C > 0.5).sum()) for m in pipeline.map.map_only)
+    assert pipeline.map_points == expected > 100_000  # one 512×384 keyframe is ~196k pixels
+    assert (_short(950), _short(196_608), _short(2_400_000)) == ("950", "197k", "2.4M")
