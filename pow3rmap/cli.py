@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device (default auto)")
     run.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
     run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
+    run.add_argument("--record", metavar="FILE.rrd",
+                     help="write a rerun recording of the run (open with `rerun FILE.rrd`; extra: viewer)")
     run.add_argument("--colour-calib", metavar="YAML",
                      help="colour camera calibration for unregistered colour (7-Scenes): resampled into the depth camera")
     run.set_defaults(handler=_cmd_run)
@@ -95,6 +97,18 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh (.ply/.obj); "
                      "settings in the tsdf config section")
     exp.set_defaults(handler=_cmd_export)
+
+    view = sub.add_parser(
+        "view",
+        parents=[common],
+        help="a rerun recording of a finished run",
+        description="Write a rerun recording (.rrd) of a finished run's map and trajectory, to inspect it "
+        "without a display server on this machine (`rerun FILE.rrd` anywhere; optional extra: viewer).",
+    )
+    view.add_argument("run_dir", metavar="RUN_DIR", help="output folder of `pow3rmap run`")
+    view.add_argument("--out", required=True, metavar="FILE.rrd", help="recording to write")
+    view.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C (0.5)")
+    view.set_defaults(handler=_cmd_view)
 
     geo = ev_sub.add_parser(
         "geometry",
@@ -220,7 +234,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .runner import run_command
 
     cfg = _resolve_config(args)
-    return run_command(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite)
+    return run_command(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite,
+                       record=args.record)
 
 
 def _cmd_fit_codebook(args: argparse.Namespace) -> int:
@@ -233,6 +248,14 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from .runner import export_command
 
     return export_command(args.run_dir, args.pcd, args.conf_threshold, args.voxel, args.mesh)
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from .viewer.recording import record_finished_run
+
+    n = record_finished_run(args.run_dir, args.out, args.conf_threshold)
+    print(f"pow3rmap: {n} map points and the trajectory recorded to {args.out}")
+    return 0
 
 
 def _cmd_eval_traj(args: argparse.Namespace) -> int:

@@ -64,7 +64,8 @@ def _existing_parent(path: Path) -> Path:
     return path
 
 
-def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool = False) -> int:
+def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool = False,
+                record: str | None = None) -> int:
     """Run SLAM on ``seq`` (default: the bundled sample) and write the outputs to ``out``."""
     import torch
 
@@ -84,6 +85,11 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
     if cfg.model.name == "oracle":
         _require_gt_everywhere(sequence)
     pipeline = Pipeline(cfg, device)
+    recording = None
+    if record is not None:
+        from .viewer.recording import RunRecording
+
+        recording = RunRecording(record, cfg.map.conf_threshold)
 
     skipped, interrupted, crash = 0, False, None
     progress = _progress(len(sequence), show_progress)
@@ -92,6 +98,8 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
         for i in range(len(sequence)):
             state = _step_one(sequence, i, pipeline)
             skipped += state == "skipped"
+            if recording is not None and state != "skipped":
+                recording.on_step(pipeline, pipeline.results[-1])
             if progress is not None:
                 progress.update(1)
                 progress.set_postfix(kf=len(pipeline.map), pts=_short(pipeline.map_points), lost=pipeline.lost_frames,
@@ -133,6 +141,8 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
     }
     if crash is not None:
         summary["error"] = f"{type(crash).__name__}: {crash}"
+    if recording is not None:
+        recording.finish(pipeline)
     write_outputs(out_dir, cfg, pipeline, summary)
     if crash is not None:
         raise crash  # the outputs of the frames before it are in place

@@ -1,0 +1,1 @@
+"""Watching and inspecting runs without a display server: rerun recordings (optional extra ``viewer``)."""
