@@ -80,6 +80,8 @@ oracle:
 hybrid:
   enabled: false
   every: 2
+  kernel: torch
+  normal_angle_deg: 30.0
   iterations:
   - 6
   - 4

@@ -122,6 +122,13 @@ class HybridConfig:
 
     enabled: bool = _doc("Track alternate frames by ICP (two-view front ends only; CLI --mode hybrid).", default=False)
     every: int = _doc("Every every-th processed frame is an ICP frame (2 = alternate frames).", default=2)
+    kernel: Literal["torch", "open3d"] = _doc(
+        "torch = pow3rmap's point-to-plane ICP with the paper's rules (normals away from depth steps > 5 %, "
+        "normal-angle gate); open3d = Open3D's odometry kernel (faster on a CPU, no normal-angle gate).",
+        default="torch",
+    )
+    normal_angle_deg: float = _doc("Correspondences whose normals differ by more than this are rejected (degrees; "
+                                   "torch kernel only).", default=30.0)
     iterations: tuple[int, ...] = _doc("Gauss-Newton iterations per pyramid level, coarse to fine.", default=(6, 4, 3))
     huber: float = _doc("Huber threshold on the point-to-plane distance (metres).", default=0.02)
     gate: float = _doc("Associations whose depth differs by more than this are rejected (metres).", default=0.10)

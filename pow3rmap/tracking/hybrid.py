@@ -7,13 +7,15 @@ keyframe's camera, so the frame inherits the keyframe's Sim(3) scale. A result t
 whose finest-level cost rises, or with too few inliers is refused and the frame takes a network pass
 after all. ICP frames never become keyframes, never reach the backend and never add points.
 
-Normals come from Open3D's vertex-map cross products (neighbouring pixels, invalid at holes and
-borders) of a bilateral-smoothed depth; the kernel has no normal-angle gate, so the paper's 30° test
-is not applied (README).
+Two kernels (``hybrid.kernel``): ``torch`` (default), `torch_icp.icp_point_to_plane` with the paper's
+rules (central-difference normals away from borders, holes and depth steps > 5 %; 10 cm and 30°
+gates); ``open3d``, Open3D's odometry kernel on bilateral-smoothed normals, faster on a CPU but with
+no normal-angle gate.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 
@@ -21,7 +23,8 @@ from ..config import HybridConfig
 from ..device import open3d_device
 from ..frames import Frame
 from ..mapping.keyframes import Keyframe
-from .icp import DepthPyramid, IcpResult, ProjectiveIcp
+from .icp import IcpResult, ProjectiveIcp
+from .torch_icp import icp_point_to_plane, vertex_pyramid
 
 
 class HybridIcp:
@@ -29,8 +32,9 @@ class HybridIcp:
 
     def __init__(self, cfg: HybridConfig, device: torch.device):
         self.cfg = cfg
-        self.icp = ProjectiveIcp(cfg.icp(), open3d_device(device))
-        self._target: DepthPyramid | None = None
+        self.device = device
+        self.icp = ProjectiveIcp(cfg.icp(), open3d_device(device)) if cfg.kernel == "open3d" else None
+        self._target = None
         self._target_of = None  # the Pointmap object the cached pyramid was built from
 
     def due(self, processed: int) -> bool:
@@ -42,7 +46,23 @@ class HybridIcp:
         pm = keyframe.pointmap
         if self._target_of is not pm:  # fusion replaced the canonical pointmap: rebuild the target
             z = pm.X[..., 2]
-            depth = torch.where((pm.C > 0) & torch.isfinite(z) & (z > 0), z, torch.zeros_like(z))
-            self._target = self.icp.pyramid(depth.float().cpu().numpy(), keyframe.K)
+            depth = torch.where((pm.C > 0) & torch.isfinite(z) & (z > 0), z, torch.zeros_like(z)).float()
+            self._target = self._pyramid(depth, keyframe.K)
             self._target_of = pm
-        return self.icp.align(self.icp.pyramid(frame.depth, frame.K), self._target, T_init)
+        source = self._pyramid(torch.from_numpy(frame.depth), frame.K)
+        if self.icp is not None:
+            return self.icp.align(source, self._target, T_init)
+        c = self.cfg
+        return icp_point_to_plane(source, self._target, T_init, c.iterations, c.huber, c.gate, c.normal_angle_deg,
+                                  c.max_cost_rise, c.cost_floor, c.min_inlier_fraction)
+
+    def _pyramid(self, depth: torch.Tensor, K: np.ndarray):
+        if self.icp is not None:
+            return self.icp.pyramid(depth.cpu().numpy(), K)
+        smooth = None
+        if self.cfg.normal_filter > 0:  # normals from bilateral-smoothed depth, as the sensor front end
+            d = depth.float().cpu().numpy()
+            smooth = torch.from_numpy(cv2.bilateralFilter(d, self.cfg.normal_filter, self.cfg.normal_sigma,
+                                                          self.cfg.normal_filter / 2.0 + 0.5)).to(self.device)
+        return vertex_pyramid(depth.to(self.device), torch.as_tensor(K, device=self.device), len(self.cfg.iterations),
+                              self.cfg.depth_max, normal_depth=smooth)

@@ -51,8 +51,8 @@ def test_alternate_frames_are_tracked_by_icp_and_never_become_keyframes():
     gt = read_tum(TUM / "groundtruth.txt")
     # Keyframes come from exact passes: Sim3 ATE measured 0.10 mm (bound 3 mm as for the default mode).
     assert ape(gt, _trajectory(pipeline, keyframes_only=True), align="sim3", max_diff=0.02).rmse < 0.003
-    # Every frame, SE3: the ICP frames' error on Kinect depth with the paper's settings (measured 2.0 cm;
-    # the sensor front end with these settings measured 2.8 cm on this sequence).
+    # Every frame, SE3: the ICP frames' error on Kinect depth with the paper's settings (measured 2.05 cm
+    # with the torch kernel, 1.97 cm with Open3D's; the sensor front end with these settings: 2.8 cm).
     assert ape(gt, _trajectory(pipeline), align="se3", max_diff=0.02).rmse < 0.03
 
 
@@ -60,7 +60,7 @@ def test_alternate_frames_are_tracked_by_icp_and_never_become_keyframes():
 def test_refused_icp_frames_fall_back_to_the_network_and_change_nothing():
     # An inlier floor above 100 % refuses every ICP result: each due frame takes its network pass, and
     # the run is then the default mode's, pose for pose.
-    hybrid = _run("hybrid.enabled=true", "hybrid.min_inlier_fraction=1.01")
+    hybrid = _run("hybrid.enabled=true", "hybrid.min_inlier_fraction=1.01", "hybrid.kernel=open3d")  # faster
     assert hybrid.summary()["hybrid"] == {"icp_frames": 0, "icp_fallbacks": 14, "network_frames": 29}
     default = _run()
     assert np.array_equal(np.stack(hybrid.poses()), np.stack(default.poses()))
