@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from pathlib import Path
 import os
 import sys
 from typing import Sequence
@@ -109,6 +110,19 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--out", required=True, metavar="FILE.rrd", help="recording to write")
     view.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C (0.5)")
     view.set_defaults(handler=_cmd_view)
+
+    panel = ev_sub.add_parser(
+        "panel",
+        parents=[common],
+        help="run a panel of sequences and write the paper's tables",
+        description="Run every sequence of PANEL.yaml (skipping finished ones unless --force), evaluate "
+        "keyframe and all-frame ATE, completion, Chamfer, FPS, and write results.csv, results.json and results.md.",
+    )
+    panel.add_argument("panel", metavar="PANEL.yaml", help="panel file (format in pow3rmap/eval/panel.py)")
+    panel.add_argument("--out", required=True, metavar="DIR", help="results and runs go here")
+    panel.add_argument("--jobs", type=int, default=1, metavar="N", help="sequences run at once (local pool)")
+    panel.add_argument("--force", action="store_true", help="re-run sequences that already have results")
+    panel.set_defaults(handler=_cmd_eval_panel)
 
     geo = ev_sub.add_parser(
         "geometry",
@@ -248,6 +262,15 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from .runner import export_command
 
     return export_command(args.run_dir, args.pcd, args.conf_threshold, args.voxel, args.mesh)
+
+
+def _cmd_eval_panel(args: argparse.Namespace) -> int:
+    from .eval.panel import run_panel
+
+    results = run_panel(args.panel, args.out, jobs=args.jobs, force=args.force)
+    failed = sum(r.status == "failed" for r in results)
+    print(f"pow3rmap: {len(results)} sequences, {failed} failed; tables in {Path(args.out) / 'results.md'}")
+    return 0
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
