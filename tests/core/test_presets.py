@@ -27,8 +27,8 @@ ROWS = {
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.rglob("*.yaml")), ids=lambda p: str(p.relative_to(CONFIGS)))
 def test_every_preset_loads(path):
-    if path.parent.name == "calib":
-        return  # calibration files, not configurations
+    if path.parent.name in ("calib", "panels"):
+        return  # calibration and panel files, not configurations (panels are checked in tests/eval)
     load_config(path)
 
 
