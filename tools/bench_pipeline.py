@@ -20,18 +20,14 @@ import statistics
 import sys
 from pathlib import Path
 
-import numpy as np
-
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
 sys.path.insert(0, str(HERE))
 
-from bench_sensor import ate, run_open3d_slam, run_pow3rmap  # noqa: E402
+from bench_sensor import ate, load_frames, run_open3d_slam, run_pow3rmap  # noqa: E402
 
 from pow3rmap.config import load_config  # noqa: E402
 from pow3rmap.device import resolve_device  # noqa: E402
-from pow3rmap.io.datasets import open_sequence  # noqa: E402
-from pow3rmap.io.trajectory import Trajectory, read_trajectory  # noqa: E402
 
 
 def main() -> int:
@@ -56,16 +52,8 @@ def main() -> int:
                                               flags=flags),
         "sensor": load_config(overrides=[*args.set, "model.name=sensor"], flags=flags),
     }
-    cfg = modes["sensor"]
     device = resolve_device(args.device)
-    seq = open_sequence(args.seq, format=cfg.data.format, calib=cfg.data.calib, stride=cfg.data.stride,
-                        max_frames=cfg.data.max_frames)
-    frames = [seq[i] for i in range(len(seq))]
-    stamps = np.array([f.timestamp for f in frames])
-    gt = read_trajectory(args.gt) if args.gt else None
-    if gt is None and seq.has_gt:
-        ok = np.all(np.isfinite(seq.gt_poses.reshape(len(seq), -1)), axis=1)
-        gt = Trajectory.from_matrices(stamps[ok], seq.gt_poses[ok])
+    seq, frames, stamps, gt = load_frames(args.seq, modes["sensor"], args.gt)
 
     rows = {}
     for name, mode_cfg in modes.items():

@@ -43,10 +43,11 @@ def run_pow3rmap(frames, cfg, device):
     pipeline.finish()
     # Final poses: every frame recomposed from its keyframe after the backend's corrections, rigid part.
     poses = rigid_part(pipeline.poses())
-    backend = pipeline.summary().get("backend", {})
+    summary = pipeline.summary()
+    backend = summary.get("backend", {})
     return poses, times, {"keyframes": len(pipeline.map), "lost": pipeline.lost_frames,
                           "solves": backend.get("solves", 0), "loop_edges": backend.get("loop_edges", 0),
-                          "icp_frames": pipeline.summary().get("hybrid", {}).get("icp_frames", 0)}
+                          "icp_frames": summary.get("hybrid", {}).get("icp_frames", 0)}
 
 
 def run_open3d_slam(frames, device, voxel_size=3.0 / 512, depth_max=3.0, depth_min=0.1, odometry_thr=0.07):
@@ -85,6 +86,19 @@ def ate(gt: Trajectory | None, stamps, poses):
     return {align: ape(gt, est, align=align, max_diff=0.02).rmse for align in ("sim3", "se3")}
 
 
+def load_frames(path: str, cfg, gt_path: str | None):
+    """The sequence, its frames read once before timing, their stamps, and the GT (``gt_path`` or its own)."""
+    seq = open_sequence(path, format=cfg.data.format, calib=cfg.data.calib, stride=cfg.data.stride,
+                        max_frames=cfg.data.max_frames)
+    frames = [seq[i] for i in range(len(seq))]
+    stamps = np.array([f.timestamp for f in frames])
+    gt = read_trajectory(gt_path) if gt_path else None
+    if gt is None and seq.has_gt:
+        ok = np.all(np.isfinite(seq.gt_poses.reshape(len(seq), -1)), axis=1)
+        gt = Trajectory.from_matrices(stamps[ok], seq.gt_poses[ok])
+    return seq, frames, stamps, gt
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("seq")
@@ -101,14 +115,7 @@ def main() -> int:
     cfg = load_config(overrides=args.set, flags={"data.stride": args.stride, "data.max_frames": args.max_frames,
                                                  "data.calib": args.calib, "data.format": args.format})
     device = resolve_device(args.device)
-    seq = open_sequence(args.seq, format=cfg.data.format, calib=cfg.data.calib, stride=cfg.data.stride,
-                        max_frames=cfg.data.max_frames)
-    frames = [seq[i] for i in range(len(seq))]
-    stamps = np.array([f.timestamp for f in frames])
-    gt = read_trajectory(args.gt) if args.gt else None
-    if gt is None and seq.has_gt:
-        ok = np.all(np.isfinite(seq.gt_poses.reshape(len(seq), -1)), axis=1)
-        gt = Trajectory.from_matrices(stamps[ok], seq.gt_poses[ok])
+    seq, frames, stamps, gt = load_frames(args.seq, cfg, args.gt)
 
     # Warm-up both (first-call allocations, lazy imports), then measure in the same process.
     run_pow3rmap(frames[:2], cfg, device)

@@ -32,6 +32,7 @@ import torch
 
 from ..config import Config
 from ..frames import Frame
+from ..geometry.camera import backproject_depth
 from ..geometry.lie import Sim3
 from ..mapping.keyframes import Keyframe, KeyframeMap
 from ..models.base import Pointmap
@@ -154,7 +155,8 @@ class Backend:
         probe.T_WC = first.T_WC @ T_first_new
         edges = []
         for c, _score in hits:
-            cand = self._candidate(c, n, RELOC, extra={n: probe}, features_j=features)
+            known = T_first_new if c == hits[0][0] else None  # the first candidate's pose is already known
+            cand = self._candidate(c, n, RELOC, extra={n: probe}, features_j=features, T_ck=known)
             ok = cand.edge is not None and cand.fraction >= self.cfg.reloc.min_match_fraction
             if ok:
                 edges.append(cand.edge)
@@ -243,12 +245,14 @@ class Backend:
                                      kf_i.pointmap.C, self.weights, self.cfg.matching, stride)
         return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd))
 
-    def _candidate(self, c: int, k: int, kind: str, extra: dict | None = None, features_j=None) -> _Candidate:
-        """A retrieved keyframe c for keyframe (or probe) k: relative pose if the front end needs one, then
-        the edge and its match fraction."""
+    def _candidate(self, c: int, k: int, kind: str, extra: dict | None = None, features_j=None,
+                   T_ck: np.ndarray | None = None) -> _Candidate:
+        """A retrieved keyframe c for keyframe (or probe) k: relative pose if the front end needs one (``T_ck``
+        when the caller has it already), then the edge and its match fraction."""
         kf_c, kf_k = self._keyframe(c, extra), self._keyframe(k, extra)
         if self.frontend.needs_initial_pose:
-            T_ck = self._relative_pose(kf_c, kf_k, c, features_j)
+            if T_ck is None:
+                T_ck = self._relative_pose(kf_c, kf_k, c, features_j)
             if T_ck is None:
                 return _Candidate(None, 0.0)
             # Matching starts from T_ck: pose k (a copy) as if it were there, c unchanged.
@@ -338,6 +342,5 @@ def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device)
     first = keyframes[0]
     H, W = first.pointmap.C.shape
     K = torch.as_tensor(first.K, dtype=torch.float64)
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
-    rays = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3) @ torch.linalg.inv(K).T
+    rays = backproject_depth(torch.ones(H, W, dtype=torch.float64), K).reshape(-1, 3)  # K⁻¹·[u, v, 1]
     return KeyframeData(torch.stack(depths), torch.stack(confs), rays.float().to(device), K.float().to(device), H, W)

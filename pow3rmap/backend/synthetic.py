@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..geometry.camera import backproject_depth
 from ..geometry.lie import Sim3
 from .graph import DirectedEdge
 from .solver import KeyframeData
@@ -41,9 +42,7 @@ def intrinsics(H: int, W: int) -> Tensor:
 
 def pixel_rays(H: int, W: int, K: Tensor) -> Tensor:
     """(H·W, 3) K⁻¹·[u, v, 1] in float64, row-major pixels."""
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
-    pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)
-    return pix @ torch.linalg.inv(K).T
+    return backproject_depth(torch.ones(H, W, dtype=torch.float64), K).reshape(-1, 3)
 
 
 def trajectory(N: int, radius: float = 1.0, seed: int = 0) -> Tensor:

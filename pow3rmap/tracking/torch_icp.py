@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..geometry.camera import backproject_depth
 from ..geometry.lie import SE3
 from .icp import IcpResult
 
@@ -64,19 +65,12 @@ def vertex_pyramid(depth: Tensor, K: Tensor, levels: int, depth_max: float,
             K = K.clone()
             K[:2] = K[:2] / 2.0
             K[2, 2] = 1.0
-        V = _backproject(z, K)
+        V = backproject_depth(z, K)
         vertices.append(V)
-        normals.append(_normals(_backproject(zn, K) if normal_depth is not None else V, zn))
+        normals.append(_normals(backproject_depth(zn, K) if normal_depth is not None else V, zn))
         Ks.append(K)
         counts.append((z > 0).sum())
     return VertexPyramid(vertices, normals, Ks, counts)
-
-
-def _backproject(z: Tensor, K: Tensor) -> Tensor:
-    H, W = z.shape
-    v, u = torch.meshgrid(torch.arange(H, device=z.device, dtype=z.dtype),
-                          torch.arange(W, device=z.device, dtype=z.dtype), indexing="ij")
-    return torch.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
 
 
 def _normals(V: Tensor, z: Tensor) -> Tensor:

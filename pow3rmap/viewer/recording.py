@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
+from ..mapping.tsdf import rigid_pose_and_scale
 
 # Points per keyframe in the recording (a regular subsample of its confident pixels): enough to see the
 # map, small enough that a long run's recording stays a few hundred MB.
@@ -28,12 +29,6 @@ def _rerun():
     except ImportError:
         raise ConfigError("recording needs the rerun SDK: pip install \"pow3rmap[viewer]\" (or rerun-sdk)") from None
     return rr
-
-
-def _rigid(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(R, t) of a (4, 4) Sim(3) matrix [[sR, t], [0, 1]]."""
-    sR = T[:3, :3]
-    return sR / np.cbrt(np.linalg.det(sR)), T[:3, 3]
 
 
 def _subsample(points: np.ndarray, colours: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -57,12 +52,12 @@ class RunRecording:
     def on_step(self, pipeline, result) -> None:
         rr, rec = self.rr, self.rec
         rec.set_time("frame", sequence=int(result.index))
-        R, t = _rigid(result.T_WC)
-        rec.log("world/camera", rr.Transform3D(translation=t, mat3x3=R))
+        rigid, _ = rigid_pose_and_scale(result.T_WC)
+        rec.log("world/camera", rr.Transform3D(translation=rigid[:3, 3], mat3x3=rigid[:3, :3]))
         K = pipeline.map.keyframes[-1].K
         H, W = pipeline.map.keyframes[-1].pointmap.C.shape
         rec.log("world/camera/image", rr.Pinhole(image_from_camera=K, width=W, height=H))
-        self._path.append(t)
+        self._path.append(rigid[:3, 3])
         rec.log("world/path", rr.LineStrips3D([np.stack(self._path)], colors=[(255, 160, 0)]))
         while self._keyframes_logged < len(pipeline.map):
             k = self._keyframes_logged
