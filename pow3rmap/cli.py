@@ -122,6 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     panel.add_argument("--out", required=True, metavar="DIR", help="results and runs go here")
     panel.add_argument("--jobs", type=int, default=1, metavar="N", help="sequences run at once (local pool)")
     panel.add_argument("--force", action="store_true", help="re-run sequences that already have results")
+    panel.add_argument("--root", metavar="DIR", help="folder the sequence paths are relative to (overrides the panel's root)")
+    panel.add_argument("--only", metavar="NAME[,NAME]", help="run only these sequences of the panel")
+    panel.add_argument("--ray", metavar="ADDRESS",
+                       help="run on this Ray cluster, one GPU per sequence (host:port, auto; optional extra: ray)")
     panel.set_defaults(handler=_cmd_eval_panel)
 
     geo = ev_sub.add_parser(
@@ -267,7 +271,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_eval_panel(args: argparse.Namespace) -> int:
     from .eval.panel import run_panel
 
-    results = run_panel(args.panel, args.out, jobs=args.jobs, force=args.force)
+    if args.jobs < 1:
+        raise Pow3rmapError("--jobs must be >= 1")
+    if args.ray is not None and args.jobs != 1:
+        raise Pow3rmapError("--jobs is for the local pool; with --ray the cluster's GPUs set how many run at once")
+    only = [n.strip() for n in args.only.split(",") if n.strip()] if args.only is not None else None
+    results = run_panel(args.panel, args.out, jobs=args.jobs, force=args.force, ray_address=args.ray,
+                        root=args.root, only=only, show_progress=not args.quiet)
     failed = sum(r.status == "failed" for r in results)
     print(f"pow3rmap: {len(results)} sequences, {failed} failed; tables in {Path(args.out) / 'results.md'}")
     return 0

@@ -1,22 +1,26 @@
-# The paper's 7-Scenes panel (7 scenes, seq-01), every 2nd frame; add set: [data.colour_calib=FILE] for registered colour.
-# Expected layout: datasets/ beside this repository (edit 'path' to your copy): 7-scenes/<sequence>.
+# The paper's 7-Scenes panel (7 scenes, seq-01), every 2nd frame (configs/datasets/7scenes.yaml); Chamfer
+# against the paper's reference (GT depth of every 20th frame at its GT pose, culled at 4 m).
+# Expected layout: <root>/<scene>/seq-01/frame-XXXXXX.{color.png,depth.png,pose.txt} as downloaded.
+# Add set: [data.colour_calib=FILE] for registered colour. root is relative to this file; or --root DIR.
 name: 7scenes
+root: ../../../datasets/7-scenes
 defaults:
   model: pow3r
   dataset: 7-Scenes
   config: ../datasets/7scenes.yaml
+  reference: gt-depth
 sequences:
   - name: chess
-    path: ../../../datasets/7-scenes/chess/seq-01
+    path: chess/seq-01
   - name: fire
-    path: ../../../datasets/7-scenes/fire/seq-01
+    path: fire/seq-01
   - name: heads
-    path: ../../../datasets/7-scenes/heads/seq-01
+    path: heads/seq-01
   - name: office
-    path: ../../../datasets/7-scenes/office/seq-01
+    path: office/seq-01
   - name: pumpkin
-    path: ../../../datasets/7-scenes/pumpkin/seq-01
+    path: pumpkin/seq-01
   - name: redkitchen
-    path: ../../../datasets/7-scenes/redkitchen/seq-01
+    path: redkitchen/seq-01
   - name: stairs
-    path: ../../../datasets/7-scenes/stairs/seq-01
+    path: stairs/seq-01

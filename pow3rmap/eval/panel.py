@@ -1,45 +1,56 @@
 """``pow3rmap eval panel PANEL.yaml --out DIR``: run a list of sequences and tabulate them as the paper does.
 
-Panel file (YAML; relative paths are relative to the panel file)::
+Panel file (YAML)::
 
     name: tum_fr1                       # optional, for the tables
+    root: ../../../datasets/tum         # optional: sequence paths are relative to it (default: the panel's
+                                        # folder; a relative root is relative to the panel file; --root overrides)
     defaults:                           # optional, applied to every sequence
       model: pow3r
-      config: ../ablation/L5.yaml
+      config: ../ablation/L5.yaml       # config, calib and reference files: relative to the panel file
       stride: 2
       set: ["backend.mode=single"]     # extra --set overrides
     sequences:
       - name: fr1_desk                  # unique
-        path: /data/tum/rgbd_dataset_freiburg1_desk
+        path: rgbd_dataset_freiburg1_desk
         dataset: TUM                    # table the row goes to
         gt: groundtruth.txt             # optional: relative to the sequence folder; default: the sequence's own GT
         format: tum                     # optional, like run --format
         calib: ...                      # optional, like run --calib
-        reference: room.ply             # optional GT geometry: Chamfer against it
+        reference: room.ply             # optional GT geometry for Chamfer: a cloud, or `gt-depth` for the
+                                        # paper's reference (GT depth at GT poses, `eval reference`)
+        reference_every: 20             # optional: frames used for a gt-depth reference (every N-th)
 
 Every problem of the file (unknown keys, missing sequences, duplicate names) is reported together, before
-anything runs. Each sequence runs as its own ``pow3rmap run`` process (a local pool, ``--jobs``); one that
-fails is recorded with its error and the panel goes on. Finished runs are reused unless ``--force``.
+anything runs. Each sequence runs as its own ``pow3rmap run`` process, then is evaluated, in one unit of work
+(`run_sequence`) that both executors call: a local pool (``--jobs``) or a Ray cluster (``--ray ADDRESS``, one
+GPU per run, `panel_ray.py`). A sequence that fails is recorded with its error and the panel goes on.
+Finished runs are reused unless ``--force``.
 
 Per sequence: keyframe and all-frame ATE (Sim3 and SE3, via `eval.trajectory.ape`), completion (all keyframe
 poses finite and the trajectory's extent within 2× the ground truth's, paper Sec. IV-A; extent = diagonal
-of the positions' bounding box, over the time the ground truth covers), Chamfer where ``reference`` is given, wall time and FPS. Outputs:
-``results.csv``, ``results.json`` and ``results.md`` (per dataset: the rows, mean and median over completed
-sequences, and the ETH3D-style AUC of success vs threshold up to 0.5 m: ∫₀^0.5 #{ATE ≤ t} dt, so N
-sequences give at most N/2).
+of the positions' bounding box, over the time the ground truth covers), Chamfer where ``reference`` is given
+(the map moved by the Sim(3) that aligns the trajectory to the GT, as ``eval geometry --est-traj``), wall
+time and FPS. Outputs: ``results.csv``, ``results.json`` and ``results.md`` (per dataset: the rows, mean and
+median over completed sequences, and the ETH3D-style AUC of success vs threshold up to 0.5 m:
+∫₀^0.5 #{ATE ≤ t} dt, so N sequences give at most N/2).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
+import os
+import platform
 import statistics
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable, Iterable
 
 import numpy as np
 import yaml
@@ -47,11 +58,16 @@ import yaml
 from ..errors import Pow3rmapError, TrajectoryError
 from ..io.atomic import atomic_path
 
-SEQUENCE_KEYS = {"name", "path", "dataset", "gt", "format", "calib", "reference", "model", "config", "stride", "set"}
-DEFAULT_KEYS = {"model", "config", "stride", "set", "format", "calib", "dataset"}
-TOP_KEYS = {"name", "defaults", "sequences"}
+log = logging.getLogger(__name__)
+
+SEQUENCE_KEYS = {"name", "path", "dataset", "gt", "format", "calib", "reference", "reference_every", "model",
+                 "config", "stride", "set"}
+DEFAULT_KEYS = {"model", "config", "stride", "set", "format", "calib", "dataset", "reference", "reference_every"}
+TOP_KEYS = {"name", "root", "defaults", "sequences"}
+GT_DEPTH_REFERENCE = "gt-depth"  # `reference:` value for the paper's reference cloud
 AUC_MAX_THRESHOLD = 0.5  # metres
 COMPLETION_EXTENT_RATIO = 2.0
+MIN_SPREAD_OVER_ATE = 3.0  # Chamfer needs positions spread across their line by this many ATEs (see _chamfer)
 
 
 class PanelError(Pow3rmapError):
@@ -66,7 +82,8 @@ class PanelSequence:
     gt: Path | None = None
     format: str | None = None
     calib: Path | None = None
-    reference: Path | None = None
+    reference: Path | str | None = None  # a cloud file, or GT_DEPTH_REFERENCE
+    reference_every: int = 20
     model: str | None = None
     config: Path | None = None
     stride: int | None = None
@@ -91,8 +108,13 @@ class SequenceResult:
     extra: dict = field(default_factory=dict)
 
 
-def load_panel(path: str | Path) -> tuple[str, list[PanelSequence]]:
-    """Read and check a panel file; every problem is collected and raised together."""
+def load_panel(path: str | Path, root: str | Path | None = None,
+               only: Iterable[str] | None = None) -> tuple[str, list[PanelSequence]]:
+    """Read and check a panel file; every problem is collected and raised together.
+
+    `root` overrides the file's ``root`` (sequence paths are relative to it); `only` keeps the named
+    sequences, in the file's order (an unknown name is a problem too).
+    """
     path = Path(path)
     try:
         tree = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -101,7 +123,7 @@ def load_panel(path: str | Path) -> tuple[str, list[PanelSequence]]:
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
         raise PanelError(f"cannot read the panel ({exc})".replace("\n", " "), path) from None
     if not isinstance(tree, dict):
-        raise PanelError("a panel is a mapping with 'sequences' (and optional 'name', 'defaults')", path)
+        raise PanelError("a panel is a mapping with 'sequences' (and optional 'name', 'root', 'defaults')", path)
     problems = [f"unknown key '{k}' (valid: {', '.join(sorted(TOP_KEYS))})" for k in tree if k not in TOP_KEYS]
     defaults = tree.get("defaults") or {}
     if not isinstance(defaults, dict):
@@ -114,6 +136,11 @@ def load_panel(path: str | Path) -> tuple[str, list[PanelSequence]]:
         problems.append("'sequences' must be a non-empty list")
         entries = []
     base = path.parent
+    if root is not None:
+        seq_root = Path(root).expanduser().resolve()
+    else:
+        seq_root = _resolve(base, tree["root"]) if tree.get("root") else base
+    wanted = None if only is None else list(dict.fromkeys(only))
     sequences, seen = [], set()
     for n, entry in enumerate(entries):
         where = f"sequences[{n}]"
@@ -130,24 +157,43 @@ def load_panel(path: str | Path) -> tuple[str, list[PanelSequence]]:
         if name in seen:
             problems.append(f"{where}: duplicate name '{name}'")
         seen.add(name)
+        if wanted is not None and name not in wanted:
+            continue  # not selected: its folder need not exist here
         if "path" not in merged:
             problems.append(f"{name}: needs a 'path'")
             continue
-        seq_path = _resolve(base, merged["path"])
+        seq_path = _resolve(seq_root, merged["path"])
         if not seq_path.is_dir():
             problems.append(f"{name}: sequence folder {seq_path} does not exist")
         gt = _resolve(seq_path, merged["gt"]) if merged.get("gt") else None
-        if gt is not None and not gt.is_file():
+        if gt is not None and seq_path.is_dir() and not gt.is_file():  # (a missing folder is one problem)
             problems.append(f"{name}: GT file {gt} does not exist")
-        optional = {k: _resolve(base, merged[k]) if merged.get(k) else None for k in ("calib", "reference", "config")}
+        reference = merged.get("reference")
+        if reference == GT_DEPTH_REFERENCE:
+            ref_value: Path | str | None = GT_DEPTH_REFERENCE
+        else:
+            ref_value = _resolve(base, reference) if reference else None
+        optional = {k: _resolve(base, merged[k]) if merged.get(k) else None for k in ("calib", "config")}
+        optional["reference"] = ref_value if isinstance(ref_value, Path) else None
         problems += [f"{name}: {k} file {p} does not exist" for k, p in optional.items() if p is not None and not p.is_file()]
+        every = merged.get("reference_every", 20)
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            problems.append(f"{name}: 'reference_every' must be an integer >= 1")
+            every = 20
+        stride = merged.get("stride")
+        if stride is not None and (isinstance(stride, bool) or not isinstance(stride, int) or stride < 1):
+            problems.append(f"{name}: 'stride' must be an integer >= 1")
         sets = merged.get("set") or []
         if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
             problems.append(f"{name}: 'set' must be a list of 'section.key=value' strings")
             sets = []
         sequences.append(PanelSequence(name, seq_path, str(merged.get("dataset", "panel")), gt, merged.get("format"),
-                                       optional["calib"], optional["reference"], merged.get("model"),
-                                       optional["config"], merged.get("stride"), tuple(sets)))
+                                       optional["calib"], ref_value, every, merged.get("model"),
+                                       optional["config"], stride, tuple(sets)))
+    if wanted is not None:
+        problems += [f"--only: no sequence named '{w}'" for w in wanted if w not in seen]
+    if not problems and not sequences:
+        problems.append("no sequence selected")
     if problems:
         raise PanelError("; ".join(problems), path)
     return str(tree.get("name") or path.stem), sequences
@@ -158,9 +204,35 @@ def _resolve(base: Path, value) -> Path:
     return p if p.is_absolute() else (base / p).resolve()
 
 
-def _run_one(seq: PanelSequence, out: Path, force: bool) -> str:
+# ------------------------------------------------------------------------------------------------
+# One sequence: run, then evaluate. Both executors call run_sequence, so results are identical.
+
+
+def run_sequence(seq: PanelSequence, run_dir: Path, force: bool = False) -> SequenceResult:
+    """Run `seq` into `run_dir` (unless a finished run is there) and evaluate it; never raises for the sequence.
+
+    The reference cloud of a ``gt-depth`` sequence is cached beside the run (``run_dir.parent.parent /
+    references``), so a forced re-run does not rebuild it.
+    """
+    if not seq.path.is_dir():  # on a Ray worker: the data must be on a filesystem every node mounts
+        return SequenceResult(seq.name, seq.dataset, "failed",
+                              error=f"sequence folder {seq.path} is not visible on {platform.node()}")
+    error = _run(seq, run_dir, force)
+    if error:
+        result = SequenceResult(seq.name, seq.dataset, "failed", error=error)
+    else:
+        try:
+            result = _evaluate(seq, run_dir, run_dir.parent.parent / "references")
+        except (Pow3rmapError, OSError, ValueError) as exc:  # recorded: one sequence never stops the panel
+            result = SequenceResult(seq.name, seq.dataset, "failed", error=f"evaluation: {exc}")
+    # Where it ran (a Ray task gets one GPU through CUDA_VISIBLE_DEVICES, which the run process inherits).
+    result.extra.update(node=platform.node(), cuda_visible_devices=os.environ.get("CUDA_VISIBLE_DEVICES"))
+    return result
+
+
+def _run(seq: PanelSequence, out: Path, force: bool) -> str:
     """Run the sequence (unless a finished run is there); '' or the error's last line."""
-    if (out / "summary.json").is_file() and not force:
+    if not force and _finished(out):
         return ""
     cmd = [sys.executable, "-m", "pow3rmap", "-q", "run", str(seq.path), "--out", str(out), "--overwrite"]
     for flag, value in (("--model", seq.model), ("--config", seq.config), ("--stride", seq.stride),
@@ -176,11 +248,19 @@ def _run_one(seq: PanelSequence, out: Path, force: bool) -> str:
     return ""
 
 
+def _finished(run_dir: Path) -> bool:
+    """A run to reuse: it wrote its summary and was not interrupted (an interrupted one runs again)."""
+    try:
+        return not json.loads((run_dir / "summary.json").read_text()).get("interrupted", False)
+    except (OSError, ValueError):
+        return False
+
+
 def _extent(positions: np.ndarray) -> float:
     return float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0))) if len(positions) else 0.0
 
 
-def _evaluate(seq: PanelSequence, out: Path) -> SequenceResult:
+def _evaluate(seq: PanelSequence, out: Path, references: Path) -> SequenceResult:
     from ..eval.trajectory import ape
     from ..io.datasets import open_sequence
     from ..io.trajectory import Trajectory, read_trajectory, read_tum
@@ -190,15 +270,16 @@ def _evaluate(seq: PanelSequence, out: Path) -> SequenceResult:
     result.frames, result.keyframes = summary.get("frames", 0), summary.get("keyframes", 0)
     result.wall_s, result.fps = summary.get("wall_s", float("nan")), summary.get("fps", float("nan"))
     keyframes, frames = read_tum(out / "keyframes.txt"), read_tum(out / "trajectory.txt")
+    sequence = None
     if seq.gt is not None:
         gt = read_trajectory(seq.gt)
     else:
-        s = open_sequence(seq.path, format=seq.format, calib=seq.calib)
-        if not s.has_gt:
+        sequence = open_sequence(seq.path, format=seq.format, calib=seq.calib)
+        if not sequence.has_gt:
             result.extra["note"] = "no ground truth"
             return result
-        ok = np.all(np.isfinite(s.gt_poses.reshape(len(s), -1)), axis=1)
-        gt = Trajectory.from_matrices(s.stamps[ok], s.gt_poses[ok])
+        ok = np.all(np.isfinite(sequence.gt_poses.reshape(len(sequence), -1)), axis=1)
+        gt = Trajectory.from_matrices(sequence.stamps[ok], sequence.gt_poses[ok])
     finite = bool(np.isfinite(keyframes.positions).all())
     # Extents over the time the ground truth covers (a GT may cover only part of the run).
     covered = (frames.stamps >= gt.stamps.min() - 0.02) & (frames.stamps <= gt.stamps.max() + 0.02)
@@ -212,16 +293,59 @@ def _evaluate(seq: PanelSequence, out: Path) -> SequenceResult:
                 setattr(result, f"ate_{key}_{align}", ape(gt, traj, align=align, max_diff=0.02).rmse)
             except TrajectoryError as exc:  # e.g. fewer than 3 keyframes to align: that number is absent
                 result.extra[f"ate_{key}_{align}"] = str(exc)
-    if seq.reference is not None:
-        proc = subprocess.run([sys.executable, "-m", "pow3rmap", "-q", "eval", "geometry", "--est",
-                               str(out / "pointcloud.ply"), "--ref", str(seq.reference), "--est-traj",
-                               str(out / "trajectory.txt"), "--gt-traj", str(seq.gt), "--json"],
-                              capture_output=True, text=True)
-        if proc.returncode == 0:
-            result.chamfer = json.loads(proc.stdout)["chamfer"]
-        else:
-            result.extra["chamfer_error"] = proc.stderr.strip().splitlines()[-1:]
+    if seq.reference is not None and complete:
+        _chamfer(seq, out, gt, frames, sequence, references, result)
     return result
+
+
+def _chamfer(seq, out, gt, frames, sequence, references, result) -> None:
+    """Chamfer of the run's map against the reference, after the trajectory's Sim(3) alignment to the GT."""
+    from ..eval.geometry import align_points, build_reference, evaluate_geometry, read_cloud, write_cloud
+    from ..eval.trajectory import ape
+    from ..io.datasets import open_sequence
+
+    if seq.reference == GT_DEPTH_REFERENCE:
+        ref_path = references / f"{seq.name}_every{seq.reference_every}.ply"
+        if not ref_path.is_file():
+            sequence = sequence or open_sequence(seq.path, format=seq.format, calib=seq.calib)
+            depth_max = 8.0 if sequence.format == "replica" else 4.0  # as `eval reference` (paper Sec. IV)
+            points, colours = build_reference(sequence, every=seq.reference_every, depth_max=depth_max)
+            ref_path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(ref_path) as tmp:
+                write_cloud(tmp, points, colours)
+    else:
+        ref_path = seq.reference
+    try:
+        alignment = ape(gt, frames, align="sim3", max_diff=0.02)
+    except TrajectoryError as exc:
+        result.extra["chamfer_error"] = str(exc)
+        return
+    # The alignment fits positions only: when they barely leave a line (a short or rotation-only run, e.g.
+    # TUM fr1/rpy's first second) the rotation about that line is undetermined and the map lands tilted.
+    # Measured: 27 cm "Chamfer" for a map 1.3 cm from the reference there. Spread across the line must
+    # exceed the ATE (the positions' own noise) several times for the rotation to mean something.
+    spread = _second_spread(gt, frames)
+    if not spread >= MIN_SPREAD_OVER_ATE * alignment.rmse:
+        result.extra["chamfer_error"] = (f"the trajectory cannot align the map: positions spread {spread * 1000:.2f} mm "
+                                         f"across their main direction, under {MIN_SPREAD_OVER_ATE:g}x the ATE "
+                                         f"({alignment.rmse * 1000:.2f} mm)")
+        return
+    est, _ = read_cloud(out / "pointcloud.ply")
+    ref, _ = read_cloud(ref_path)
+    geometry = evaluate_geometry(align_points(est, alignment), ref, est_path=out / "pointcloud.ply", ref_path=ref_path)
+    result.chamfer = geometry.chamfer
+    result.extra.update(accuracy=geometry.accuracy, completion=geometry.completion, fscore=geometry.fscore,
+                        reference=str(ref_path))
+
+
+def _second_spread(gt, est) -> float:
+    """RMS spread (m) of the matched GT positions along their second principal direction."""
+    from ..eval.trajectory import associate
+
+    i, _ = associate(gt, est, max_diff=0.02)
+    P = gt.positions[i] - gt.positions[i].mean(axis=0)
+    sv = np.linalg.svd(P, compute_uv=False) / math.sqrt(max(len(P), 1))
+    return float(sv[1]) if len(sv) > 1 else 0.0
 
 
 def auc(ates: list[float], max_threshold: float = AUC_MAX_THRESHOLD) -> float:
@@ -229,24 +353,67 @@ def auc(ates: list[float], max_threshold: float = AUC_MAX_THRESHOLD) -> float:
     return float(sum(max(0.0, max_threshold - a) for a in ates if math.isfinite(a)))
 
 
-def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = False) -> list[SequenceResult]:
-    """Run and evaluate every sequence of a panel; write results.csv/json/md into ``out``."""
-    name, sequences = load_panel(panel)
-    out = Path(out)
+# ------------------------------------------------------------------------------------------------
+# The panel: executors and tables.
+
+Executor = Callable[[list[PanelSequence], list[Path], bool, Callable[[SequenceResult], None]], list[SequenceResult]]
+
+
+def local_pool(jobs: int) -> Executor:
+    """Threads that each drive one `pow3rmap run` process (the work happens in those processes)."""
+
+    def execute(sequences, run_dirs, force, done):
+        results: list[SequenceResult | None] = [None] * len(sequences)
+        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+            futures = {pool.submit(run_sequence, s, d, force): i for i, (s, d) in enumerate(zip(sequences, run_dirs))}
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                done(results[futures[future]])
+        return results
+
+    return execute
+
+
+def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = False, *,
+              ray_address: str | None = None, root: str | Path | None = None,
+              only: Iterable[str] | None = None, show_progress: bool = False) -> list[SequenceResult]:
+    """Run and evaluate every sequence of a panel; write results.csv/json/md into ``out``.
+
+    With `ray_address` the sequences go to that Ray cluster (one GPU each) instead of a local pool of
+    `jobs`; the rows and tables are the same either way.
+    """
+    name, sequences = load_panel(panel, root=root, only=only)
+    if ray_address is not None:
+        from .panel_ray import ray_cluster
+
+        execute = ray_cluster(ray_address)  # connects first: a bad address fails before anything runs
+    else:
+        execute = local_pool(jobs)
+    out = Path(out).resolve()
     (out / "runs").mkdir(parents=True, exist_ok=True)
+    run_dirs = [out / "runs" / s.name for s in sequences]
 
-    def one(seq: PanelSequence) -> SequenceResult:
-        run_dir = out / "runs" / seq.name
-        error = _run_one(seq, run_dir, force)
-        if error:
-            return SequenceResult(seq.name, seq.dataset, "failed", error=error)
-        try:
-            return _evaluate(seq, run_dir)
-        except (Pow3rmapError, OSError, ValueError) as exc:  # recorded: one sequence never stops the panel
-            return SequenceResult(seq.name, seq.dataset, "failed", error=f"evaluation: {exc}")
+    from tqdm import tqdm
 
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:  # each worker drives one `pow3rmap run` process
-        results = list(pool.map(one, sequences))
+    bar = tqdm(total=len(sequences), unit="seq", disable=not show_progress, desc=name)
+
+    finished: dict[str, SequenceResult] = {}
+
+    def done(r: SequenceResult) -> None:
+        finished[r.name] = r
+        bar.update(1)
+        bar.set_postfix_str(f"{r.name}: {r.status}" + (f" {r.ate_kf_sim3 * 100:.2f} cm" if math.isfinite(r.ate_kf_sim3) else ""))
+        if r.status == "failed":
+            log.warning("panel: %s failed: %s", r.name, r.error)
+
+    try:
+        results = execute(sequences, run_dirs, force, done)
+    except KeyboardInterrupt:  # keep the tables of what finished; the rest runs next time
+        _write(out, name, [finished.get(s.name) or SequenceResult(s.name, s.dataset, "failed", error="interrupted")
+                           for s in sequences])
+        raise
+    finally:
+        bar.close()
     _write(out, name, results)
     return results
 
@@ -280,7 +447,8 @@ def markdown(name: str, results: list[SequenceResult]) -> str:
             done = r.status == "ok"
             cells = [_fmt(r.ate_kf_sim3 if done else math.nan), _fmt(r.ate_kf_se3 if done else math.nan),
                      _fmt(r.ate_all_sim3 if done else math.nan), _fmt(r.ate_all_se3 if done else math.nan),
-                     _fmt(r.chamfer, 100, 2), str(r.keyframes), _fmt(r.fps, 1, 1), r.status + (f": {r.error}" if r.error else "")]
+                     _fmt(r.chamfer, 100, 2) if math.isfinite(r.chamfer) or "chamfer_error" in r.extra else "—",
+                     str(r.keyframes), _fmt(r.fps, 1, 1), r.status + (f": {r.error}" if r.error else "")]
             lines.append(f"| {r.name} | " + " | ".join(cells) + " |")
         completed = [r for r in rs if r.status == "ok"]
         means, medians = [], []

@@ -7,9 +7,10 @@ import pytest
 
 from pow3rmap.cli import main
 from pow3rmap.eval.panel import PanelError, auc, load_panel, run_panel
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO
+from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_DATA
 
 BUNDLED_PANEL = REPO / "configs" / "panels" / "bundled.yaml"
+TUM_RPY = SHARED_DATA / "tum_fr1_rpy_first30"
 
 
 def test_the_bundled_panel_runs_and_tabulates(tmp_path):
@@ -69,7 +70,7 @@ def test_auc_is_the_area_under_success_vs_threshold():
     assert auc([0.7]) == 0.0
 
 
-@pytest.mark.parametrize("name", ["tum_fr1", "7scenes", "replica"])
+@pytest.mark.parametrize("name", ["tum_fr1", "7scenes", "replica", "eth3d_slam_training"])
 def test_the_paper_panels_are_well_formed(name):
     # The datasets are not here: the only problems a panel may report are its missing sequence folders.
     path = REPO / "configs" / "panels" / f"{name}.yaml"
@@ -78,7 +79,94 @@ def test_the_paper_panels_are_well_formed(name):
     except PanelError as exc:
         problems = str(exc).split(": ", 1)[1].split("; ")
         assert problems and all("does not exist" in p for p in problems), problems
-    counts = {"tum_fr1": 9, "7scenes": 7, "replica": 8}
+    counts = {"tum_fr1": 9, "7scenes": 7, "replica": 8, "eth3d_slam_training": 61}
     import yaml
 
     assert len(yaml.safe_load(path.read_text())["sequences"]) == counts[name]
+
+
+def test_chamfer_against_the_gt_depth_reference_matches_eval_geometry(tmp_path, capsys):
+    panel = tmp_path / "p.yaml"
+    panel.write_text(f"root: {BUNDLED_SAMPLE.parent}\nsequences:\n"
+                     f"  - {{name: s, path: {BUNDLED_SAMPLE.name}, gt: trajectory.log, model: sensor, "
+                     f"reference: gt-depth, reference_every: 1, set: [data.max_frames=5]}}\n")
+    (r,) = run_panel(panel, tmp_path / "out")
+    reference = tmp_path / "out" / "references" / "s_every1.ply"
+    assert r.status == "ok" and reference.is_file()
+    # Floor: the 1 cm voxel map against the raw depth at the exact pose is 0.35 cm; the Sim(3) from five
+    # nearly collinear poses tilts it to 1.06 cm (measured). Bound 2 cm: a wrong frame is metres off.
+    assert 0.002 < r.chamfer < 0.02
+    assert r.extra["accuracy"] < 0.02 and r.extra["completion"] < 0.02
+    # The same numbers as the geometry tool with the same alignment (one protocol, two entry points).
+    run = tmp_path / "out" / "runs" / "s"
+    assert main(["-q", "eval", "geometry", "--est", str(run / "pointcloud.ply"), "--ref", str(reference),
+                 "--est-traj", str(run / "trajectory.txt"), "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log"),
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["chamfer"] == pytest.approx(r.chamfer, abs=1e-9)
+
+
+@pytest.mark.skipif(not TUM_RPY.is_dir(), reason="../shared/data/tum_fr1_rpy_first30 is not present")
+def test_a_rotation_only_run_gets_no_chamfer_rather_than_a_tilted_one(tmp_path):
+    # fr1/rpy's first second: positions spread 4.5 mm across their line, ATE 6.4 mm. The position-only
+    # Sim(3) then tilts the map (27 cm "Chamfer" for a map 1.3 cm off at the GT pose), so none is given.
+    panel = tmp_path / "p.yaml"
+    panel.write_text(f"sequences:\n  - {{name: rpy, path: {TUM_RPY}, model: sensor, reference: gt-depth, "
+                     f"reference_every: 5}}\n")
+    (r,) = run_panel(panel, tmp_path / "out")
+    assert r.status == "ok" and r.ate_all_sim3 < 0.02
+    assert math.isnan(r.chamfer) and "cannot align the map" in r.extra["chamfer_error"]
+    assert "| X |" in (tmp_path / "out" / "results.md").read_text()
+
+
+def test_root_and_only_select_sequences(tmp_path, capsys):
+    panel = tmp_path / "panels" / "p.yaml"
+    panel.parent.mkdir()
+    panel.write_text("root: data\nsequences:\n"
+                     "  - {name: here, path: sample, gt: trajectory.log, model: sensor, set: [data.max_frames=3]}\n"
+                     "  - {name: elsewhere, path: not_downloaded}\n")
+    with pytest.raises(PanelError, match="panels/data/sample does not exist"):
+        load_panel(panel)
+    # --root replaces the file's root; the unselected sequence's missing folder is no problem.
+    mine = tmp_path / "my_datasets"
+    mine.mkdir()
+    (mine / "sample").symlink_to(BUNDLED_SAMPLE)
+    _, (seq,) = load_panel(panel, root=mine, only=["here"])
+    assert seq.path == BUNDLED_SAMPLE.resolve() and seq.gt == BUNDLED_SAMPLE.resolve() / "trajectory.log"
+    out = tmp_path / "out"
+    assert main(["-q", "eval", "panel", str(panel), "--out", str(out), "--root", str(mine), "--only", "here"]) == 0
+    assert [r["name"] for r in json.loads((out / "results.json").read_text())["sequences"]] == ["here"]
+    capsys.readouterr()
+    assert main(["-q", "eval", "panel", str(panel), "--out", str(out), "--root", str(mine), "--only", "here,nope"]) == 2
+    assert "no sequence named 'nope'" in capsys.readouterr().err
+
+
+def test_an_interrupted_run_is_run_again(tmp_path):
+    panel = tmp_path / "p.yaml"
+    panel.write_text(f"sequences:\n  - {{name: s, path: {BUNDLED_SAMPLE}, gt: trajectory.log, model: sensor, "
+                     f"set: [data.max_frames=4]}}\n")
+    out = tmp_path / "out"
+    run_panel(panel, out)
+    summary = out / "runs" / "s" / "summary.json"
+    data = json.loads(summary.read_text())
+    summary.write_text(json.dumps({**data, "interrupted": True, "frames": 2}))
+    (r,) = run_panel(panel, out)
+    assert r.frames == 4 and not json.loads(summary.read_text())["interrupted"]
+
+
+def test_the_paper_named_eth3d_sequences_can_be_selected():
+    # The paper's 16-sequence subset is not published; it names these three. --only selects from the 61.
+    with pytest.raises(PanelError) as info:
+        load_panel(REPO / "configs" / "panels" / "eth3d_slam_training.yaml", only=["planar_3", "sofa_2", "repetitive"])
+    problems = str(info.value).split(": ", 1)[1].split("; ")
+    assert len(problems) == 3 and all("does not exist" in p for p in problems)  # only the 3 selected are checked
+
+
+def test_ray_options_are_checked(tmp_path, capsys, monkeypatch):
+    assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(tmp_path / "o"), "--ray", "auto",
+                 "--jobs", "2"]) == 2
+    assert "--jobs is for the local pool" in capsys.readouterr().err
+    monkeypatch.setitem(__import__("sys").modules, "ray", None)  # as if the extra were not installed
+    assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(tmp_path / "o"), "--ray", "auto"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pow3rmap[ray]" in err[0]
+    assert not (tmp_path / "o").exists()

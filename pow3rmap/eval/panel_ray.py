@@ -1,0 +1,72 @@
+"""Run a panel's sequences on a Ray cluster (``eval panel --ray ADDRESS``; optional extra ``ray``).
+
+Each sequence is one Ray task that holds one GPU (Ray sets ``CUDA_VISIBLE_DEVICES`` for the task, and the
+``pow3rmap run`` process it starts inherits it) and calls the same `panel.run_sequence` as the local pool, so
+the rows it returns and the tables written from them are the same. Requirements on the cluster, checked
+where they can be:
+
+- pow3rmap (this version) and its dependencies are installed on every node;
+- the panel's sequences and ``--out`` are on a filesystem every node mounts at the same path (a task that
+  cannot see its sequence fails with the node's name; runs and references are written under ``--out``);
+- the cluster has at least one GPU (checked on connecting: a task asking for one would otherwise wait for ever).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from ..errors import Pow3rmapError
+from .panel import Executor, PanelSequence, SequenceResult, run_sequence
+
+log = logging.getLogger(__name__)
+
+GPUS_PER_RUN = 1
+
+
+def ray_cluster(address: str) -> Executor:
+    """Connect to the cluster at `address` (as ``ray.init(address=...)``: host:port, ``auto``, ``ray://...``)."""
+    try:
+        import ray
+    except ImportError:
+        raise Pow3rmapError("--ray needs Ray: pip install 'pow3rmap[ray]'") from None
+    owned = not ray.is_initialized()  # a caller's own session is left open
+    try:
+        if owned:
+            ray.init(address=address, log_to_driver=False, configure_logging=False)
+        gpus = ray.cluster_resources().get("GPU", 0)
+    except (ConnectionError, RuntimeError, TimeoutError, ValueError) as exc:
+        raise Pow3rmapError(f"cannot connect to the Ray cluster at {address}: {str(exc).splitlines()[0]}") from None
+    if gpus < GPUS_PER_RUN:
+        if owned:
+            ray.shutdown()
+        raise Pow3rmapError(f"the Ray cluster at {address} has no GPU; --ray runs each sequence on one GPU "
+                            "(use the local pool, --jobs, on CPU machines)")
+    log.info("panel: Ray cluster at %s with %g GPUs", address, gpus)
+    task = ray.remote(num_gpus=GPUS_PER_RUN, max_retries=0)(run_sequence)
+
+    def execute(sequences: list[PanelSequence], run_dirs: list[Path], force: bool, done) -> list[SequenceResult]:
+        refs = [task.remote(s, d, force) for s, d in zip(sequences, run_dirs)]
+        index = {ref: i for i, ref in enumerate(refs)}
+        results: list[SequenceResult | None] = [None] * len(refs)
+        pending = list(refs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                i = index[ready[0]]
+                try:
+                    results[i] = ray.get(ready[0])
+                except ray.exceptions.RayError as exc:  # a worker or node died: that sequence failed
+                    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                    results[i] = SequenceResult(sequences[i].name, sequences[i].dataset, "failed", error=f"ray: {first}")
+                done(results[i])
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+        finally:
+            if owned:
+                ray.shutdown()
+        return results
+
+    return execute

@@ -1,0 +1,83 @@
+"""``eval panel --ray``: a real Ray cluster on this machine (two logical GPUs) gives the local pool's rows."""
+
+import json
+import math
+import os
+import secrets
+import shutil
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from pow3rmap.eval.panel import run_panel
+from pow3rmap.testing import REPO
+
+ray = pytest.importorskip("ray", reason="Ray is the optional extra 'ray' (pip install 'pow3rmap[ray]')")
+
+BUNDLED_PANEL = REPO / "configs" / "panels" / "bundled.yaml"
+# Everything but timing and where it ran must agree between the two executors.
+TIMING = {"wall_s", "fps"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """A Ray head on this machine with 2 logical GPUs and token authentication (Ray's default)."""
+    if shutil.which("ray") is None:
+        pytest.skip("the 'ray' command is not on PATH")
+    home = tmp_path_factory.mktemp("ray")
+    token = home / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    env = {**os.environ, "RAY_AUTH_TOKEN_PATH": str(token)}
+    port = _free_port()
+    start = subprocess.run(["ray", "start", "--head", f"--port={port}", "--num-cpus=2", "--num-gpus=2",
+                            "--disable-usage-stats", "--include-dashboard=false"],
+                           env=env, capture_output=True, text=True, timeout=180)
+    assert start.returncode == 0, start.stderr[-2000:]
+    try:
+        yield f"127.0.0.1:{port}", env
+    finally:
+        subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True, timeout=120)
+
+
+def test_the_bundled_panel_on_ray_gives_the_local_rows(cluster, tmp_path):
+    address, env = cluster
+    local = run_panel(BUNDLED_PANEL, tmp_path / "local")
+    out = tmp_path / "ray"
+    proc = subprocess.run([sys.executable, "-m", "pow3rmap", "-q", "eval", "panel", str(BUNDLED_PANEL), "--out",
+                           str(out), "--ray", address], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads((out / "results.json").read_text())["sequences"]
+    assert [r["name"] for r in rows] == [r.name for r in local]
+    for row, ref in zip(rows, local):
+        assert row["status"] == "ok"
+        for key, value in vars(ref).items():
+            if key in TIMING or key == "extra":
+                continue
+            if isinstance(value, float) and math.isnan(value):
+                assert math.isnan(row[key]), key
+            else:
+                # Sensor runs differ run to run by ~1e-8 m (Open3D's threaded ICP sums in another order).
+                assert row[key] == pytest.approx(value, abs=1e-6), key
+        # Each run held exactly one of the cluster's GPUs (Ray's CUDA_VISIBLE_DEVICES for the task).
+        assert row["extra"]["cuda_visible_devices"] in {"0", "1"}
+    assert (out / "runs" / "icl_sample" / "summary.json").is_file()
+
+
+def test_a_cluster_without_gpus_is_refused_before_anything_runs(tmp_path):
+    from pow3rmap.errors import Pow3rmapError
+
+    ray.init(address="local", num_cpus=1, num_gpus=0, include_dashboard=False, log_to_driver=False)
+    try:
+        with pytest.raises(Pow3rmapError, match="has no GPU"):
+            run_panel(BUNDLED_PANEL, tmp_path / "out", ray_address="local")
+    finally:
+        ray.shutdown()
+    assert not (tmp_path / "out").exists()
