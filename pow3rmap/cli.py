@@ -309,7 +309,7 @@ def _cmd_eval_traj(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_geometry(args: argparse.Namespace) -> int:
-    from .eval.geometry import align_points, evaluate_geometry, read_cloud, write_cloud
+    from .eval.geometry import align_points, alignment_problem, evaluate_geometry, read_cloud, write_cloud
     from .eval.trajectory import ape
     from .io.trajectory import read_trajectory
 
@@ -323,6 +323,9 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
     if args.est_traj is not None:
         gt_traj, est_traj = read_trajectory(args.gt_traj), read_trajectory(args.est_traj)
         alignment = ape(gt_traj, est_traj, align="sim3")
+        problem = alignment_problem(gt_traj, est_traj, alignment)
+        if problem:  # asked for explicitly: computed, but not silently
+            log.warning("%s; the numbers below may reflect the tilt, not the map", problem)
         est = align_points(est, alignment)
     result = evaluate_geometry(est, ref, samples=args.samples, threshold=args.threshold, seed=args.seed,
                                est_path=args.est, ref_path=args.ref)

@@ -33,6 +33,7 @@ from pow3rmap.errors import Pow3rmapError
 if TYPE_CHECKING:  # pragma: no cover
     from pow3rmap.eval.trajectory import ApeResult
     from pow3rmap.io.datasets import Sequence
+    from pow3rmap.io.trajectory import Trajectory
 
 
 class GeometryError(Pow3rmapError):
@@ -154,6 +155,32 @@ def evaluate_geometry(
         samples_est=int(est_pts.shape[0]),
         samples_ref=int(ref_pts.shape[0]),
     )
+
+
+# The trajectory alignment fits camera positions only: when they barely leave a line (a short or
+# rotation-only run) the rotation about that line is undetermined and the map lands tilted. Measured on
+# TUM fr1/rpy's first second (spread 4.5 mm across the line, ATE 6.4 mm): a 27 cm "Chamfer" for a map
+# 1.3 cm from the reference at the GT pose. The spread must exceed the ATE (the positions' own noise)
+# several times for the rotation to mean something.
+MIN_SPREAD_OVER_ATE = 3.0
+
+
+def alignment_problem(gt: Trajectory, est: Trajectory, ape_result: ApeResult, max_diff: float = 0.01) -> str:
+    """'' when the Sim(3) of ``ape(gt, est)`` can place a map, else why not (one line).
+
+    The test: the RMS spread of the matched GT positions along their second principal direction must be
+    at least `MIN_SPREAD_OVER_ATE` × the alignment's RMSE. `max_diff` as for the ape call.
+    """
+    from .trajectory import associate
+
+    i, _ = associate(gt, est, max_diff=max_diff)
+    P = gt.positions[i] - gt.positions[i].mean(axis=0)
+    sv = np.linalg.svd(P, compute_uv=False) / np.sqrt(max(len(P), 1))
+    spread = float(sv[1]) if len(sv) > 1 else 0.0
+    if spread >= MIN_SPREAD_OVER_ATE * ape_result.rmse:
+        return ""
+    return (f"the trajectory cannot align the map: positions spread {spread * 1000:.2f} mm across their main "
+            f"direction, under {MIN_SPREAD_OVER_ATE:g}x the ATE ({ape_result.rmse * 1000:.2f} mm)")
 
 
 def align_points(points: np.ndarray, ape_result: ApeResult) -> np.ndarray:

@@ -67,7 +67,6 @@ TOP_KEYS = {"name", "root", "defaults", "sequences"}
 GT_DEPTH_REFERENCE = "gt-depth"  # `reference:` value for the paper's reference cloud
 AUC_MAX_THRESHOLD = 0.5  # metres
 COMPLETION_EXTENT_RATIO = 2.0
-MIN_SPREAD_OVER_ATE = 3.0  # Chamfer needs positions spread across their line by this many ATEs (see _chamfer)
 
 
 class PanelError(Pow3rmapError):
@@ -300,7 +299,8 @@ def _evaluate(seq: PanelSequence, out: Path, references: Path) -> SequenceResult
 
 def _chamfer(seq, out, gt, frames, sequence, references, result) -> None:
     """Chamfer of the run's map against the reference, after the trajectory's Sim(3) alignment to the GT."""
-    from ..eval.geometry import align_points, build_reference, evaluate_geometry, read_cloud, write_cloud
+    from ..eval.geometry import (align_points, alignment_problem, build_reference, evaluate_geometry, read_cloud,
+                                 write_cloud)
     from ..eval.trajectory import ape
     from ..io.datasets import open_sequence
 
@@ -320,15 +320,9 @@ def _chamfer(seq, out, gt, frames, sequence, references, result) -> None:
     except TrajectoryError as exc:
         result.extra["chamfer_error"] = str(exc)
         return
-    # The alignment fits positions only: when they barely leave a line (a short or rotation-only run, e.g.
-    # TUM fr1/rpy's first second) the rotation about that line is undetermined and the map lands tilted.
-    # Measured: 27 cm "Chamfer" for a map 1.3 cm from the reference there. Spread across the line must
-    # exceed the ATE (the positions' own noise) several times for the rotation to mean something.
-    spread = _second_spread(gt, frames)
-    if not spread >= MIN_SPREAD_OVER_ATE * alignment.rmse:
-        result.extra["chamfer_error"] = (f"the trajectory cannot align the map: positions spread {spread * 1000:.2f} mm "
-                                         f"across their main direction, under {MIN_SPREAD_OVER_ATE:g}x the ATE "
-                                         f"({alignment.rmse * 1000:.2f} mm)")
+    problem = alignment_problem(gt, frames, alignment, max_diff=0.02)  # a rotation-only run cannot place a map
+    if problem:
+        result.extra["chamfer_error"] = problem
         return
     est, _ = read_cloud(out / "pointcloud.ply")
     ref, _ = read_cloud(ref_path)
@@ -336,16 +330,6 @@ def _chamfer(seq, out, gt, frames, sequence, references, result) -> None:
     result.chamfer = geometry.chamfer
     result.extra.update(accuracy=geometry.accuracy, completion=geometry.completion, fscore=geometry.fscore,
                         reference=str(ref_path))
-
-
-def _second_spread(gt, est) -> float:
-    """RMS spread (m) of the matched GT positions along their second principal direction."""
-    from ..eval.trajectory import associate
-
-    i, _ = associate(gt, est, max_diff=0.02)
-    P = gt.positions[i] - gt.positions[i].mean(axis=0)
-    sv = np.linalg.svd(P, compute_uv=False) / math.sqrt(max(len(P), 1))
-    return float(sv[1]) if len(sv) > 1 else 0.0
 
 
 def auc(ates: list[float], max_threshold: float = AUC_MAX_THRESHOLD) -> float:

@@ -317,3 +317,28 @@ def test_topview_single_pose(tmp_path):
     path = tmp_path / "one.png"
     plot_trajectories_topview(None, _traj([[0.0, 0.0, 0.0]]), path)
     assert path.read_bytes()[:8] == PNG_SIGNATURE
+
+
+def _positions_trajectory(P: np.ndarray):
+    from pow3rmap.io.trajectory import Trajectory
+
+    T = np.tile(np.eye(4), (len(P), 1, 1))
+    T[:, :3, 3] = P
+    return Trajectory.from_matrices(np.arange(len(P)) / 30.0, T)
+
+
+def test_alignment_problem_flags_positions_that_cannot_fix_a_rotation():
+    from pow3rmap.eval.geometry import alignment_problem
+    from pow3rmap.eval.trajectory import ape
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 2 * np.pi, 60)
+    # A 1 m loop with 5 mm noise: spread across its main direction ~0.35 m >> 3 x ATE.
+    loop = np.stack([np.cos(t), np.sin(t), 0 * t], 1) * 0.5
+    gt, est = _positions_trajectory(loop), _positions_trajectory(loop + rng.normal(0, 0.005, loop.shape))
+    assert alignment_problem(gt, est, ape(gt, est, align="sim3")) == ""
+    # A 10 cm line with 1 mm wobble and 5 mm noise: the rotation about the line is not determined.
+    line = np.stack([t / 60, 0.001 * np.sin(5 * t), 0 * t], 1)
+    gt, est = _positions_trajectory(line), _positions_trajectory(line + rng.normal(0, 0.005, line.shape))
+    msg = alignment_problem(gt, est, ape(gt, est, align="sim3"))
+    assert "cannot align the map" in msg and "mm" in msg
