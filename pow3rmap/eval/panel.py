@@ -186,9 +186,11 @@ def load_panel(path: str | Path, root: str | Path | None = None,
         if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
             problems.append(f"{name}: 'set' must be a list of 'section.key=value' strings")
             sets = []
-        sequences.append(PanelSequence(name, seq_path, str(merged.get("dataset", "panel")), gt, merged.get("format"),
-                                       optional["calib"], ref_value, every, merged.get("model"),
-                                       optional["config"], stride, tuple(sets)))
+        seq = PanelSequence(name, seq_path, str(merged.get("dataset", "panel")), gt, merged.get("format"),
+                            optional["calib"], ref_value, every, merged.get("model"), optional["config"], stride,
+                            tuple(sets))
+        problems += [f"{name}: {p}" for p in _config_problems(seq)]
+        sequences.append(seq)
     if wanted is not None:
         problems += [f"--only: no sequence named '{w}'" for w in wanted if w not in seen]
     if not problems and not sequences:
@@ -196,6 +198,21 @@ def load_panel(path: str | Path, root: str | Path | None = None,
     if problems:
         raise PanelError("; ".join(problems), path)
     return str(tree.get("name") or path.stem), sequences
+
+
+def _config_problems(seq: PanelSequence) -> list[str]:
+    """What `pow3rmap run` would refuse in the sequence's configuration (model, format, preset, --set)."""
+    from ..config import load_config
+    from ..errors import ConfigError
+
+    if seq.config is not None and not seq.config.is_file():
+        return []  # already reported as a missing file
+    flags = {"model.name": seq.model, "data.format": seq.format, "data.stride": seq.stride}
+    try:
+        load_config(seq.config, seq.set, flags)
+    except ConfigError as exc:
+        return [str(exc)]
+    return []
 
 
 def _resolve(base: Path, value) -> Path:

@@ -50,11 +50,14 @@ def test_a_bad_panel_lists_every_problem_before_anything_runs(tmp_path, capsys):
     panel.write_text(f"name: x\ncolour: red\nsequences:\n"
                      f"  - {{name: a, path: {BUNDLED_SAMPLE}, strid: 2}}\n"
                      f"  - {{name: a, path: {BUNDLED_SAMPLE}}}\n"
-                     f"  - {{name: b, path: {tmp_path / 'missing'}}}\n")
+                     f"  - {{name: b, path: {tmp_path / 'missing'}}}\n"
+                     f"  - {{name: c, path: {BUNDLED_SAMPLE}, model: sensr}}\n"
+                     f"  - {{name: d, path: {BUNDLED_SAMPLE}, set: [tracking.iters=3]}}\n")
     with pytest.raises(PanelError) as info:
         load_panel(panel)
     msg = str(info.value)
-    for problem in ("unknown key 'colour'", "unknown key 'strid'", "duplicate name 'a'", "missing"):
+    for problem in ("unknown key 'colour'", "unknown key 'strid'", "duplicate name 'a'", "missing", "c: ", "sensr",
+                    "d: ", "iters"):
         assert problem in msg, problem
     out = tmp_path / "out"
     assert main(["-q", "eval", "panel", str(panel), "--out", str(out)]) == 2
