@@ -9,11 +9,15 @@ where they can be:
 - the panel's sequences and ``--out`` are on a filesystem every node mounts at the same path (a task that
   cannot see its sequence fails with the node's name; runs and references are written under ``--out``);
 - the cluster has at least one GPU (checked on connecting: a task asking for one would otherwise wait for ever).
+
+The driver's ``POW3RMAP_*`` variables (the checkpoint) are passed to every task; files they name must be
+visible on the nodes too.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 from ..errors import Pow3rmapError
@@ -43,7 +47,10 @@ def ray_cluster(address: str) -> Executor:
         raise Pow3rmapError(f"the Ray cluster at {address} has no GPU; --ray runs each sequence on one GPU "
                             "(use the local pool, --jobs, on CPU machines)")
     log.info("panel: Ray cluster at %s with %g GPUs", address, gpus)
-    task = ray.remote(num_gpus=GPUS_PER_RUN, max_retries=0)(run_sequence)
+    # Workers have the environment of `ray start` on their node, not this shell's: pass on pow3rmap's own
+    # variables (POW3RMAP_CHECKPOINT above all) so a task runs as the same command would here.
+    env = {k: v for k, v in os.environ.items() if k.startswith("POW3RMAP_")}
+    task = ray.remote(num_gpus=GPUS_PER_RUN, max_retries=0, runtime_env={"env_vars": env} if env else None)(run_sequence)
 
     def execute(sequences: list[PanelSequence], run_dirs: list[Path], force: bool, done) -> list[SequenceResult]:
         refs = [task.remote(s, d, force) for s, d in zip(sequences, run_dirs)]

@@ -12,7 +12,7 @@ import sys
 import pytest
 
 from pow3rmap.eval.panel import run_panel
-from pow3rmap.testing import REPO
+from pow3rmap.testing import BUNDLED_SAMPLE, REPO
 
 ray = pytest.importorskip("ray", reason="Ray is the optional extra 'ray' (pip install 'pow3rmap[ray]')")
 
@@ -69,6 +69,20 @@ def test_the_bundled_panel_on_ray_gives_the_local_rows(cluster, tmp_path):
         # Each run held exactly one of the cluster's GPUs (Ray's CUDA_VISIBLE_DEVICES for the task).
         assert row["extra"]["cuda_visible_devices"] in {"0", "1"}
     assert (out / "runs" / "icl_sample" / "summary.json").is_file()
+
+
+def test_the_checkpoint_variable_reaches_the_tasks(cluster, tmp_path):
+    # The workers were started without it; a pow3r run must still be told where the checkpoint is.
+    address, env = cluster
+    panel = tmp_path / "p.yaml"
+    panel.write_text(f"sequences:\n  - {{name: s, path: {BUNDLED_SAMPLE}, model: pow3r}}\n")
+    missing = tmp_path / "not_downloaded.pth"
+    proc = subprocess.run([sys.executable, "-m", "pow3rmap", "-q", "eval", "panel", str(panel), "--out",
+                           str(tmp_path / "out"), "--ray", address], env={**env, "POW3RMAP_CHECKPOINT": str(missing)},
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (row,) = json.loads((tmp_path / "out" / "results.json").read_text())["sequences"]
+    assert row["status"] == "failed" and str(missing) in row["error"]
 
 
 def test_a_cluster_without_gpus_is_refused_before_anything_runs(tmp_path):
