@@ -8,6 +8,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -37,14 +38,25 @@ def cluster(tmp_path_factory):
     token.write_text(secrets.token_hex(32))
     env = {**os.environ, "RAY_AUTH_TOKEN_PATH": str(token)}
     port = _free_port()
-    start = subprocess.run(["ray", "start", "--head", f"--port={port}", "--num-cpus=2", "--num-gpus=2",
-                            "--disable-usage-stats", "--include-dashboard=false"],
-                           env=env, capture_output=True, text=True, timeout=180)
-    assert start.returncode == 0, start.stderr[-2000:]
+    # --block: the head lives as this one process tree, so stopping it stops only our cluster (`ray stop`
+    # would stop every Ray process on the machine, a developer's own cluster included).
+    log = open(home / "head.log", "w")
+    head = subprocess.Popen(["ray", "start", "--head", "--block", f"--port={port}", "--num-cpus=2", "--num-gpus=2",
+                             "--disable-usage-stats", "--include-dashboard=false"],
+                            env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
+        deadline = time.monotonic() + 180
+        while "Ray runtime started" not in (home / "head.log").read_text():
+            assert head.poll() is None and time.monotonic() < deadline, (home / "head.log").read_text()[-2000:]
+            time.sleep(0.5)
         yield f"127.0.0.1:{port}", env
     finally:
-        subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True, timeout=120)
+        head.terminate()
+        try:
+            head.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            head.kill()
+        log.close()
 
 
 def test_the_bundled_panel_on_ray_gives_the_local_rows(cluster, tmp_path):
