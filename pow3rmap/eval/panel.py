@@ -419,6 +419,27 @@ def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = F
     return results
 
 
+SUMMARY_KEYS = ("ate_kf_sim3", "ate_kf_se3", "ate_all_sim3", "ate_all_se3", "chamfer", "fps", "wall_s")
+
+
+def dataset_summaries(results: list[SequenceResult]) -> dict[str, dict]:
+    """Per dataset, over its completed sequences: mean and median of every number in `SUMMARY_KEYS` (NaN
+    where none is finite), counts, and the AUC over all its sequences (failed ones count as never succeeding)."""
+    out = {}
+    for dataset in dict.fromkeys(r.dataset for r in results):
+        rs = [r for r in results if r.dataset == dataset]
+        completed = [r for r in rs if r.status == "ok"]
+        summary = {"sequences": len(rs), "completed": len(completed),
+                   "auc": auc([r.ate_kf_sim3 if r.status == "ok" else math.nan for r in rs]),
+                   "auc_max": len(rs) * AUC_MAX_THRESHOLD}
+        for key in SUMMARY_KEYS:
+            vals = [getattr(r, key) for r in completed if math.isfinite(getattr(r, key))]
+            summary[f"mean_{key}"] = statistics.mean(vals) if vals else math.nan
+            summary[f"median_{key}"] = statistics.median(vals) if vals else math.nan
+        out[dataset] = summary
+    return out
+
+
 def _write(out: Path, name: str, results: list[SequenceResult]) -> None:
     rows = [asdict(r) for r in results]
     columns = [k for k in rows[0] if k != "extra"]
@@ -427,8 +448,8 @@ def _write(out: Path, name: str, results: list[SequenceResult]) -> None:
         w.writeheader()
         w.writerows(rows)
     with atomic_path(out / "results.json") as tmp:
-        Path(tmp).write_text(json.dumps({"panel": name, "sequences": rows}, indent=2, allow_nan=True) + "\n",
-                             encoding="utf-8")
+        Path(tmp).write_text(json.dumps({"panel": name, "datasets": dataset_summaries(results), "sequences": rows},
+                                        indent=2, allow_nan=True) + "\n", encoding="utf-8")
     with atomic_path(out / "results.md") as tmp:
         Path(tmp).write_text(markdown(name, results), encoding="utf-8")
 
@@ -440,7 +461,7 @@ def _fmt(x: float, unit: float = 1.0, digits: int = 4) -> str:
 def markdown(name: str, results: list[SequenceResult]) -> str:
     """Paper-style tables, one per dataset (X: failed or incomplete, means over completed sequences)."""
     lines = [f"# Panel {name}", ""]
-    for dataset in dict.fromkeys(r.dataset for r in results):
+    for dataset, summary in dataset_summaries(results).items():
         rs = [r for r in results if r.dataset == dataset]
         lines += [f"## {dataset}", "", "| sequence | ATE KF Sim3 (m) | ATE KF SE3 (m) | ATE all Sim3 (m) | ATE all SE3 (m) "
                   "| Chamfer (cm) | keyframes | FPS | status |", "|---|---|---|---|---|---|---|---|---|"]
@@ -451,14 +472,13 @@ def markdown(name: str, results: list[SequenceResult]) -> str:
                      _fmt(r.chamfer, 100, 2) if math.isfinite(r.chamfer) or "chamfer_error" in r.extra else "—",
                      str(r.keyframes), _fmt(r.fps, 1, 1), r.status + (f": {r.error}" if r.error else "")]
             lines.append(f"| {r.name} | " + " | ".join(cells) + " |")
-        completed = [r for r in rs if r.status == "ok"]
-        means, medians = [], []
-        for key in ("ate_kf_sim3", "ate_kf_se3", "ate_all_sim3", "ate_all_se3"):
-            vals = [getattr(r, key) for r in completed if math.isfinite(getattr(r, key))]
-            means.append(_fmt(statistics.mean(vals)) if vals else "X")
-            medians.append(_fmt(statistics.median(vals)) if vals else "X")
-        lines += [f"| **mean ({len(completed)}/{len(rs)} completed)** | " + " | ".join(means) + " | | | | |",
-                  "| **median** | " + " | ".join(medians) + " | | | | |", "",
-                  f"AUC of success vs threshold up to {AUC_MAX_THRESHOLD} m (keyframe Sim3 ATE, max {len(rs) * AUC_MAX_THRESHOLD:g}): "
-                  f"{auc([r.ate_kf_sim3 if r.status == 'ok' else math.nan for r in rs]):.3f}", ""]
+        has_chamfer = any(math.isfinite(r.chamfer) for r in rs)
+        for stat in ("mean", "median"):
+            cells = [_fmt(summary[f"{stat}_{k}"]) for k in ("ate_kf_sim3", "ate_kf_se3", "ate_all_sim3", "ate_all_se3")]
+            cells += [_fmt(summary[f"{stat}_chamfer"], 100, 2) if has_chamfer else "—", "",
+                      _fmt(summary[f"{stat}_fps"], 1, 1), ""]
+            label = f"**mean ({summary['completed']}/{summary['sequences']} completed)**" if stat == "mean" else "**median**"
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines += ["", f"AUC of success vs threshold up to {AUC_MAX_THRESHOLD} m (keyframe Sim3 ATE, max "
+                      f"{summary['auc_max']:g}): {summary['auc']:.3f}", ""]
     return "\n".join(lines)

@@ -173,3 +173,21 @@ def test_ray_options_are_checked(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pow3rmap[ray]" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_dataset_summaries_are_over_completed_sequences():
+    from pow3rmap.eval.panel import SequenceResult, dataset_summaries, markdown
+
+    rows = [SequenceResult("a", "D", "ok", ate_kf_sim3=0.01, chamfer=0.02, fps=10.0),
+            SequenceResult("b", "D", "ok", ate_kf_sim3=0.03, chamfer=0.04, fps=20.0),
+            SequenceResult("c", "D", "incomplete", ate_kf_sim3=0.9, fps=30.0),  # spans 5x the GT: not in the means
+            SequenceResult("d", "D", "failed", error="boom"),
+            SequenceResult("e", "E", "ok", ate_kf_sim3=0.2)]
+    d = dataset_summaries(rows)
+    assert d["D"]["sequences"] == 4 and d["D"]["completed"] == 2
+    assert d["D"]["mean_ate_kf_sim3"] == pytest.approx(0.02) and d["D"]["median_chamfer"] == pytest.approx(0.03)
+    assert d["D"]["mean_fps"] == pytest.approx(15.0)
+    assert d["D"]["auc"] == pytest.approx(0.49 + 0.47) and d["D"]["auc_max"] == 2.0  # c and d never succeed
+    assert d["E"]["completed"] == 1 and math.isnan(d["E"]["mean_chamfer"])
+    md = markdown("p", rows)
+    assert "| **mean (2/4 completed)** | 0.0200 |" in md and "3.00 |" in md  # Chamfer mean in cm
