@@ -120,7 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     panel.add_argument("panel", metavar="PANEL.yaml", help="panel file (format in pow3rmap/eval/panel.py)")
     panel.add_argument("--out", required=True, metavar="DIR", help="results and runs go here")
-    panel.add_argument("--jobs", type=int, default=1, metavar="N", help="sequences run at once (local pool)")
+    panel.add_argument("--jobs", type=int, metavar="N",
+                       help="sequences run at once (local pool; default 1, or one per --gpus id)")
+    panel.add_argument("--gpus", metavar="ID[,ID]",
+                       help="local pool: CUDA devices to share out, one per running sequence (e.g. 0,1,2,3)")
     panel.add_argument("--force", action="store_true", help="re-run sequences that already have results")
     panel.add_argument("--root", metavar="DIR", help="folder the sequence paths are relative to (overrides the panel's root)")
     panel.add_argument("--only", metavar="NAME[,NAME]", help="run only these sequences of the panel")
@@ -271,12 +274,17 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _cmd_eval_panel(args: argparse.Namespace) -> int:
     from .eval.panel import run_panel
 
-    if args.jobs < 1:
+    if args.ray is not None and (args.jobs is not None or args.gpus is not None):
+        raise Pow3rmapError("--jobs and --gpus are for the local pool; with --ray the cluster's GPUs set how many "
+                            "run at once")
+    gpus = [g.strip() for g in args.gpus.split(",") if g.strip()] if args.gpus is not None else None
+    if gpus is not None and (not gpus or not all(g.isdigit() for g in gpus)):
+        raise Pow3rmapError(f"--gpus takes CUDA device ids like 0,1,2 (got {args.gpus!r})")
+    jobs = args.jobs if args.jobs is not None else (len(gpus) if gpus else 1)
+    if jobs < 1:
         raise Pow3rmapError("--jobs must be >= 1")
-    if args.ray is not None and args.jobs != 1:
-        raise Pow3rmapError("--jobs is for the local pool; with --ray the cluster's GPUs set how many run at once")
     only = [n.strip() for n in args.only.split(",") if n.strip()] if args.only is not None else None
-    results = run_panel(args.panel, args.out, jobs=args.jobs, force=args.force, ray_address=args.ray,
+    results = run_panel(args.panel, args.out, jobs=jobs, force=args.force, ray_address=args.ray, gpus=gpus,
                         root=args.root, only=only, show_progress=not args.quiet)
     failed = sum(r.status == "failed" for r in results)
     print(f"pow3rmap: {len(results)} sequences, {failed} failed; tables in {Path(args.out) / 'results.md'}")

@@ -224,8 +224,11 @@ def _resolve(base: Path, value) -> Path:
 # One sequence: run, then evaluate. Both executors call run_sequence, so results are identical.
 
 
-def run_sequence(seq: PanelSequence, run_dir: Path, force: bool = False) -> SequenceResult:
+def run_sequence(seq: PanelSequence, run_dir: Path, force: bool = False, gpu: str | None = None) -> SequenceResult:
     """Run `seq` into `run_dir` (unless a finished run is there) and evaluate it; never raises for the sequence.
+
+    `gpu`: the CUDA device the run gets (its ``CUDA_VISIBLE_DEVICES``); None leaves the environment as it is
+    (on Ray, the task's own GPU).
 
     The reference cloud of a ``gt-depth`` sequence is cached beside the run (``run_dir.parent.parent /
     references``), so a forced re-run does not rebuild it.
@@ -233,7 +236,8 @@ def run_sequence(seq: PanelSequence, run_dir: Path, force: bool = False) -> Sequ
     if not seq.path.is_dir():  # on a Ray worker: the data must be on a filesystem every node mounts
         return SequenceResult(seq.name, seq.dataset, "failed",
                               error=f"sequence folder {seq.path} is not visible on {platform.node()}")
-    error = _run(seq, run_dir, force)
+    env = None if gpu is None else {**os.environ, "CUDA_VISIBLE_DEVICES": gpu}
+    error = _run(seq, run_dir, force, env)
     if error:
         result = SequenceResult(seq.name, seq.dataset, "failed", error=error)
     else:
@@ -242,11 +246,11 @@ def run_sequence(seq: PanelSequence, run_dir: Path, force: bool = False) -> Sequ
         except (Pow3rmapError, OSError, ValueError) as exc:  # recorded: one sequence never stops the panel
             result = SequenceResult(seq.name, seq.dataset, "failed", error=f"evaluation: {exc}")
     # Where it ran (a Ray task gets one GPU through CUDA_VISIBLE_DEVICES, which the run process inherits).
-    result.extra.update(node=platform.node(), cuda_visible_devices=os.environ.get("CUDA_VISIBLE_DEVICES"))
+    result.extra.update(node=platform.node(), cuda_visible_devices=(env or os.environ).get("CUDA_VISIBLE_DEVICES"))
     return result
 
 
-def _run(seq: PanelSequence, out: Path, force: bool) -> str:
+def _run(seq: PanelSequence, out: Path, force: bool, env: dict | None = None) -> str:
     """Run the sequence (unless a finished run is there); '' or the error's last line."""
     if not force and _finished(out):
         return ""
@@ -257,7 +261,7 @@ def _run(seq: PanelSequence, out: Path, force: bool) -> str:
             cmd += [flag, str(value)]
     for s in seq.set:
         cmd += ["--set", s]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
         return lines[-1] if lines else f"exit code {proc.returncode}"
@@ -360,13 +364,33 @@ def auc(ates: list[float], max_threshold: float = AUC_MAX_THRESHOLD) -> float:
 Executor = Callable[[list[PanelSequence], list[Path], bool, Callable[[SequenceResult], None]], list[SequenceResult]]
 
 
-def local_pool(jobs: int) -> Executor:
-    """Threads that each drive one `pow3rmap run` process (the work happens in those processes)."""
+def local_pool(jobs: int, gpus: list[str] | None = None) -> Executor:
+    """Threads that each drive one `pow3rmap run` process (the work happens in those processes).
+
+    With `gpus` (CUDA device ids), each running sequence holds one of them for its process, so `jobs`
+    runs share len(gpus) GPUs (a GPU gets several runs at once when jobs > len(gpus)).
+    """
+    import queue
+
+    free: queue.Queue[str] | None = None
+    if gpus:
+        free = queue.Queue()
+        for k in range(max(1, jobs)):
+            free.put(gpus[k % len(gpus)])
+
+    def one(seq, run_dir, force):
+        if free is None:
+            return run_sequence(seq, run_dir, force)
+        gpu = free.get()
+        try:
+            return run_sequence(seq, run_dir, force, gpu)
+        finally:
+            free.put(gpu)
 
     def execute(sequences, run_dirs, force, done):
         results: list[SequenceResult | None] = [None] * len(sequences)
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-            futures = {pool.submit(run_sequence, s, d, force): i for i, (s, d) in enumerate(zip(sequences, run_dirs))}
+            futures = {pool.submit(one, s, d, force): i for i, (s, d) in enumerate(zip(sequences, run_dirs))}
             for future in as_completed(futures):
                 results[futures[future]] = future.result()
                 done(results[futures[future]])
@@ -376,12 +400,13 @@ def local_pool(jobs: int) -> Executor:
 
 
 def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = False, *,
-              ray_address: str | None = None, root: str | Path | None = None,
+              ray_address: str | None = None, gpus: list[str] | None = None, root: str | Path | None = None,
               only: Iterable[str] | None = None, show_progress: bool = False) -> list[SequenceResult]:
     """Run and evaluate every sequence of a panel; write results.csv/json/md into ``out``.
 
     With `ray_address` the sequences go to that Ray cluster (one GPU each) instead of a local pool of
-    `jobs`; the rows and tables are the same either way.
+    `jobs` (sharing `gpus`, CUDA device ids, one per running sequence); the rows and tables are the same
+    either way.
     """
     name, sequences = load_panel(panel, root=root, only=only)
     if ray_address is not None:
@@ -389,7 +414,7 @@ def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = F
 
         execute = ray_cluster(ray_address)  # connects first: a bad address fails before anything runs
     else:
-        execute = local_pool(jobs)
+        execute = local_pool(jobs, gpus)
     out = Path(out).resolve()
     (out / "runs").mkdir(parents=True, exist_ok=True)
     run_dirs = [out / "runs" / s.name for s in sequences]

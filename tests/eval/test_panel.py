@@ -167,7 +167,7 @@ def test_the_paper_named_eth3d_sequences_can_be_selected():
 def test_ray_options_are_checked(tmp_path, capsys, monkeypatch):
     assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(tmp_path / "o"), "--ray", "auto",
                  "--jobs", "2"]) == 2
-    assert "--jobs is for the local pool" in capsys.readouterr().err
+    assert "--jobs and --gpus are for the local pool" in capsys.readouterr().err
     monkeypatch.setitem(__import__("sys").modules, "ray", None)  # as if the extra were not installed
     assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(tmp_path / "o"), "--ray", "auto"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -191,3 +191,15 @@ def test_dataset_summaries_are_over_completed_sequences():
     assert d["E"]["completed"] == 1 and math.isnan(d["E"]["mean_chamfer"])
     md = markdown("p", rows)
     assert "| **mean (2/4 completed)** | 0.0200 |" in md and "3.00 |" in md  # Chamfer mean in cm
+
+
+def test_the_local_pool_shares_out_gpus_one_per_running_sequence(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(out), "--gpus", "0,1"]) == 0
+    rows = json.loads((out / "results.json").read_text())["sequences"]
+    # Two ids, two slots (jobs defaults to one per id): each run's process saw exactly one of them.
+    assert sorted(r["extra"]["cuda_visible_devices"] for r in rows) == ["0", "1"]
+    assert all(r["status"] == "ok" for r in rows)
+    capsys.readouterr()
+    assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(out), "--gpus", "cuda:0"]) == 2
+    assert "--gpus takes CUDA device ids" in capsys.readouterr().err
