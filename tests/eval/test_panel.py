@@ -2,6 +2,12 @@
 
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -203,3 +209,40 @@ def test_the_local_pool_shares_out_gpus_one_per_running_sequence(tmp_path, capsy
     capsys.readouterr()
     assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(out), "--gpus", "cuda:0"]) == 2
     assert "--gpus takes CUDA device ids" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not TUM_RPY.is_dir() or not Path("/proc").is_dir(),
+                    reason="needs ../shared/data/tum_fr1_rpy_first30 and /proc to find the run process")
+def test_ctrl_c_keeps_the_finished_rows_and_the_interrupted_run_reruns(tmp_path):
+    panel = tmp_path / "p.yaml"
+    panel.write_text(f"sequences:\n"
+                     f"  - {{name: quick, path: {BUNDLED_SAMPLE}, gt: trajectory.log, model: sensor, set: [data.max_frames=3]}}\n"
+                     f"  - {{name: slow, path: {TUM_RPY}, model: oracle}}\n")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "pow3rmap", "-q", "eval", "panel", str(panel), "--out", str(out)],
+                            start_new_session=True, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+
+    def slow_run_started() -> bool:
+        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+            try:
+                if str(out / "runs" / "slow").encode() in cmdline.read_bytes():
+                    return True
+            except OSError:
+                continue
+        return False
+
+    while not slow_run_started():
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.1)
+    time.sleep(1.5)  # into its frames (30 oracle frames take ~8 s here)
+    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group, as in a terminal
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "pow3rmap: interrupted"
+    rows = {r["name"]: r for r in json.loads((out / "results.json").read_text())["sequences"]}
+    assert rows["quick"]["status"] == "ok"
+    assert rows["slow"]["status"] == "failed" and rows["slow"]["error"] == "interrupted"
+    summary = json.loads((out / "runs" / "slow" / "summary.json").read_text())
+    assert summary["interrupted"] and summary["frames"] < 30  # the run kept what it had processed
+    slow = next(r for r in run_panel(panel, out) if r.name == "slow")  # and runs again next time
+    assert slow.status == "ok" and slow.frames == 30
