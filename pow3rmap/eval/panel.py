@@ -408,15 +408,21 @@ def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = F
     `jobs` (sharing `gpus`, CUDA device ids, one per running sequence); the rows and tables are the same
     either way.
     """
+    from ..runner import check_output_dir
+
     name, sequences = load_panel(panel, root=root, only=only)
+    out = Path(out).resolve()
+    check_output_dir(out, overwrite=True)  # a file, or not writable: one line, before anything runs
     if ray_address is not None:
         from .panel_ray import ray_cluster
 
         execute = ray_cluster(ray_address)  # connects first: a bad address fails before anything runs
     else:
         execute = local_pool(jobs, gpus)
-    out = Path(out).resolve()
-    (out / "runs").mkdir(parents=True, exist_ok=True)
+    try:
+        (out / "runs").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise Pow3rmapError(f"cannot create the output folder ({exc.strerror})", out) from None
     run_dirs = [out / "runs" / s.name for s in sequences]
 
     from tqdm import tqdm

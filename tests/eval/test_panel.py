@@ -246,3 +246,12 @@ def test_ctrl_c_keeps_the_finished_rows_and_the_interrupted_run_reruns(tmp_path)
     assert summary["interrupted"] and summary["frames"] < 30  # the run kept what it had processed
     slow = next(r for r in run_panel(panel, out) if r.name == "slow")  # and runs again next time
     assert slow.status == "ok" and slow.frames == 30
+
+
+def test_an_output_path_that_is_a_file_is_one_line(tmp_path, capsys):
+    out = tmp_path / "results"
+    out.write_text("not a folder")
+    assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out) in err[0] and "not a folder" in err[0]
+    assert out.read_text() == "not a folder"
