@@ -223,19 +223,22 @@ def test_ctrl_c_keeps_the_finished_rows_and_the_interrupted_run_reruns(tmp_path)
                             start_new_session=True, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
 
-    def slow_run_started() -> bool:
+    def slow_run_cpu_seconds() -> float:
+        """CPU time of the `pow3rmap run` process of 'slow' (0 before it starts)."""
         for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
             try:
                 if str(out / "runs" / "slow").encode() in cmdline.read_bytes():
-                    return True
-            except OSError:
+                    fields = (cmdline.parent / "stat").read_text().rsplit(")", 1)[1].split()
+                    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+            except (OSError, IndexError, ValueError):
                 continue
-        return False
+        return 0.0
 
-    while not slow_run_started():
+    # CPU time, not wall time, so a loaded machine does not move the moment: the run spends ~2 s of CPU
+    # importing and ~12 s in all (measured), so at 5 s it is inside its frame loop.
+    while slow_run_cpu_seconds() < 5.0:
         assert proc.poll() is None and time.monotonic() < deadline
         time.sleep(0.1)
-    time.sleep(1.5)  # into its frames (30 oracle frames take ~8 s here)
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group, as in a terminal
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "pow3rmap: interrupted"
