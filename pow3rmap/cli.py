@@ -378,8 +378,7 @@ def _cmd_eval_reference(args: argparse.Namespace) -> int:
     if args.every < 1 or (args.depth_max is not None and args.depth_max <= 0):
         raise Pow3rmapError("--every must be >= 1 and --depth-max > 0")
     sequence = open_sequence(args.seq, format=args.format, calib=args.calib)
-    depth_max = args.depth_max if args.depth_max is not None else (8.0 if sequence.format == "replica" else 4.0)
-    points, colours = build_reference(sequence, every=args.every, depth_max=depth_max)
+    points, colours = build_reference(sequence, every=args.every, depth_max=args.depth_max)
     write_cloud(args.out, points, colours)
     print(f"pow3rmap: reference cloud of {len(points)} points from every {args.every}-th frame written to {args.out}")
     return 0

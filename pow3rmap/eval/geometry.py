@@ -201,13 +201,19 @@ def align_points(points: np.ndarray, ape_result: ApeResult) -> np.ndarray:
     return out.astype(dtype, copy=False)
 
 
+# The paper's cull of the reference depth (metres): 8 m for Replica, 4 m for the real sensors.
+REFERENCE_DEPTH_MAX = {"replica": 8.0}
+REFERENCE_DEPTH_MAX_DEFAULT = 4.0
+
+
 def build_reference(
-    sequence: Sequence, every: int = 20, depth_max: float = 4.0
+    sequence: Sequence, every: int = 20, depth_max: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reference cloud: GT depth of every `every`-th frame back-projected at its GT pose.
 
     Frames 0, every, 2·every, ... of `sequence` are used; those without ``pose_gt`` are skipped.
-    Pixels with depth 0 (invalid) or depth > `depth_max` metres are dropped.
+    Pixels with depth 0 (invalid) or depth > `depth_max` metres are dropped; None = the paper's cull for
+    the sequence's format (`REFERENCE_DEPTH_MAX`, else 4 m).
 
     Returns:
         points (M, 3) float32 world coordinates, colours (M, 3) uint8 RGB.
@@ -222,6 +228,8 @@ def build_reference(
 
     if isinstance(every, bool) or int(every) != every or every < 1:
         raise ValueError(f"every must be an integer >= 1, got {every!r}")
+    if depth_max is None:
+        depth_max = REFERENCE_DEPTH_MAX.get(getattr(sequence, "format", None), REFERENCE_DEPTH_MAX_DEFAULT)
     if not (np.isfinite(depth_max) and depth_max > 0):
         raise ValueError(f"depth_max must be a finite number > 0, got {depth_max!r}")
     path = getattr(sequence, "path", None)

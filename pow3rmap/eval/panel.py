@@ -307,40 +307,39 @@ def _evaluate(seq: PanelSequence, out: Path, references: Path) -> SequenceResult
     if not complete:
         result.status = "incomplete"
         result.extra["note"] = "trajectory not finite or extent > 2x the ground truth's"
+    alignments = {}
     for traj, key in ((keyframes, "kf"), (frames, "all")):
         for align in ("sim3", "se3"):
             try:
-                setattr(result, f"ate_{key}_{align}", ape(gt, traj, align=align, max_diff=0.02).rmse)
+                alignments[key, align] = ape(gt, traj, align=align, max_diff=0.02)
+                setattr(result, f"ate_{key}_{align}", alignments[key, align].rmse)
             except TrajectoryError as exc:  # e.g. fewer than 3 keyframes to align: that number is absent
                 result.extra[f"ate_{key}_{align}"] = str(exc)
     if seq.reference is not None and complete:
-        _chamfer(seq, out, gt, frames, sequence, references, result)
+        if ("all", "sim3") in alignments:
+            _chamfer(seq, out, gt, frames, alignments["all", "sim3"], sequence, references, result)
+        else:
+            result.extra["chamfer_error"] = result.extra["ate_all_sim3"]
     return result
 
 
-def _chamfer(seq, out, gt, frames, sequence, references, result) -> None:
-    """Chamfer of the run's map against the reference, after the trajectory's Sim(3) alignment to the GT."""
+def _chamfer(seq, out, gt, frames, alignment, sequence, references, result) -> None:
+    """Chamfer of the run's map against the reference, after `alignment` (the all-frame trajectory's Sim(3)
+    to the GT)."""
     from ..eval.geometry import (align_points, alignment_problem, build_reference, evaluate_geometry, read_cloud,
                                  write_cloud)
-    from ..eval.trajectory import ape
     from ..io.datasets import open_sequence
 
     if seq.reference == GT_DEPTH_REFERENCE:
         ref_path = references / f"{seq.name}_every{seq.reference_every}.ply"
         if not ref_path.is_file():
             sequence = sequence or open_sequence(seq.path, format=seq.format, calib=seq.calib)
-            depth_max = 8.0 if sequence.format == "replica" else 4.0  # as `eval reference` (paper Sec. IV)
-            points, colours = build_reference(sequence, every=seq.reference_every, depth_max=depth_max)
+            points, colours = build_reference(sequence, every=seq.reference_every)  # the paper's cull per format
             ref_path.parent.mkdir(parents=True, exist_ok=True)
             with atomic_path(ref_path) as tmp:
                 write_cloud(tmp, points, colours)
     else:
         ref_path = seq.reference
-    try:
-        alignment = ape(gt, frames, align="sim3", max_diff=0.02)
-    except TrajectoryError as exc:
-        result.extra["chamfer_error"] = str(exc)
-        return
     problem = alignment_problem(gt, frames, alignment, max_diff=0.02)  # a rotation-only run cannot place a map
     if problem:
         result.extra["chamfer_error"] = problem
