@@ -29,6 +29,9 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
+sys.path.insert(0, str(HERE))
+
+from bench_sensor import add_sequence_arguments, sequence_flags  # noqa: E402
 
 from pow3rmap.config import load_config  # noqa: E402
 from pow3rmap.device import resolve_device  # noqa: E402
@@ -93,20 +96,15 @@ def network_weight_bytes() -> tuple[int, int]:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("seq")
+    add_sequence_arguments(p)
     p.add_argument("--model", choices=("oracle", "sensor"), default="oracle")
-    p.add_argument("--stride", type=int, default=1)
-    p.add_argument("--max-frames", type=int)
-    p.add_argument("--calib")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--set", action="append", default=[], help="pow3rmap config overrides")
     p.add_argument("--edges-per-kf", type=float, default=3.0, help="edges per keyframe for the worst case (3)")
     args = p.parse_args()
 
-    cfg = load_config(overrides=[f"model.name={args.model}", *args.set],
-                      flags={"data.stride": args.stride, "data.max_frames": args.max_frames, "data.calib": args.calib})
+    cfg = load_config(overrides=[f"model.name={args.model}", *args.set], flags=sequence_flags(args))
     device = resolve_device(args.device)
-    seq = open_sequence(args.seq, calib=cfg.data.calib, stride=cfg.data.stride, max_frames=cfg.data.max_frames)
+    seq = open_sequence(args.seq, format=cfg.data.format, calib=cfg.data.calib, stride=cfg.data.stride,
+                        max_frames=cfg.data.max_frames)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     pipeline = Pipeline(cfg, device)

@@ -24,7 +24,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
 sys.path.insert(0, str(HERE))
 
-from bench_sensor import ate, load_frames, run_open3d_slam, run_pow3rmap  # noqa: E402
+from bench_sensor import (add_sequence_arguments, ate, load_frames, run_open3d_slam,  # noqa: E402
+                          run_pow3rmap, sequence_flags)
 
 from pow3rmap.config import load_config  # noqa: E402
 from pow3rmap.device import resolve_device  # noqa: E402
@@ -32,20 +33,13 @@ from pow3rmap.device import resolve_device  # noqa: E402
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("seq")
-    p.add_argument("--stride", type=int, default=2)
-    p.add_argument("--max-frames", type=int)
-    p.add_argument("--calib")
-    p.add_argument("--format")
+    add_sequence_arguments(p, stride=2)
     p.add_argument("--model", choices=("oracle", "pow3r"), default="oracle", help="two-view front end")
     p.add_argument("--checkpoint")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--set", action="append", default=[], help="pow3rmap config overrides for every mode")
     p.add_argument("--gt", help="reference trajectory when the sequence has no GT of its own")
     args = p.parse_args()
 
-    flags = {"data.stride": args.stride, "data.max_frames": args.max_frames, "data.calib": args.calib,
-             "data.format": args.format, "model.checkpoint": args.checkpoint}
+    flags = {**sequence_flags(args), "model.checkpoint": args.checkpoint}
     modes = {
         f"default ({args.model})": load_config(overrides=[*args.set, f"model.name={args.model}"], flags=flags),
         f"hybrid ({args.model})": load_config(overrides=[*args.set, f"model.name={args.model}", "hybrid.enabled=true"],

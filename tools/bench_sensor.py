@@ -99,21 +99,31 @@ def load_frames(path: str, cfg, gt_path: str | None):
     return seq, frames, stamps, gt
 
 
-def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_sequence_arguments(p: argparse.ArgumentParser, stride: int = 1) -> None:
+    """The options every benchmark takes: SEQ, --stride, --max-frames, --calib, --format, --device, --set."""
     p.add_argument("seq")
-    p.add_argument("--stride", type=int, default=1)
+    p.add_argument("--stride", type=int, default=stride)
     p.add_argument("--max-frames", type=int)
     p.add_argument("--calib")
     p.add_argument("--format")
     p.add_argument("--device", default="auto")
-    p.add_argument("--set", action="append", default=[], help="pow3rmap config overrides")
+    p.add_argument("--set", action="append", default=[], help="pow3rmap config overrides (every mode)")
+
+
+def sequence_flags(args: argparse.Namespace) -> dict:
+    """Those options as `load_config` flags."""
+    return {"data.stride": args.stride, "data.max_frames": args.max_frames, "data.calib": args.calib,
+            "data.format": args.format}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_sequence_arguments(p)
     p.add_argument("--gt", help="reference trajectory (TUM or .log) when the sequence has no GT of its own")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
 
-    cfg = load_config(overrides=args.set, flags={"data.stride": args.stride, "data.max_frames": args.max_frames,
-                                                 "data.calib": args.calib, "data.format": args.format})
+    cfg = load_config(overrides=args.set, flags=sequence_flags(args))
     device = resolve_device(args.device)
     seq, frames, stamps, gt = load_frames(args.seq, cfg, args.gt)
 
