@@ -98,17 +98,26 @@ backend:
   enabled: true
   mode: single
   solve: auto
+  scope: local
+  local_hops: 2
+  global_px: 6.0
+  redundant_px: 1.0
+  redundant_hops: 3
+  max_correspondences: null
   sigma_pixel: 1.0
   sigma_log_depth: 0.1
   huber: 1.345
   max_iter: 10
   step_tol: 1.0e-06
+  cost_tol: 0.001
   q_min: 1.5
   confidence_map: null
   min_match_fraction: 0.25
   pixel_stride: null
   min_depth: 1.0e-06
   edge_chunk: 64
+  chunk_correspondences: null
+  solve_cache_mb: 256
 retrieval:
   enabled: true
   features: auto

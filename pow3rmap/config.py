@@ -33,7 +33,7 @@ class DataConfig:
     """How a sequence is read and brought to network resolution."""
 
     format: str | None = _doc(
-        "Dataset layout (tum, 7scenes, replica, eth3d, icl, folder); null = detect from marker files.",
+        "Dataset layout (tum, 7scenes, 3dmatch, replica, eth3d, icl, folder); null = detect from marker files.",
         default=None,
     )
     calib: str | None = _doc(
@@ -295,15 +295,44 @@ class BackendConfig:
     )
     solve: Literal["auto", "every_keyframe", "on_loop"] = _doc(
         "When to solve: every_keyframe (the paper), on_loop (only when a loop or relocalisation edge arrives); "
-        "auto = every_keyframe for network front ends, on_loop for the sensor front end, whose consecutive edges "
+        "auto = every_keyframe for two-view front ends, on_loop for the sensor front end, whose consecutive edges "
         "already hold the ICP estimates (a solve would only re-fit them from pixel correspondences).",
         default="auto",
     )
+    scope: Literal["local", "global"] = _doc(
+        "What a solve optimises. local: the keyframes the new edges touch and their graph neighbours within "
+        "backend.local_hops, every other keyframe that shares an edge with them held fixed, so the work per keyframe "
+        "does not grow with the map; a loop or relocalisation edge that the current poses do not explain "
+        "(median reprojection error above backend.global_px) gets a global solve instead. global: every solve "
+        "optimises all keyframes over all edges (the paper).",
+        default="local",
+    )
+    local_hops: int = _doc("A local solve frees the new edges' keyframes and their neighbours this many edges away.",
+                           default=2)
+    global_px: float = _doc(
+        "A new loop or relocalisation edge whose median reprojection error at the current poses exceeds this "
+        "(pixels) is not explained by them: the solve is global.", default=6.0)
+    redundant_px: float = _doc(
+        "A near loop candidate (backend.redundant_hops) is redundant when its measured relative pose moves the new "
+        "keyframe's points by at most this much (median, pixels) from where the current poses put them.",
+        default=1.0)
+    redundant_hops: int = _doc(
+        "A loop candidate already joined to the new keyframe by a path of at most this many edges gets no edge when "
+        "its measured relative pose agrees with the current poses within backend.redundant_px (the graph already "
+        "holds that constraint); sensor front end only, whose candidates get a relative pose before any edge "
+        "(0 = an edge for every verified candidate, the paper).", default=3)
+    max_correspondences: int | None = _doc(
+        "Correspondences kept per edge direction, spread evenly over the matched pixels (after pixel_stride); "
+        "0 = all of them (the paper); null = 1024 for the sensor front end and 8192 for the two-view front ends, "
+        "whose per-pixel network noise wants more averaging (7 DoF per edge either way).", default=None)
     sigma_pixel: float = _doc("Reprojection residual std. dev. (pixels).", default=1.0)
     sigma_log_depth: float = _doc("Log-depth residual std. dev. σ_z^g (dimensionless; 10 in tracking).", default=0.1)
     huber: float = _doc("Huber threshold on whitened residuals.", default=1.345)
     max_iter: int = _doc("Gauss-Newton iterations per solve (per new keyframe).", default=10)
     step_tol: float = _doc("Stop when the update's norm over all poses is below this (tangent units).", default=1e-6)
+    cost_tol: float = _doc(
+        "Stop when a Gauss-Newton step lowers the robust cost by less than this fraction of it (a step that raises "
+        "it is undone).", default=1e-3)
     q_min: float = _doc("Correspondences are kept when their calibrated confidence Q exceeds this (Eq. 7).",
                         default=1.5)
     confidence_map: str | None = _doc(
@@ -323,10 +352,29 @@ class BackendConfig:
     min_depth: float = _doc("Points closer than this are not used (metres).", default=1e-6)
     edge_chunk: int = _doc("Most directed edges linearised together (bounds the solve's working memory).",
                            default=64)
+    chunk_correspondences: int | None = _doc(
+        "Padded correspondences linearised at once (~350 B each): the solve's working memory is one such chunk, "
+        "whatever the graph's size; null = 65536 on the CPU (cache-sized), 2097152 on a GPU (~0.7 GB).",
+        default=None)
+    solve_cache_mb: int = _doc(
+        "A solve keeps its chunks' fixed planes (28 B per correspondence) between iterations up to this many MiB "
+        "and rebuilds the rest each iteration (0 = always rebuild).", default=256)
 
     def __post_init__(self) -> None:
         if self.max_iter < 0 or (self.pixel_stride is not None and self.pixel_stride < 1) or self.edge_chunk < 1:
             raise ConfigError("backend.max_iter must be >= 0, backend.pixel_stride and backend.edge_chunk >= 1")
+        if self.chunk_correspondences is not None and self.chunk_correspondences < 1:
+            raise ConfigError("backend.chunk_correspondences must be >= 1 or null")
+        if self.solve_cache_mb < 0:
+            raise ConfigError("backend.solve_cache_mb must be >= 0")
+        if self.cost_tol < 0:
+            raise ConfigError("backend.cost_tol must be >= 0")
+        if self.local_hops < 0 or self.redundant_hops < 0 or self.global_px <= 0 or self.redundant_px < 0:
+            raise ConfigError("backend.local_hops and backend.redundant_hops must be >= 0, backend.global_px > 0, "
+                              "backend.redundant_px >= 0")
+        if self.max_correspondences is not None and 0 < self.max_correspondences < 7 or (
+                self.max_correspondences is not None and self.max_correspondences < 0):
+            raise ConfigError("backend.max_correspondences must be 0 (all), >= 7 (a Sim(3) has 7 DoF) or null")
         if self.sigma_pixel <= 0 or self.sigma_log_depth <= 0 or self.huber <= 0:
             raise ConfigError("backend.sigma_pixel, backend.sigma_log_depth and backend.huber must be > 0")
 

@@ -18,11 +18,8 @@ corrections and loop closures move all frames: `Pipeline.poses` recomposes them.
 from __future__ import annotations
 
 import logging
-import time
-from collections import defaultdict
-from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable
 
 import numpy as np
 import torch
@@ -33,6 +30,7 @@ from .frames import Frame
 from .mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
 from .models import Predictor, make_predictor
 from .retrieval import make_retrieval
+from .timing import StageTimer
 from .tracking.frontends import make_frontend
 from .tracking.hybrid import HybridIcp
 
@@ -85,26 +83,6 @@ class StepResult:
         if self.tracked_against == keyframe:
             return self.T_tracked
         return None
-
-
-@dataclass
-class StageTimer:
-    """Accumulates wall-clock milliseconds per named stage."""
-
-    totals_ms: dict[str, float] = field(default_factory=lambda: defaultdict(float))
-    counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-
-    @contextmanager
-    def __call__(self, stage: str) -> Iterator[None]:
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.totals_ms[stage] += (time.perf_counter() - t0) * 1e3
-            self.counts[stage] += 1
-
-    def means_ms(self) -> dict[str, float]:
-        return {k: self.totals_ms[k] / self.counts[k] for k in self.totals_ms}
 
 
 class Pipeline:
@@ -267,9 +245,9 @@ class Pipeline:
             return np.linalg.inv(r1.T_tracked) @ predicted
         return self._T_kf_prev
 
-    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> None:
-        """Make ``frame`` the current keyframe (from its tracking pass, a fresh single-view pass, or an
-        accepted relocalisation) and hand it to the backend."""
+    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None, tracked: bool = True) -> None:
+        """Make ``frame`` the current keyframe (from its tracking pass, a fresh single-view pass, an accepted
+        relocalisation, or a guess after a loss: ``tracked`` False) and hand it to the backend."""
         with self.timer("map"):
             pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
             k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame))
@@ -277,7 +255,7 @@ class Pipeline:
         self._T_kf_prev = np.eye(4)
         if self.backend is not None:
             with self.timer("backend"):
-                self.backend.add_keyframe(k, reloc)
+                self.backend.add_keyframe(k, reloc, tracked)
 
     def _maybe_add_map_only(self, frame: Frame, prediction, track) -> None:
         """Keep a map-only keyframe (paper III-F): it densifies the map and never touches the estimator."""
@@ -317,7 +295,7 @@ class Pipeline:
             # Re-anchor tracking on this frame so that the run continues (drift is accepted).
             log.warning("frame %d: %d frames lost in a row, new keyframe at the last pose",
                         frame.index, self._consecutive_lost)
-            self._add_keyframe(frame, T_WC)
+            self._add_keyframe(frame, T_WC, tracked=False)
             self._consecutive_lost = 0
             return StepResult(frame.index, frame.timestamp, T_WC, LOST, True, score, reason,
                               reference=len(self.map) - 1)

@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 
 OUTPUT_FILES = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "map.npz", "summary.json", "config.yaml")
 MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
+NO_GT = "no ground truth"  # a frame the oracle passes over
 
 
 class OutputError(Pow3rmapError):
@@ -83,7 +84,7 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
     sequence = open_sequence(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
                              long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib)
     if cfg.model.name == "oracle":
-        _require_gt_everywhere(sequence)
+        _frames_without_gt(sequence)  # one warning, or an error when the GT covers no frame
     pipeline = Pipeline(cfg, device)
     recording = None
     if record is not None:
@@ -91,14 +92,15 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
 
         recording = RunRecording(record, cfg.map.conf_threshold)
 
-    skipped, interrupted, crash = 0, False, None
+    skipped, no_gt, interrupted, crash = 0, 0, False, None
     progress = _progress(len(sequence), show_progress)
     t0 = time.perf_counter()
     try:
         for i in range(len(sequence)):
-            state = _step_one(sequence, i, pipeline)
+            state = _step_one(sequence, i, pipeline, needs_gt=cfg.model.name == "oracle")
             skipped += state == "skipped"
-            if recording is not None and state != "skipped":
+            no_gt += state == NO_GT
+            if recording is not None and state not in ("skipped", NO_GT):
                 recording.on_step(pipeline, pipeline.results[-1])
             if progress is not None:
                 progress.update(1)
@@ -132,6 +134,7 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
         "keyframe_edges": len(pipeline.map.edges),
         "lost_frames": pipeline.lost_frames,
         "skipped_frames": skipped,
+        "frames_without_gt": no_gt,
         "interrupted": interrupted,
         "wall_s": wall_s,
         "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
@@ -184,12 +187,15 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def _step_one(sequence, i: int, pipeline) -> str:
-    """Read frame ``i`` and feed it to the pipeline; returns its status, or ``skipped``.
+def _step_one(sequence, i: int, pipeline, needs_gt: bool = False) -> str:
+    """Read frame ``i`` and feed it to the pipeline; returns its status, ``skipped`` or ``NO_GT``.
 
     One broken frame (unreadable image, depth that is invalid or nearly empty) does not end the run:
-    it is skipped with a warning and counted.
+    it is skipped with a warning and counted. With ``needs_gt`` (the oracle) a frame without a
+    ground-truth pose is passed over too (counted apart; `_frames_without_gt` warned once).
     """
+    if needs_gt and not np.isfinite(sequence.gt_poses[i]).all():
+        return NO_GT
     try:
         frame = sequence[i]
     except (ImageReadError, DepthError) as exc:
@@ -202,13 +208,19 @@ def _step_one(sequence, i: int, pipeline) -> str:
     return pipeline.step(frame).status
 
 
-def _require_gt_everywhere(sequence) -> None:
-    """The oracle predictor builds every pass from GT poses: refuse before running, not halfway."""
+def _frames_without_gt(sequence) -> int:
+    """The oracle builds every pass from GT poses: how many frames it must pass over (one warning), or an
+    error before anything runs when the GT covers none of them."""
     missing = len(sequence) if not sequence.has_gt else int(
         np.count_nonzero(~np.isfinite(sequence.gt_poses.reshape(len(sequence), -1)).all(axis=1)))
+    if missing == len(sequence):
+        what = "has no ground truth" if not sequence.has_gt else "has a ground-truth pose for none of its frames"
+        raise DatasetError(f"--model oracle needs ground-truth poses, and the sequence {what} "
+                           f"({len(sequence)} frames)", sequence.gt_path or sequence.path)
     if missing:
-        raise DatasetError(f"--model oracle needs a ground-truth pose for every frame; {missing} of "
-                           f"{len(sequence)} frames have none", sequence.gt_path or sequence.path)
+        log.warning("%d of %d frames have no ground-truth pose (outside its span, or in a gap); the oracle "
+                    "skips them (summary.json: frames_without_gt)", missing, len(sequence))
+    return missing
 
 
 def rigid_part(T_WC) -> np.ndarray:

@@ -33,14 +33,23 @@ from pow3rmap.io.trajectory import Trajectory, read_trajectory  # noqa: E402
 from pow3rmap.pipeline import Pipeline  # noqa: E402
 
 
-def run_pow3rmap(frames, cfg, device):
+def timed_run(frames, cfg, device) -> tuple[Pipeline, list[float]]:
+    """A pipeline fed every frame, and each step's seconds (a background solve still running at the end
+    is added to the last frame's)."""
     pipeline = Pipeline(cfg, device)
     times = []
     for frame in frames:
         t0 = time.perf_counter()
         pipeline.step(frame)
         times.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
     pipeline.finish()
+    times[-1] += time.perf_counter() - t0
+    return pipeline, times
+
+
+def run_pow3rmap(frames, cfg, device):
+    pipeline, times = timed_run(frames, cfg, device)
     # Final poses: every frame recomposed from its keyframe after the backend's corrections, rigid part.
     poses = rigid_part(pipeline.poses())
     summary = pipeline.summary()

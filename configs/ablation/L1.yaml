@@ -1,5 +1,5 @@
 # Paper Table IV, row L1.
 # Pow3R with no priors; no depth site (images only).
-base: ../default.yaml
+base: ../backend_paper.yaml
 model: {name: pow3r, priors: none}
 sites: {scale: false, anchor: false}

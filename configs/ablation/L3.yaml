@@ -1,5 +1,5 @@
 # Paper Table IV, row L3.
 # L2 + cond (sensor depth conditions the network).
-base: ../default.yaml
+base: ../backend_paper.yaml
 model: {name: pow3r, priors: cond}
 sites: {scale: false, anchor: false}

@@ -6,7 +6,18 @@ On every new keyframe k (spec §7.1, paper Sec. III-E):
 2. retrieval: the keyframe's features query the database (top k above the score floor, keyframes
    older than ``retrieval.min_gap``) and are then inserted; each candidate c is passed in both
    directions and matched, and becomes a ``loop`` edge when min(match fraction) ≥ ω_l;
-3. one Gauss-Newton solve over the whole graph (`solver.solve_graph`) on the anchored keyframes.
+3. a Gauss-Newton solve (`solver.solve_graph`) on the anchored keyframes. With ``backend.scope: local``
+   it frees only the keyframes the new edges touch and their neighbours within ``local_hops`` edges, and
+   holds the keyframes that share an edge with them fixed, so its cost follows the new edges, not the
+   map; a new loop or relocalisation edge whose median reprojection error at the current poses exceeds
+   ``global_px`` (a drift the current poses do not explain) makes that solve global. ``scope: global``
+   solves over the whole graph every time (the paper).
+
+A loop candidate already joined to the new keyframe by a path of at most ``redundant_hops`` edges is
+redundant when its measured relative pose (sensor: SIFT RANSAC + ICP) agrees with the current poses
+within ``redundant_px``: the graph already holds that constraint, and building the edge and solving would
+cost two edge directions and a solve for nothing. When they disagree (a chain of weak consecutive edges,
+e.g. at low frame rates) the edge is added as any loop edge.
 
 Relocalisation (a lost frame): the frame queries the database without being inserted; it becomes a
 keyframe only if every candidate (``reloc.strict``) clears ``reloc.min_match_fraction``; its pose
@@ -36,14 +47,18 @@ from ..geometry.camera import backproject_depth
 from ..geometry.lie import Sim3
 from ..mapping.keyframes import Keyframe, KeyframeMap
 from ..models.base import Pointmap
+from ..timing import StageTimer
 from .confidence_map import ConfidenceMap
-from .edges import MatchWeights, match_direction
-from .graph import CONSECUTIVE, LOOP, RELOC, Edge, FactorGraph, gauge_keyframes
-from .solver import KeyframeData, solve_graph
+from .edges import MatchWeights, grid_pixels, match_direction
+from .graph import CONSECUTIVE, LOOP, RELOC, DirectedEdge, Edge, FactorGraph, component_roots, gauge_keyframes
+from .solver import KeyframeData, median_pixel_error, solve_graph
 
 log = logging.getLogger(__name__)
 
 SENSOR_PIXEL_STRIDE = 4  # backend.pixel_stride when null, for the sensor front end (see BackendConfig)
+SENSOR_CORRESPONDENCES = 1024  # backend.max_correspondences when null (see BackendConfig)
+TWO_VIEW_CORRESPONDENCES = 8192
+POSE_CHECK_STRIDE = 16  # a relative pose is compared with the current poses on every 16th pixel (~770 points)
 
 
 @dataclass
@@ -58,10 +73,26 @@ class BackendStats:
     loop_edges: int = 0
     reloc_attempts: int = 0
     reloc_successes: int = 0
+    redundant_candidates: int = 0
+    local_solves: int = 0
+    global_solves: int = 0
     last_cost: float = float("nan")
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+@dataclass
+class SolveRecord:
+    """One solve, for benchmarks: the keyframe that asked for it, its scope and cost."""
+
+    keyframe: int
+    scope: str  # "local" or "global"
+    keyframes: int  # poses freed
+    edges: int  # directed edges linearised
+    correspondences: int
+    iterations: int
+    ms: float
 
 
 @dataclass(frozen=True)
@@ -79,6 +110,7 @@ class Relocalisation:
 class _Candidate:
     edge: Edge | None
     fraction: float
+    redundant: bool = False  # near in the graph, and its measured relative pose agrees with the current poses
 
 
 class Backend:
@@ -103,8 +135,18 @@ class Backend:
         self._solve_every_keyframe = policy == "every_keyframe"
         stride = cfg.backend.pixel_stride
         self._pixel_stride = stride if stride is not None else (SENSOR_PIXEL_STRIDE if frontend.name == "icp" else 1)
+        budget = cfg.backend.max_correspondences
+        if budget is None:
+            budget = SENSOR_CORRESPONDENCES if frontend.name == "icp" else TWO_VIEW_CORRESPONDENCES
+        self._budget = budget or None  # 0: every correspondence
         self._features: dict[int, object] = {}
-        self._unbuilt: list[tuple[int, int]] = []  # consecutive edges deferred by the on_loop policy
+        self._adjacent: dict[int, set[int]] = {}  # every edge's keyframes (solve windows, redundancy)
+        self._anchored: dict[int, tuple[object, torch.Tensor, torch.Tensor]] = {}  # k → (pointmap, z, C) on device
+        self.keyframe_ms: dict[int, float] = {}  # backend wall time each keyframe caused (edges, loops, solves)
+        self.solves: list[SolveRecord] = []
+        self._rays: torch.Tensor | None = None
+        self.timer = StageTimer()  # describe, query, verify, edges, check, solve (ms, all keyframes)
+        self._window: set[int] | None = set()  # keyframes the pending solve frees; None = all (global)
         self._lock = threading.Lock()  # keyframe poses: written by the solve, read by the front end
         self._thread: threading.Thread | None = None
         self._pending = False
@@ -117,23 +159,29 @@ class Backend:
 
     # -- the interface the pipeline uses ----------------------------------------------------------
 
-    def add_keyframe(self, k: int, reloc: Relocalisation | None = None) -> None:
-        """Connect keyframe k (consecutive + loop edges, or its relocalisation edges) and solve."""
-        loops_before = self.stats.loop_edges
+    def add_keyframe(self, k: int, reloc: Relocalisation | None = None, tracked: bool = True) -> None:
+        """Connect keyframe k (consecutive + loop edges, or its relocalisation edges) and solve.
+
+        ``tracked`` is False for a keyframe started at a guessed pose after tracking was lost: it gets no
+        consecutive edge (matches made at a guessed pose measure nothing and would fight a later loop edge),
+        so it starts a part of the graph of its own until a loop edge joins it to the rest."""
+        t0 = time.perf_counter()
+        new: list[Edge] = []
         if reloc is not None:
             for edge in reloc.edges:
                 self._accept(edge)
+                new.append(edge)
             self._remember(k, reloc.features)
         else:
-            if k > 0 and self._solve_every_keyframe:
-                self._accept(self._edge(k - 1, k, CONSECUTIVE))
-            elif k > 0:  # built when a solve needs it: until then the tracked poses are the answer
-                self._unbuilt.append((k - 1, k))
-                self.map.edges.append((k - 1, k))
-            self._close_loops(k)
-        new_constraint = reloc is not None or self.stats.loop_edges > loops_before
-        if k > 0 and (self._solve_every_keyframe or new_constraint):
-            self._request_solve()
+            if k > 0 and tracked:  # built now, while its pass is at hand: a later solve costs no more for it
+                edge = self._edge(k - 1, k, CONSECUTIVE)
+                self._accept(edge)
+                new.append(edge)
+            new += self._close_loops(k)
+        constraints = [e for e in new if e.kind != CONSECUTIVE]
+        if k > 0 and (self._solve_every_keyframe or constraints):
+            self._request_solve(self._solve_window(k, new, constraints))
+        self._charge(k, (time.perf_counter() - t0) * 1e3)
 
     def relocalise(self, frame: Frame) -> Relocalisation | None:
         """Try to place a lost frame against the map; None when retrieval or the matches say no."""
@@ -195,10 +243,15 @@ class Backend:
 
     def summary(self) -> dict:
         s = self.stats.as_dict()
-        s.update(edges=len(self.graph) + len(self._unbuilt),
-                 consecutive_edges=self.graph.count(CONSECUTIVE) + len(self._unbuilt),
+        s.update(edges=len(self.graph), consecutive_edges=self.graph.count(CONSECUTIVE),
                  reloc_edges=self.graph.count(RELOC), mode=self.cfg.backend.mode,
                  correspondences=sum(len(d) for d in self.graph.directed()))
+        with self._lock:
+            ms = np.array(list(self.keyframe_ms.values()), dtype=np.float64)
+        if ms.size:
+            s.update(keyframe_ms_median=float(np.median(ms)), keyframe_ms_p95=float(np.percentile(ms, 95)),
+                     keyframe_ms_max=float(ms.max()))
+        s["stage_ms"] = {k: round(v, 3) for k, v in self.timer.totals_ms.items()}  # totals over the run
         return s
 
     # -- edges ------------------------------------------------------------------------------------
@@ -206,25 +259,50 @@ class Backend:
     def _accept(self, edge: Edge) -> None:
         self.graph.add(edge)
         self.map.edges.append((edge.i, edge.j))
+        self._link(edge.i, edge.j)
         if edge.kind == LOOP:
             self.stats.loop_edges += 1
 
-    def _close_loops(self, k: int) -> None:
+    def _link(self, i: int, j: int) -> None:
+        self._adjacent.setdefault(i, set()).add(j)
+        self._adjacent.setdefault(j, set()).add(i)
+
+    def _within(self, start: set[int], hops: int) -> set[int]:
+        """Keyframes at most ``hops`` edges from ``start`` (each edge is a tracked or verified relative pose)."""
+        seen, frontier = set(start), set(start)
+        for _ in range(hops):
+            frontier = {b for a in frontier for b in self._adjacent.get(a, ())} - seen
+            if not frontier:
+                break
+            seen |= frontier
+        return seen
+
+    def _close_loops(self, k: int) -> list[Edge]:
         if self.retrieval is None:
-            return
+            return []
         kf = self.map.keyframes[k]
-        features = self.retrieval.describe(kf.frame)
+        with self.timer("describe"):
+            features = self.retrieval.describe(kf.frame)
         too_recent = set(range(max(0, k - self.cfg.retrieval.min_gap), k + 1))
-        hits = self.retrieval.query(features, exclude=too_recent)
-        self._remember(k, features)
+        hops = self.cfg.backend.redundant_hops
+        near = self._within({k}, hops) if hops and self.frontend.needs_initial_pose else set()
+        with self.timer("query"):
+            hits = self.retrieval.query(features, exclude=too_recent)
+            self._remember(k, features)
+        accepted = []
         for c, _score in hits:
             if self.graph.has_edge(c, k):
                 continue
             self.stats.loop_candidates += 1
-            cand = self._candidate(c, k, LOOP, features_j=features)
+            cand = self._candidate(c, k, LOOP, features_j=features, redundant_if_explained=c in near)
+            if cand.redundant:
+                self.stats.redundant_candidates += 1
+                continue
             if cand.edge is not None and cand.fraction >= self.cfg.backend.min_match_fraction:
                 self._accept(cand.edge)
+                accepted.append(cand.edge)
                 log.info("loop closure: keyframe %d ↔ %d (match fraction %.2f)", c, k, cand.fraction)
+        return accepted
 
     def _remember(self, k: int, features) -> None:
         if self.retrieval is not None and features is not None:
@@ -234,49 +312,111 @@ class Backend:
     def _keyframe(self, k: int, extra: dict | None = None) -> Keyframe:
         return extra[k] if extra and k in extra else self.map.keyframes[k]
 
-    def _edge(self, i: int, j: int, kind: str, extra: dict | None = None) -> Edge:
+    def _edge(self, i: int, j: int, kind: str, extra: dict | None = None, measured: bool = False) -> Edge:
         """Both directions of (i, j) from the front end's passes; the initial T_ij from the current poses."""
+        with self.timer("edges"):
+            return self._edge_directions(i, j, kind, extra, measured)
+
+    def _edge_directions(self, i: int, j: int, kind: str, extra: dict | None, measured: bool) -> Edge:
         kf_i, kf_j = self._keyframe(i, extra), self._keyframe(j, extra)
         T_ij = np.linalg.inv(kf_i.T_WC) @ kf_j.T_WC
         stride = self._pixel_stride
-        fwd, f_fwd = match_direction(i, j, self.frontend.pair_pass(kf_i, kf_j, T_ij), kf_i.pointmap.C,
-                                     kf_j.pointmap.C, self.weights, self.cfg.matching, stride)
-        bwd, f_bwd = match_direction(j, i, self.frontend.pair_pass(kf_j, kf_i, np.linalg.inv(T_ij)), kf_j.pointmap.C,
-                                     kf_i.pointmap.C, self.weights, self.cfg.matching, stride)
-        return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd))
+        H, W = kf_i.pointmap.C.shape
+        grid = None if stride == 1 else grid_pixels(H, W, stride, kf_i.pointmap.C.device)
+        fwd, f_fwd = match_direction(i, j, self.frontend.pair_pass(kf_i, kf_j, T_ij, grid), kf_i.pointmap.C,
+                                     kf_j.pointmap.C, self.weights, self.cfg.matching, stride, self._budget)
+        bwd, f_bwd = match_direction(j, i, self.frontend.pair_pass(kf_j, kf_i, np.linalg.inv(T_ij), grid),
+                                     kf_j.pointmap.C, kf_i.pointmap.C, self.weights, self.cfg.matching, stride,
+                                     self._budget)
+        return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd), T_ij=T_ij if measured else None)
 
     def _candidate(self, c: int, k: int, kind: str, extra: dict | None = None, features_j=None,
-                   T_ck: np.ndarray | None = None) -> _Candidate:
+                   T_ck: np.ndarray | None = None, redundant_if_explained: bool = False) -> _Candidate:
         """A retrieved keyframe c for keyframe (or probe) k: relative pose if the front end needs one (``T_ck``
-        when the caller has it already), then the edge and its match fraction."""
+        when the caller has it already), then the edge and its match fraction. With ``redundant_if_explained``
+        (c is a few edges from k already) a relative pose that the current poses explain ends it there."""
         kf_c, kf_k = self._keyframe(c, extra), self._keyframe(k, extra)
         if self.frontend.needs_initial_pose:
             if T_ck is None:
                 T_ck = self._relative_pose(kf_c, kf_k, c, features_j)
             if T_ck is None:
                 return _Candidate(None, 0.0)
+            if redundant_if_explained and self._pose_error_px(kf_c, kf_k, T_ck) <= self.cfg.backend.redundant_px:
+                return _Candidate(None, 0.0, redundant=True)
             # Matching starts from T_ck: pose k (a copy) as if it were there, c unchanged.
             moved = Keyframe(kf_k.frame_index, kf_k.timestamp, kf_c.T_WC @ T_ck, kf_k.K, kf_k.pointmap, kf_k.frame)
             extra = {**(extra or {}), k: moved}
-        edge = self._edge(c, k, kind, extra)
+        edge = self._edge(c, k, kind, extra, measured=self.frontend.needs_initial_pose)
         return _Candidate(edge, edge.match_fraction)
+
+    def _pose_error_px(self, kf_c: Keyframe, kf_k: Keyframe, T_ck: np.ndarray) -> float:
+        """How far a measured relative pose T_ck is from the current poses': the median distance (pixels of c)
+        between k's points projected into c by the one and by the other (a grid of k's sensor points)."""
+        with self._lock:
+            T_now = np.linalg.inv(kf_c.T_WC) @ kf_k.T_WC
+        X = kf_k.pointmap.X[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1, 3)
+        C = kf_k.pointmap.C[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1)
+        X = X[(C > 0) & torch.isfinite(X).all(-1)].double().cpu().numpy()
+        if len(X) == 0:
+            return 0.0
+        K = np.asarray(kf_c.K, dtype=np.float64)
+        uv = []
+        for T in (T_now, T_ck):
+            P = X @ T[:3, :3].T + T[:3, 3]
+            z = np.maximum(P[:, 2], 1e-6)
+            uv.append(np.stack([K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]], -1))
+        return float(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))
 
     def _relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, c: int, features_k) -> np.ndarray | None:
         """T_ck (k's camera into c's) to start matching from: from the pass (network front ends) or
         feature RANSAC refined by ICP (sensor)."""
         features_c = self._features.get(c)
-        return self.frontend.relative_pose(kf_c, kf_k, self.retrieval, features_c, features_k)
+        with self.timer("verify"):
+            return self.frontend.relative_pose(kf_c, kf_k, self.retrieval, features_c, features_k)
 
     # -- the solve --------------------------------------------------------------------------------
 
-    def _request_solve(self) -> None:
-        for i, j in self._unbuilt:  # on the caller's thread, like every pass (see the module docstring)
-            self.graph.add(self._edge(i, j, CONSECUTIVE))
-        self._unbuilt.clear()
+    def _solve_window(self, k: int, new: list[Edge], constraints: list[Edge]) -> set[int] | None:
+        """The keyframes the solve for keyframe k frees: None (all) for a global solve."""
+        if self.cfg.backend.scope == "global":
+            return None
+        if constraints:
+            with self.timer("check"):
+                if self._unexplained(constraints):
+                    return None
+        touched = {k} | {e.i for e in new} | {e.j for e in new}
+        return self._within(touched, self.cfg.backend.local_hops)
+
+    def _unexplained(self, edges: list[Edge]) -> bool:
+        """Does any of these edges disagree with the current poses by more than ``global_px``? An edge matched
+        from a measured relative pose is compared by that pose; the others by their median reprojection error."""
+        for e in edges:
+            if e.T_ij is not None:
+                px = self._pose_error_px(self.map.keyframes[e.i], self._keyframe(e.j), e.T_ij)
+                if px > self.cfg.backend.global_px:
+                    log.info("backend: edge %d-%d is %.1f px from the current poses: global solve", e.i, e.j, px)
+                    return True
+        directed = [d for e in edges if e.T_ij is None for d in (e.forward, e.backward) if len(d) > 0]
+        if not directed:
+            return False
+        ids = sorted({d.i for d in directed} | {d.j for d in directed})
+        poses, data, local = self._snapshot(ids)
+        worst = max(median_pixel_error(_reindexed([d], local), poses, data, self.cfg.backend) for d in directed)
+        if worst > self.cfg.backend.global_px:
+            log.info("backend: a new edge is %.1f px from the current poses: global solve", worst)
+            return True
+        return False
+
+    def _charge(self, k: int, ms: float) -> None:
+        with self._lock:
+            self.keyframe_ms[k] = self.keyframe_ms.get(k, 0.0) + ms
+
+    def _request_solve(self, window: set[int] | None) -> None:
         if self._thread is None:
-            self._solve()
+            self._solve(window, len(self.map) - 1)
             return
         with self._wake:
+            self._window = None if window is None or self._window is None else self._window | window
             self._pending = True
             self._wake.notify_all()
 
@@ -287,60 +427,128 @@ class Backend:
                     self._wake.wait()
                 if self._stop and not self._pending:
                     return
+                window, self._window = self._window, set()
             try:
-                self._solve()
+                self._solve(window, len(self.map) - 1)
             except BaseException as exc:  # handed to the front end by wait(): a bug must not hang the run
                 self._error = exc
             with self._wake:
                 self._pending = False
                 self._wake.notify_all()
 
-    def _snapshot(self) -> tuple[torch.Tensor, KeyframeData]:
+    def _snapshot(self, ids: list[int]) -> tuple[torch.Tensor, KeyframeData, dict[int, int]]:
+        """Poses (len(ids), 8) and keyframe data of the keyframes ``ids``, and keyframe → row."""
         keyframes = self.map.keyframes[:]  # the list may grow meanwhile; entries are stable
+        chosen = [keyframes[k] for k in ids]
         with self._lock:
-            T = np.stack([kf.T_WC for kf in keyframes])
+            T = np.stack([kf.T_WC for kf in chosen])
         poses = Sim3.from_matrix(torch.as_tensor(T, dtype=torch.float64, device=self.device)).data
-        return poses, keyframe_data(keyframes, anchor=self.cfg.sites.anchor, device=self.device)
+        rows = [self._anchored_rows(k, kf) for k, kf in zip(ids, chosen)]
+        if self._rays is None:  # every keyframe shares K: the pixel rays are computed once
+            self._rays = keyframe_data(chosen[:1], self.cfg.sites.anchor, self.device, rows[:1]).rays
+        data = keyframe_data(chosen, anchor=self.cfg.sites.anchor, device=self.device, rows=rows, rays=self._rays)
+        return poses, data, {k: r for r, k in enumerate(ids)}
 
-    def _solve(self) -> None:
+    def _anchored_rows(self, k: int, kf: Keyframe) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keyframe k's anchored depth and confidence rows (P,), computed once per pointmap (a two-view
+        keyframe's pointmap is replaced while frames fuse into it) and kept on the device."""
+        pointmap = kf.pointmap
+        cached = self._anchored.get(k)
+        if cached is None or cached[0] is not pointmap:
+            z, C = anchored_rows(kf, self.cfg.sites.anchor, self.device)
+            cached = (pointmap, z, C)
+            self._anchored[k] = cached
+        return cached[1], cached[2]
+
+    def _solve(self, window: set[int] | None, trigger: int) -> None:
+        """One solve over ``window`` (None = every keyframe): the edges touching it, their other keyframes
+        fixed, plus the graph's gauge keyframes."""
+        with self.timer("solve"):
+            self._solve_once(window, trigger)
+
+    def _solve_once(self, window: set[int] | None, trigger: int) -> None:
         t0 = time.perf_counter()
-        poses, data = self._snapshot()
-        N = poses.shape[0]
-        directed = [d for d in self.graph.directed() if d.i < N and d.j < N]
-        fixed = gauge_keyframes(N, directed)
-        solution = solve_graph(poses, data, directed, fixed, self.cfg.backend)
+        N = len(self.map)
+        everything = [d for d in self.graph.directed() if d.i < N and d.j < N]
+        gauge = set(gauge_keyframes(N, everything))
+        if window is None:
+            free = set(range(N)) - gauge
+            directed = everything
+        else:
+            free = {k for k in window if k < N} - gauge
+            directed = [d for d in everything if d.i in free or d.j in free]
+        ids = sorted({d.i for d in directed} | {d.j for d in directed} | free)
+        if not ids:
+            return
+        poses, data, local = self._snapshot(ids)
+        fixed = [local[k] for k in ids if k not in free]
+        fixed += [local[k] for k in _unanchored_components(ids, directed, set(ids) - free)]
+        solution = solve_graph(poses, data, _reindexed(directed, local), fixed, self.cfg.backend)
         new = Sim3(solution.poses).matrix().cpu().numpy()
         with self._lock:
             keyframes = self.map.keyframes
-            old_last = keyframes[N - 1].T_WC.copy()
-            for k in range(N):
-                keyframes[k].T_WC = new[k]
-            correction = new[N - 1] @ np.linalg.inv(old_last)
+            last = N - 1
+            old_last = keyframes[last].T_WC.copy()
+            for k, r in local.items():
+                if k in free:
+                    keyframes[k].T_WC = new[r]
+            correction = keyframes[last].T_WC @ np.linalg.inv(old_last)
             for kf in keyframes[N:]:  # added while solving: they move with the keyframe they came from
                 kf.T_WC = correction @ kf.T_WC
+        ms = (time.perf_counter() - t0) * 1e3
         self.stats.solves += 1
         self.stats.iterations += solution.iterations
         self.stats.last_cost = solution.final_cost
-        self.stats.solve_ms += (time.perf_counter() - t0) * 1e3
+        self.stats.solve_ms += ms
+        scope = "global" if window is None else "local"
+        if window is None:
+            self.stats.global_solves += 1
+        else:
+            self.stats.local_solves += 1
+        self.solves.append(SolveRecord(trigger, scope, len(free), len(directed), solution.correspondences,
+                                       solution.iterations, ms))
+        if self._thread is not None:
+            self._charge(trigger, ms)  # on the worker: add_keyframe's own time did not include it
         if solution.status == "singular":
             self.stats.singular_solves += 1
 
 
-def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device) -> KeyframeData:
+def _reindexed(directed: list[DirectedEdge], local: dict[int, int]) -> list[DirectedEdge]:
+    """The same correspondences with keyframe indices replaced by rows of the solve (no copies)."""
+    return [DirectedEdge(local[d.i], local[d.j], d.pix_j, d.pix_i, d.q) for d in directed]
+
+
+def _unanchored_components(ids: list[int], directed: list[DirectedEdge], fixed: set[int]) -> list[int]:
+    """The lowest keyframe of each connected part of the solve's graph that holds no fixed keyframe (its
+    gauge would otherwise be free)."""
+    roots = component_roots(ids, directed)
+    return sorted(set(roots.values()) - {roots[k] for k in fixed})
+
+
+def anchored_rows(kf: Keyframe, anchor: bool, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(P,) float32 ray-constrained depth (the sensor's where it has data, when ``anchor``; 0 = no point) and
+    (P,) float32 canonical confidence of one keyframe."""
+    z = kf.pointmap.X[..., 2].reshape(-1).to(device, torch.float32)
+    C = kf.pointmap.C.reshape(-1).to(device, torch.float32)
+    z = torch.where(torch.isfinite(z) & (C > 0), z, torch.zeros_like(z))
+    if anchor and kf.frame is not None:
+        sensor = torch.from_numpy(kf.frame.depth).reshape(-1).to(device, torch.float32)
+        z = torch.where(sensor > 0, sensor, z)
+    return z, C
+
+
+def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device,
+                  rows: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+                  rays: torch.Tensor | None = None) -> KeyframeData:
     """The solve's view of the keyframes: ray-constrained depths (anchored to the sensor where it has
-    data, when ``anchor``) and canonical confidences. The anchored copy never leaves the backend."""
-    depths, confs = [], []
-    for kf in keyframes:
-        z = kf.pointmap.X[..., 2].reshape(-1).to(device, torch.float32)
-        C = kf.pointmap.C.reshape(-1).to(device, torch.float32)
-        z = torch.where(torch.isfinite(z) & (C > 0), z, torch.zeros_like(z))
-        if anchor and kf.frame is not None:
-            sensor = torch.from_numpy(kf.frame.depth).reshape(-1).to(device, torch.float32)
-            z = torch.where(sensor > 0, sensor, z)
-        depths.append(z)
-        confs.append(C)
+    data, when ``anchor``) and canonical confidences (``rows``: those of `anchored_rows`, when the caller
+    has them already). The anchored copy never leaves the backend."""
+    if rows is None:
+        rows = [anchored_rows(kf, anchor, device) for kf in keyframes]
     first = keyframes[0]
     H, W = first.pointmap.C.shape
     K = torch.as_tensor(first.K, dtype=torch.float64)
-    rays = backproject_depth(torch.ones(H, W, dtype=torch.float64), K).reshape(-1, 3)  # K⁻¹·[u, v, 1]
-    return KeyframeData(torch.stack(depths), torch.stack(confs), rays.float().to(device), K.float().to(device), H, W)
+    if rays is None:
+        rays = backproject_depth(torch.ones(H, W, dtype=torch.float64), K).reshape(-1, 3).float().to(device)  # K⁻¹·[u, v, 1]
+    return KeyframeData(torch.stack([z for z, _ in rows]), torch.stack([C for _, C in rows]),
+                        rays, K.float().to(device), H, W)

@@ -36,6 +36,7 @@ class PairPass:
     X_ji: Tensor
     C_ji: Tensor
     K: Tensor | None = None  # set when X_ii lies exactly on its pixel rays (sensor depth): see project_match
+    pixels: Tensor | None = None  # (M,) when X_ji and C_ji hold only these pixels of j (flat v·W + u): (M, 3), (M,)
 
 
 class MatchWeights:
@@ -51,14 +52,16 @@ class MatchWeights:
         return self.confidence_map(torch.sqrt(C_i_at_match * C_j))
 
 
-def grid_mask(H: int, W: int, stride: int, device) -> Tensor:
-    """(H·W,) bool, True on every stride-th row and column (all pixels when stride is 1)."""
-    v, u = torch.meshgrid(torch.arange(H, device=device), torch.arange(W, device=device), indexing="ij")
-    return ((v % stride == 0) & (u % stride == 0)).reshape(-1)
+def grid_pixels(H: int, W: int, stride: int, device) -> Tensor:
+    """(M,) int64 flat indices v·W + u of every stride-th row and column, increasing (no host sync)."""
+    v = torch.arange(0, H, stride, device=device)
+    u = torch.arange(0, W, stride, device=device)
+    return (v[:, None] * W + u[None, :]).reshape(-1)
 
 
 def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canonical_C_j: Tensor,
-                    weights: MatchWeights, matching: MatchingConfig, stride: int = 1) -> tuple[DirectedEdge, float]:
+                    weights: MatchWeights, matching: MatchingConfig, stride: int = 1,
+                    budget: int | None = None) -> tuple[DirectedEdge, float]:
     """The direction i ← j of an edge and its match fraction (0..1).
 
     Args:
@@ -68,26 +71,47 @@ def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canon
         weights: Q and its gate.
         matching: projective matching settings.
         stride: keep the correspondences of every stride-th pixel row and column only.
+        budget: keep at most this many correspondences, evenly spaced over the kept pixels in raster order
+            (so spread over the image); None = all.
 
     Returns:
-        (DirectedEdge with compacted correspondences, match fraction over all of j's pixels).
+        (DirectedEdge with compacted correspondences, match fraction over j's pixels). With the projection
+        shortcut (sensor depth) and stride > 1 only the grid pixels are matched, and the fraction is measured
+        on them: an unbiased estimate of the whole image's from stride⁻² of the work.
     """
     H, W = pair.X_ii.shape[:2]
     P = H * W
-    if pair.K is not None:
-        n, valid = project_match(pair.X_ii, pair.X_ji, pair.K, matching.max_distance)
+    grid = None if stride == 1 else grid_pixels(H, W, stride, pair.X_ji.device)
+
+    def kept(x: Tensor) -> Tensor:  # (P, ...) → the stride grid's pixels
+        return x if grid is None else x[grid]
+
+    C_ii = pair.C_ii.reshape(P)
+    if pair.pixels is not None:  # the pass moved only some of j's pixels (they must be the grid's)
+        if grid is None or pair.pixels.shape != grid.shape:
+            raise ValueError("a PairPass of selected pixels must hold the stride grid's")
+        X_ji, C_ji = pair.X_ji, pair.C_ji
+    else:
+        X_ji, C_ji = kept(pair.X_ji.reshape(P, 3)), kept(pair.C_ji.reshape(P))
+    if pair.K is not None:  # ray-constrained X_ii: project only the pixels that can be kept
+        n, valid = project_match(pair.X_ii, X_ji, pair.K, matching.max_distance)
+        Q = weights(C_ii[n], C_ji)
+        passed = valid & (Q > weights.gate)
+        fraction = passed.float().mean()
     else:
         matches = match_projective(pair.X_ii[None].float(), pair.X_ji[None].float(), matching)
         n, valid = matches.idx[0], matches.valid[0]  # for each pixel m of j
-    Q = weights(pair.C_ii.reshape(P)[n], pair.C_ji.reshape(P))
-    passed = valid & (Q > weights.gate)
-    fraction = passed.float().mean()
-    keep = passed & (canonical_C_j.reshape(P) > 0) & (canonical_C_i.reshape(P)[n] > 0)
-    if stride > 1:
-        keep &= grid_mask(H, W, stride, keep.device)
-    m = torch.nonzero(keep)[:, 0]  # one host sync per direction: edges are built once per keyframe
+        Q = weights(C_ii[n], pair.C_ji.reshape(P))
+        passed = valid & (Q > weights.gate)
+        fraction = passed.float().mean()
+        n, Q, passed = kept(n), kept(Q), kept(passed)
+    keep = passed & (kept(canonical_C_j.reshape(P)) > 0) & (canonical_C_i.reshape(P)[n] > 0)
+    idx = torch.nonzero(keep)[:, 0]  # one host sync per direction: edges are built once per keyframe
+    if budget is not None and idx.numel() > budget:
+        idx = idx[torch.arange(budget, device=idx.device) * idx.numel() // budget]  # evenly spaced, increasing
+    m = idx if grid is None else grid[idx]
     # Stored narrow (10 bytes per correspondence): pixel indices fit int32, Q needs no more than fp16.
-    edge = DirectedEdge(i, j, m.to(torch.int32), n[m].to(torch.int32), Q[m].to(torch.float16))
+    edge = DirectedEdge(i, j, m.to(torch.int32), n[idx].to(torch.int32), Q[idx].to(torch.float16))
     return edge, float(fraction)
 
 
@@ -97,7 +121,8 @@ def project_match(X_ii: Tensor, X_ji: Tensor, K: Tensor, max_distance: float) ->
     Levenberg-Marquardt of `match_projective` reduces to one projection (same pixel up to its
     convergence tolerance, ~100x cheaper). Same 3D gate at the final pixel.
 
-    X_ii, X_ji (H, W, 3), K (3, 3) -> n (P,) int64 pixel of i for every pixel m of j, valid (P,) bool.
+    X_ii (H, W, 3), X_ji (H, W, 3) or (M, 3) (points of some of j's pixels), K (3, 3) -> n (M,) int64 pixel of
+    i for every given point of j, valid (M,) bool.
     """
     H, W = X_ii.shape[:2]
     Xj = X_ji.reshape(-1, 3)

@@ -57,6 +57,7 @@ class Edge:
     forward: DirectedEdge  # i ← j
     backward: DirectedEdge  # j ← i
     match_fraction: float  # min of the two directions' match fractions
+    T_ij: object = None  # (4, 4) the relative pose the edge was matched from, when measured (sensor loop edges)
 
 
 @dataclass
@@ -96,7 +97,14 @@ def gauge_keyframes(num_keyframes: int, directed: list[DirectedEdge]) -> list[in
     gauge; fixing its first keyframe keeps the system non-singular and leaves that part of the map
     where the front end put it. Keyframes without correspondences are their own component.
     """
-    parent = list(range(num_keyframes))
+    lowest = component_roots(range(num_keyframes), directed)
+    return sorted(set(lowest.values()))
+
+
+def component_roots(nodes, directed: list[DirectedEdge]) -> dict[int, int]:
+    """{keyframe: the lowest keyframe of its connected component} over ``nodes`` and the edges between them
+    (union-find; every edge's keyframes must be among ``nodes``)."""
+    parent = {k: k for k in nodes}
 
     def root(a: int) -> int:
         while parent[a] != a:
@@ -108,4 +116,4 @@ def gauge_keyframes(num_keyframes: int, directed: list[DirectedEdge]) -> list[in
         ra, rb = root(d.i), root(d.j)
         if ra != rb:
             parent[max(ra, rb)] = min(ra, rb)  # the root is always the component's lowest index
-    return sorted({root(k) for k in range(num_keyframes)})
+    return {k: root(k) for k in parent}

@@ -16,6 +16,17 @@ tangent space (J_h = ∂(u, v, log z)/∂ξ of the prediction, spec §2.3), batc
 padded to a common length (sorted by length, so little padding). Chained to world poses with
 A = Adj(T_i⁻¹): H_jj = H_ii = AᵀMA, H_ij = H_ji = −AᵀMA, g_j = Aᵀv, g_i = −g_j (spec §7.5).
 
+Streaming: each chunk's padded planes are built from the edges' compact correspondences when the
+linearisation reaches the chunk. Its fixed planes (28 B per padded correspondence) are kept for the next
+iterations while ``backend.solve_cache_mb`` allows and rebuilt otherwise; the per-iteration planes
+(~320 B per padded correspondence, one shared Jacobian buffer among them) live for one chunk only. A
+solve's working memory is therefore the chunk budget (``backend.chunk_correspondences``) plus at most the
+cache budget, whatever the graph.
+
+Convergence: Gauss-Newton stops after ``max_iter`` steps, when a step changes the robust cost by less
+than ``cost_tol`` of its value, when the update is below ``step_tol``, or when a step raises the cost
+(that step is undone: the last iterate is returned).
+
 Solve: the block-sparse system goes to CHOLMOD through ``cholespy`` in float64 (measured faster than
 a dense Cholesky from 50 keyframes up, and than SciPy's SuperLU: ``tools/bench_backend.py``). A
 system that does not factorise is the status ``singular`` (poses left at the last good iterate)
@@ -60,7 +71,7 @@ OK, SINGULAR, NO_EDGES = "", "singular", "no edges"
 # short edges (measured 163 → 100 ns per correspondence at 600 correspondences per edge); on a GPU
 # large, to fill the device. ``backend.edge_chunk`` caps the edges per chunk either way.
 _CPU_CHUNK_BUDGET = 1 << 16
-_GPU_CHUNK_BUDGET = 1 << 22
+_GPU_CHUNK_BUDGET = 1 << 21
 
 
 @dataclass(frozen=True)
@@ -110,25 +121,21 @@ class GraphSolution:
 
 
 class _Chunk:
-    """Directed edges padded to a common length L, with everything that stays fixed during a solve.
+    """Directed edges padded to a common length L, built from their compact correspondences when the
+    linearisation first reaches them (28 B per padded correspondence: kept for the solve's later iterations
+    while the problem's cache budget allows, else dropped and rebuilt).
 
     Structure of arrays (every elementwise op runs over contiguous (E, L) planes): x̂_m as (E, 3, L),
     the target pixel and log z_i[n] as (3, E, L) measurement rows, the base information w (E, L)
     (0 on padding and on pixels without a point).
     """
 
-    def __init__(self, edges: list[DirectedEdge], data: KeyframeData, min_depth: float):
+    BYTES_PER_SLOT = 28  # points_j (12), measurement (12), weight (4)
+
+    def __init__(self, group: "_Group", data: KeyframeData, min_depth: float):
         device = data.depth.device
-        L = max(len(e) for e in edges)
-        E = len(edges)
-        self.i = torch.tensor([e.i for e in edges], device=device)
-        self.j = torch.tensor([e.j for e in edges], device=device)
-        pix_j = torch.zeros(E, L, dtype=torch.int64, device=device)
-        pix_i = torch.zeros(E, L, dtype=torch.int64, device=device)
-        q = torch.zeros(E, L, dtype=torch.float32, device=device)
-        for k, e in enumerate(edges):
-            n = len(e)
-            pix_j[k, :n], pix_i[k, :n], q[k, :n] = e.pix_j, e.pix_i, e.q
+        self.i, self.j = group.i, group.j
+        pix_j, pix_i, q = group.padded(device)
         P = data.depth.shape[1]
         flat_j = self.j[:, None] * P + pix_j  # into the flattened (N·P,) planes: no (E, P) row copies
         flat_i = self.i[:, None] * P + pix_i
@@ -141,11 +148,42 @@ class _Chunk:
         self.measurement = torch.stack([(pix_i % data.W).float(),
                                         torch.div(pix_i, data.W, rounding_mode="floor").float(),
                                         torch.log(torch.where(present, z_i, torch.ones_like(z_i)))])
-        self.count = int(sum(len(e) for e in edges))
-        # Jacobian entries (see measurement_rows), stored edge-major so that each (edge, row) block is
-        # contiguous for the Gram products; written through the (3, 6, E, L) view.
-        self.entries = torch.empty(E, 3, 6, L, dtype=torch.float64, device=device)
-        self.entries[:, 2, 4] = 0.0
+
+
+class _Group:
+    """The edges of one chunk and the chunk's shape (E edges × L, the longest): nothing per correspondence is
+    copied until the chunk is built, so a solve holds no more than the stored edges plus one chunk."""
+
+    def __init__(self, edges: list[DirectedEdge], device: torch.device):
+        self.edges = edges
+        self.lengths = torch.tensor([len(e) for e in edges], dtype=torch.int64)
+        self.E, self.L = len(edges), max(int(self.lengths.max()), 1)
+        self.count = int(self.lengths.sum())
+        self.i = torch.tensor([e.i for e in edges], device=device)
+        self.j = torch.tensor([e.j for e in edges], device=device)
+
+    def padded(self, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+        """pix_j, pix_i (E, L) int64 and q (E, L) float32, zero on padding: one scatter of the concatenated
+        edges (no per-edge Python loop)."""
+        E, L = self.E, self.L
+        starts = torch.cumsum(self.lengths, 0) - self.lengths
+        row = torch.repeat_interleave(torch.arange(E), self.lengths)
+        slots = (row * L + torch.arange(self.count) - starts[row]).to(device)
+        out = []
+        for values, dtype in ((torch.cat([e.pix_j for e in self.edges]), torch.int64),
+                              (torch.cat([e.pix_i for e in self.edges]), torch.int64),
+                              (torch.cat([e.q for e in self.edges]), torch.float32)):
+            plane = torch.zeros(E * L, dtype=dtype, device=device)
+            plane[slots] = values.to(device, dtype)
+            out.append(plane.view(E, L))
+        return out[0], out[1], out[2]
+
+
+def chunk_budget(cfg: BackendConfig, device: torch.device) -> int:
+    """Padded correspondences per chunk: ``backend.chunk_correspondences`` or the device's default."""
+    if cfg.chunk_correspondences is not None:
+        return cfg.chunk_correspondences
+    return _CPU_CHUNK_BUDGET if device.type == "cpu" else _GPU_CHUNK_BUDGET
 
 
 class _Problem:
@@ -155,10 +193,18 @@ class _Problem:
         self.cfg = cfg
         self.data = data
         ordered = sorted(edges, key=len)  # similar lengths share a chunk: little padding
-        budget = _CPU_CHUNK_BUDGET if data.depth.device.type == "cpu" else _GPU_CHUNK_BUDGET
-        self.chunks = [_Chunk(group, data, cfg.min_depth) for group in _chunks(ordered, cfg.edge_chunk, budget)]
-        self.correspondences = sum(c.count for c in self.chunks)
-        K, device = data.K, data.K.device
+        device = data.depth.device
+        self.groups = [_Group(g, device) for g in _chunks(ordered, cfg.edge_chunk, chunk_budget(cfg, device))]
+        self.correspondences = sum(g.count for g in self.groups)
+        # Built chunks kept for the next iterations, first come first kept, within the cache budget; the rest
+        # is rebuilt each time (streamed). One entries buffer serves every chunk: (E, 3, 6, L) float64, the
+        # Jacobian entries (see measurement_rows), edge-major so that each (edge, row) block is contiguous for
+        # the Gram products; allocated once per solve instead of once per chunk and iteration.
+        self._cache: dict[int, _Chunk] = {}
+        self._cache_left = (cfg.solve_cache_mb << 20) if cfg.solve_cache_mb else 0
+        self._entries = torch.empty(max((g.E * 18 * g.L for g in self.groups), default=0), dtype=torch.float64,
+                                    device=device)
+        K = data.K
         self.focal = torch.stack([K[0, 0], K[1, 1]])[:, None, None]  # (2, 1, 1)
         self.centre = torch.stack([K[0, 2], K[1, 2]])[:, None, None]
         self.focal3 = torch.cat([self.focal, torch.ones_like(self.focal[:1])])  # (3, 1, 1) = (fx, fy, 1)
@@ -166,6 +212,24 @@ class _Problem:
         self.sqrt_info = torch.tensor([1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_pixel, 1.0 / cfg.sigma_log_depth],
                                       device=device)[:, None, None]
         self.select = entry_selection_matrix(device)
+
+    def _chunks(self):
+        """The chunks one at a time: from the cache, or built here (and cached while the budget allows)."""
+        for n, group in enumerate(self.groups):
+            chunk = self._cache.get(n)
+            if chunk is None:
+                chunk = _Chunk(group, self.data, self.cfg.min_depth)
+                size = _Chunk.BYTES_PER_SLOT * group.E * group.L
+                if size <= self._cache_left:
+                    self._cache[n] = chunk
+                    self._cache_left -= size
+            yield chunk
+
+    def _entries_for(self, chunk: _Chunk) -> Tensor:
+        E, L = chunk.weight.shape
+        entries = self._entries[: E * 18 * L].view(E, 3, 6, L)
+        entries[:, 2, 4] = 0.0  # the unused slot of the log z row
+        return entries
 
     def _residuals(self, chunk: _Chunk, poses: Sim3):
         """-> geometry (3, E, L) = (x̄, ȳ, 1/z), r (3, E, L), √w·√info (3, E, L); all 0 where invalid."""
@@ -185,7 +249,7 @@ class _Problem:
 
     def cost(self, poses: Sim3) -> float:
         total = torch.zeros((), dtype=torch.float64, device=self.data.K.device)
-        for chunk in self.chunks:
+        for chunk in self._chunks():
             _, r, s = self._residuals(chunk, poses)
             total = total + huber_cost((s * r).abs(), self.cfg.huber)
         return float(total)
@@ -195,15 +259,16 @@ class _Problem:
         float64, and the robust cost () float64 (device tensors)."""
         Is, Js, Ms, vs = [], [], [], []
         cost = torch.zeros((), dtype=torch.float64, device=self.data.K.device)
-        for chunk in self.chunks:
+        for chunk in self._chunks():
             geometry, r, s = self._residuals(chunk, poses)
             abs_whitened = (s * r).abs()
             cost = cost + huber_cost(abs_whitened, self.cfg.huber)
             robust = s * huber_sqrt_weight(abs_whitened, self.cfg.huber)  # √Ω per component (3, E, L)
-            E = chunk.entries.permute(1, 2, 0, 3)  # (3, 6, E, L) view
+            entries = self._entries_for(chunk)
+            E = entries.permute(1, 2, 0, 3)  # (3, 6, E, L) view
             write_weighted_jacobian(E, geometry, robust * self.focal3)  # entries of ∂(u, v, log z)/∂ξ
             torch.mul(robust, r, out=E[:, 5])  # b = √Ω·r
-            rows = chunk.entries.view(-1, 6, E.shape[-1])  # (E·3, 6, L), no copy
+            rows = entries.view(-1, 6, E.shape[-1])  # (E·3, 6, L), no copy
             gram = (rows @ rows.transpose(1, 2)).reshape(-1, 3, 6, 6)
             G = torch.einsum("rai,erab,rbj->eij", self.select, gram, self.select)  # (E, 8, 8) over [ξ, b]
             Is.append(chunk.i)
@@ -282,6 +347,20 @@ def _sparse_cholesky_solve(H: sp.csr_matrix, g: np.ndarray) -> np.ndarray | None
 
 
 @torch.no_grad()
+def median_pixel_error(edges: list[DirectedEdge], poses: Tensor, data: KeyframeData, cfg: BackendConfig) -> float:
+    """Median reprojection error (pixels) of the edges' valid correspondences at ``poses`` (N, 8); 0 if none.
+    How well the current poses already explain a new edge."""
+    problem = _Problem(edges, data, cfg)
+    T = Sim3(poses)
+    errors = []
+    for chunk in problem._chunks():
+        _, r, s = problem._residuals(chunk, T)
+        errors.append(torch.linalg.vector_norm(r[:2], dim=0)[s[0] > 0])
+    e = torch.cat(errors) if errors else torch.zeros(0)
+    return float(e.median()) if e.numel() else 0.0
+
+
+@torch.no_grad()
 def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fixed: list[int],
                 cfg: BackendConfig) -> GraphSolution:
     """Gauss-Newton over all keyframe poses, at most ``cfg.max_iter`` steps.
@@ -302,11 +381,22 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
     if not edges or len(fixed) == N:
         return GraphSolution(T.data, NO_EDGES if not edges else OK, 0, 0.0, 0.0, tuple(fixed), 0)
     problem = _Problem(edges, data, cfg)
-    status, iterations, initial = OK, 0, None
-    for _ in range(cfg.max_iter):
+    status, iterations, initial, previous, cost_known = OK, 0, None, None, False
+    for _ in range(cfg.max_iter + 1):
         i, j, M, v, cost = problem.linearise(T)
+        cost, cost_known = float(cost), True  # one host read per iteration: the convergence test needs it
         if initial is None:
-            initial = float(cost)
+            initial = cost
+        if previous is not None:
+            T_prev, cost_prev = previous
+            if not cost <= cost_prev:  # the step made things worse (or non-finite): keep the last iterate
+                T, cost = T_prev, cost_prev
+                iterations -= 1
+                break
+            if cost_prev - cost <= cfg.cost_tol * cost_prev:  # converged: the step changed the cost by little
+                break
+        if iterations == cfg.max_iter:
+            break
         while True:  # a pose that no valid residual touches is held fixed, not solved for
             free = [k for k in range(N) if k not in fixed]
             variable = np.full(N, -1, dtype=np.int64)
@@ -325,10 +415,11 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
             break
         delta = torch.zeros(N, 7, dtype=torch.float64, device=poses.device)
         delta[torch.as_tensor(free, device=poses.device)] = torch.from_numpy(x.reshape(-1, 7)).to(poses.device)
-        T = T.retr(delta)
+        previous = (T, cost)
+        T, cost_known = T.retr(delta), False
         iterations += 1
         if float(np.linalg.norm(x)) < cfg.step_tol:
             break
-    final = problem.cost(T)
+    final = cost if cost_known else problem.cost(T)
     return GraphSolution(T.data, status, iterations, initial if initial is not None else final, final,
                          tuple(fixed), problem.correspondences)

@@ -88,7 +88,9 @@ def correspondences(i: int, j: int, poses: Tensor, depth: Tensor, rays: Tensor, 
     n = (v.clamp(0, H - 1) * W + u.clamp(0, W - 1)).long()
     agree = (depth[i, n] - P[:, 2]).abs() < 0.02 * P[:, 2]
     keep = inside & agree
-    return DirectedEdge(i, j, m[keep], n[keep], torch.full((int(keep.sum()),), q, dtype=torch.float32))
+    # Stored as the backend stores edges (10 bytes per correspondence: int32 pixels, float16 Q).
+    return DirectedEdge(i, j, m[keep].to(torch.int32), n[keep].to(torch.int32),
+                        torch.full((int(keep.sum()),), q, dtype=torch.float16))
 
 
 def make_graph(N: int, H: int = 48, W: int = 64, loops: int = 0, loop_pairs=None, seed: int = 0,

@@ -14,7 +14,10 @@ folder is an error asking for an explicit ``format`` (``--format``).
 ``eth3d``   ``rgb.txt`` + ``depth.txt`` + ``calibration.txt`` (``fx fy cx cy`` on one line, depth
             scale 5000). GT: ``groundtruth.txt`` (TUM format).
 ``7scenes`` ``frame-XXXXXX.color.png`` (+ ``.depth.png`` in mm, 65535 = invalid → 0, and
-            ``.pose.txt`` 4×4 T_WC per frame).
+            ``.pose.txt`` 4×4 T_WC per frame) and no ``camera-intrinsics.txt``.
+``3dmatch`` ``camera-intrinsics.txt`` + ``frame-XXXXXX.color.jpg|png`` (+ ``.depth.png`` in mm, 0 or
+            65535 = invalid, and ``.pose.txt``): the 3DMatch / tsdf-fusion variant of 7-Scenes, whose
+            ``camera-intrinsics.txt`` (the 3×3 K) is the sequence's own calibration.
 ``replica`` ``results/frameXXXXXX.jpg`` (+ ``results/depthXXXXXX.png``); GT ``traj.txt``, one
             row-major 4×4 camera-to-world matrix (16 numbers) per line (NICE-SLAM layout).
 ``icl``     ``image/`` or ``color/`` folder + ``depth/`` folder (ICL-NUIM / Open3D / Redwood layout),
@@ -30,9 +33,12 @@ by the calibration's ``depth_scale``; float files (32-bit TIFF, EXR, ``.npy``) a
 and must be finite and ≥ 0 (0 = invalid).
 
 TUM / ETH3D association: each rgb stamp is paired with the nearest depth stamp within 0.02 s,
-one-to-one, greedily by smallest difference (as TUM's ``associate.py``). The GT pose of a frame is the
-nearest GT stamp within 0.02 s of its rgb stamp (no interpolation); frames without one get a NaN
-matrix in `Sequence.gt_poses` and ``pose_gt=None``.
+one-to-one, greedily by smallest difference (as TUM's ``associate.py``). The GT pose of a frame is
+interpolated at its rgb stamp (translation linearly, rotation by slerp) between the two GT samples
+around it, when both lie within 0.02 s of it; frames outside the GT's span (TUM's GT often starts a
+few milliseconds after the first image) or in a wider gap get a NaN matrix in `Sequence.gt_poses` and
+``pose_gt=None``. Per-frame GT (7-Scenes, 3DMatch, Replica, ICL) is taken as given; frames without an
+entry get NaN too.
 
 Time stamps: the dataset's own (TUM, ETH3D). The other layouts have none, so ``index / 30`` (a
 nominal 30 fps) is used, ``index`` being the position in the source sequence before stride.
@@ -41,7 +47,8 @@ Calibration precedence
 ----------------------
 1. the ``calib`` argument (a YAML file, see `load_calibration_yaml`, or a `Calibration`);
 2. ``SEQ/calibration.yaml``;
-3. the dataset's own calibration file (ETH3D ``calibration.txt``, depth scale 5000);
+3. the dataset's own calibration file (ETH3D ``calibration.txt``, depth scale 5000; 3DMatch
+   ``camera-intrinsics.txt``, depth in millimetres);
 4. for TUM sequences, the known Freiburg camera (fr1/fr2/fr3), identified from the recording epoch of
    the sequence's own time stamps (fr1 May 2011, fr2 Sept/Oct 2011, fr3 July 2012). If the folder name
    also says ``freiburgN`` and disagrees, or the stamps fit no epoch, it is an error asking for
@@ -75,7 +82,7 @@ from pow3rmap.errors import (
 from pow3rmap.frames import Frame
 from pow3rmap.io.preprocess import Calibration, Resampler, load_calibration_yaml
 from pow3rmap.io.registration import ColourCalibration, load_colour_calibration, register_colour
-from pow3rmap.io.trajectory import read_open3d_log_matrices, read_tum
+from pow3rmap.io.trajectory import interpolate_poses, read_open3d_log_matrices, read_tum
 
 logger = logging.getLogger(__name__)
 
@@ -91,7 +98,8 @@ _SEVEN_SCENES_INVALID_DEPTH = 65535
 _MARKERS = MappingProxyType(
     {
         "tum": "rgb.txt + depth.txt (no calibration.txt)",
-        "7scenes": "frame-XXXXXX.color.png files",
+        "7scenes": "frame-XXXXXX.color.png files (no camera-intrinsics.txt)",
+        "3dmatch": "camera-intrinsics.txt + frame-XXXXXX.color.jpg|png files",
         "replica": "results/frameXXXXXX.jpg files (+ traj.txt)",
         "eth3d": "rgb.txt + depth.txt + calibration.txt",
         "icl": "image/ or color/ folder + depth/ folder",
@@ -112,6 +120,11 @@ _TUM_CAMERAS = MappingProxyType(
 # fr3 July 2012. Identifying the camera from the data itself, not from the folder name.
 _TUM_EPOCHS = MappingProxyType({1: (1305.0e6, 1306.0e6), 2: (1311.0e6, 1315.0e6), 3: (1341.0e6, 1342.0e6)})
 _ETH3D_DEPTH_SCALE = 5000.0
+_THREEDMATCH_INTRINSICS = "camera-intrinsics.txt"
+_THREEDMATCH_DEPTH_SCALE = 1000.0  # millimetres
+# A pose file's rotation may deviate from orthonormal by this much (max |RᵀR − I|) and still count as rigid:
+# KinectFusion's poses (7-Scenes) carry float32 drift up to 2.4e-4; a scaled or sheared matrix is far beyond.
+_ROTATION_TOLERANCE = 1e-2
 
 
 # --------------------------------------------------------------------------------------------------
@@ -226,7 +239,22 @@ def _parse_matrix_file(path: Path) -> np.ndarray:
     matrix = np.array(
         [[_parse_float(f, path, n, "value", TrajectoryError) for f in fields] for n, fields in rows]
     )
-    return _check_homogeneous(matrix, path, "pose")
+    return _rigid(_check_homogeneous(matrix, path, "pose"), path)
+
+
+def _rigid(matrix: np.ndarray, path: Path) -> np.ndarray:
+    """A camera-to-world 4×4 whose rotation is orthonormal within `_ROTATION_TOLERANCE`, projected onto
+    SO(3) (SVD) so that consumers (the oracle) get an exact rigid motion; anything else is an error."""
+    R = matrix[:3, :3]
+    deviation = float(np.abs(R.T @ R - np.eye(3)).max())
+    if deviation > _ROTATION_TOLERANCE or np.linalg.det(R) <= 0:
+        raise TrajectoryError(
+            f"not a rigid 4x4 pose: the rotation part is not orthonormal with determinant +1 "
+            f"(max |R^T R - I| = {deviation:.3g}, det = {np.linalg.det(R):.3g})", path=path)
+    U, _, Vt = np.linalg.svd(R)
+    out = matrix.copy()
+    out[:3, :3] = U @ Vt
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -234,28 +262,17 @@ def _parse_matrix_file(path: Path) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 
 
-def _nearest_within(queries: np.ndarray, sorted_reference: np.ndarray, tolerance: float) -> np.ndarray:
-    """For each query the index of the nearest reference value within ``tolerance``, else −1."""
-    right = np.clip(np.searchsorted(sorted_reference, queries), 1, len(sorted_reference) - 1)
-    left = right - 1
-    if len(sorted_reference) == 1:
-        left = right = np.zeros_like(right)
-    pick_left = np.abs(queries - sorted_reference[left]) <= np.abs(sorted_reference[right] - queries)
-    nearest = np.where(pick_left, left, right)
-    return np.where(np.abs(sorted_reference[nearest] - queries) <= tolerance, nearest, -1)
-
-
 def _nan_poses(count: int) -> np.ndarray:
     return np.full((count, 4, 4), np.nan)
 
 
 def _tum_gt_loader(gt_path: Path) -> GtLoader:
+    """Time-stamped GT (TUM, ETH3D): each frame's pose interpolated at its rgb stamp (linear translation,
+    slerp rotation) between the GT samples around it, when both are within the association tolerance."""
+
     def load(frames: list[_FrameFiles]) -> np.ndarray:
         gt_stamps, gt_poses = _parse_tum_trajectory(gt_path)
-        nearest = _nearest_within(np.array([f.stamp for f in frames]), gt_stamps, MAX_STAMP_DIFFERENCE_S)
-        poses = _nan_poses(len(frames))
-        poses[nearest >= 0] = gt_poses[nearest[nearest >= 0]]
-        return poses
+        return interpolate_poses(gt_stamps, gt_poses, np.array([f.stamp for f in frames]), MAX_STAMP_DIFFERENCE_S)
 
     return load
 
@@ -307,6 +324,7 @@ def _files_with_suffix(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
 
 
 _SEVEN_SCENES_COLOUR = re.compile(r"frame-(\d+)\.color\.png", re.IGNORECASE)
+_THREEDMATCH_COLOUR = re.compile(r"frame-(\d+)\.color\.(?:png|jpg|jpeg)", re.IGNORECASE)
 _SEVEN_SCENES_DEPTH = re.compile(r"frame-(\d+)\.depth\.png", re.IGNORECASE)
 _REPLICA_COLOUR = re.compile(r"frame(\d+)\.(jpg|jpeg|png)", re.IGNORECASE)
 _REPLICA_DEPTH = re.compile(r"depth(\d+)\.png", re.IGNORECASE)
@@ -329,7 +347,9 @@ def _has_markers(root: Path, fmt: str) -> bool:
     if fmt == "eth3d":
         return has_tum_lists and (root / "calibration.txt").is_file()
     if fmt == "7scenes":
-        return _any_file_matches(root, _SEVEN_SCENES_COLOUR)
+        return _any_file_matches(root, _SEVEN_SCENES_COLOUR) and not (root / _THREEDMATCH_INTRINSICS).is_file()
+    if fmt == "3dmatch":
+        return (root / _THREEDMATCH_INTRINSICS).is_file() and _any_file_matches(root, _THREEDMATCH_COLOUR)
     if fmt == "replica":
         return _any_file_matches(root / "results", _REPLICA_COLOUR)
     if fmt == "icl":
@@ -464,10 +484,11 @@ def _stampless_frames(keys: list[str], colour: dict[str, Path], depth: dict[str,
     return [_FrameFiles(i, i / NOMINAL_FPS, colour[k], depth[k]) for i, k in enumerate(keys)]
 
 
-def _list_7scenes(root: Path) -> _Layout:
-    colour = _files_by_key(root, _SEVEN_SCENES_COLOUR)
+def _list_7scenes(root: Path, colour_pattern: re.Pattern = _SEVEN_SCENES_COLOUR,
+                  colour_what: str = "*.color.png") -> _Layout:
+    colour = _files_by_key(root, colour_pattern)
     depth = _files_by_key(root, _SEVEN_SCENES_DEPTH)
-    keys = _pair_by_key(colour, depth, "*.color.png", "*.depth.png")
+    keys = _pair_by_key(colour, depth, colour_what, "*.depth.png")
     frames = _stampless_frames(keys, colour, depth)
     pose_paths = {i: root / f"frame-{key}.pose.txt" for i, key in enumerate(keys)}
     pose_files = {i: path for i, path in pose_paths.items() if path.is_file()}
@@ -527,7 +548,9 @@ def _list_folder(root: Path) -> _Layout:
 def _list_frames(root: Path, fmt: str) -> _Layout:
     if fmt in ("tum", "eth3d"):
         return _list_tum_like(root, fmt)
-    listers = {"7scenes": _list_7scenes, "replica": _list_replica, "icl": _list_icl, "folder": _list_folder}
+    listers = {"7scenes": _list_7scenes, "replica": _list_replica, "icl": _list_icl, "folder": _list_folder,
+               # 3DMatch: 7-Scenes' layout with JPEG or PNG colour; invalid depth 0 (always) or 65535 (as 7-Scenes)
+               "3dmatch": lambda r: _list_7scenes(r, _THREEDMATCH_COLOUR, "*.color.jpg|png")}
     return listers[fmt](root)
 
 
@@ -545,6 +568,21 @@ def _read_eth3d_calibration(path: Path) -> Calibration:
     fx, fy, cx, cy = (_parse_float(f, path, line_number, "intrinsic", CalibrationError) for f in fields)
     try:
         return Calibration(fx, fy, cx, cy, _ETH3D_DEPTH_SCALE)
+    except CalibrationError as error:
+        raise CalibrationError(error.rule, path=path) from None
+
+
+def _read_3dmatch_intrinsics(path: Path) -> Calibration:
+    """3DMatch ``camera-intrinsics.txt``: the 3×3 K, row-major (fx 0 cx / 0 fy cy / 0 0 1); depth in mm."""
+    rows = list(_content_lines(path, CalibrationError))
+    if len(rows) != 3 or any(len(fields) != 3 for _, fields in rows):
+        raise CalibrationError("expected a 3x3 intrinsic matrix: 3 lines of 3 numbers", path=path)
+    K = np.array([[_parse_float(f, path, n, "intrinsic", CalibrationError) for f in fields] for n, fields in rows])
+    if not (np.allclose(K[2], [0.0, 0.0, 1.0]) and K[0, 1] == 0.0 and K[1, 0] == 0.0):
+        raise CalibrationError("expected an intrinsic matrix 'fx 0 cx / 0 fy cy / 0 0 1' (no skew, last row 0 0 1)",
+                               path=path)
+    try:
+        return Calibration(K[0, 0], K[1, 1], K[0, 2], K[1, 2], _THREEDMATCH_DEPTH_SCALE)
     except CalibrationError as error:
         raise CalibrationError(error.rule, path=path) from None
 
@@ -590,6 +628,9 @@ def _resolve_calibration(
     if fmt == "eth3d":
         eth3d_file = root / "calibration.txt"
         return _read_eth3d_calibration(eth3d_file), str(eth3d_file)
+    if fmt == "3dmatch":
+        intrinsics = root / _THREEDMATCH_INTRINSICS
+        return _read_3dmatch_intrinsics(intrinsics), str(intrinsics)
     if fmt == "tum":
         return _tum_calibration(root, source_stamps), "known TUM camera (from time stamps)"
     raise CalibrationError(

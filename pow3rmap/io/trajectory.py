@@ -112,6 +112,46 @@ class Trajectory:
 # TUM format
 
 
+def interpolate_poses(stamps: np.ndarray, T_WC: np.ndarray, queries: np.ndarray, tolerance: float) -> np.ndarray:
+    """Poses at ``queries`` by SE(3) interpolation of a time-stamped trajectory: linear in translation, slerp
+    in rotation, between the samples that bracket each query.
+
+    Args:
+        stamps: (M,) float64 seconds, increasing.
+        T_WC: (M, 4, 4) float64 rigid poses at ``stamps``.
+        queries: (N,) float64 seconds.
+        tolerance: a query is interpolated only when both bracketing samples lie within this many seconds of
+            it (a query equal to a sample takes that sample); outside the trajectory's span, or in a gap
+            wider than that, its pose is a NaN matrix.
+
+    Returns:
+        (N, 4, 4) float64 T_WC, NaN matrices where there is none.
+    """
+    from scipy.spatial.transform import Rotation
+
+    stamps = np.asarray(stamps, dtype=np.float64)
+    queries = np.asarray(queries, dtype=np.float64)
+    out = np.full((len(queries), 4, 4), np.nan)
+    if len(stamps) == 0 or len(queries) == 0:
+        return out
+    hi = np.clip(np.searchsorted(stamps, queries, side="left"), 0, len(stamps) - 1)  # first sample ≥ query
+    lo = np.where(stamps[hi] == queries, hi, np.maximum(hi - 1, 0))
+    inside = (stamps[lo] <= queries) & (queries <= stamps[hi])
+    close = (queries - stamps[lo] <= tolerance) & (stamps[hi] - queries <= tolerance)
+    ok = np.flatnonzero(inside & close)
+    if ok.size == 0:
+        return out
+    a, b = lo[ok], hi[ok]
+    span = stamps[b] - stamps[a]
+    alpha = np.divide(queries[ok] - stamps[a], span, out=np.zeros(ok.size), where=span > 0)
+    R_a, R_b = Rotation.from_matrix(T_WC[a, :3, :3]), Rotation.from_matrix(T_WC[b, :3, :3])
+    R = R_a * Rotation.from_rotvec((R_a.inv() * R_b).as_rotvec() * alpha[:, None])  # slerp: the shorter arc
+    out[ok] = np.eye(4)
+    out[ok, :3, :3] = R.as_matrix()
+    out[ok, :3, 3] = (1.0 - alpha)[:, None] * T_WC[a, :3, 3] + alpha[:, None] * T_WC[b, :3, 3]
+    return out
+
+
 def read_tum(path: str | Path) -> Trajectory:
     """Read a TUM RGB-D trajectory: lines ``timestamp tx ty tz qx qy qz qw``.
 

@@ -29,6 +29,9 @@ from .pointmap_tracker import PointmapTracker
 
 # Points used to align two views of one keyframe for a relative pose (plenty for 6 DoF, cheap on a CPU).
 RELATIVE_POSE_POINTS = 20000
+# Keyframe depth pyramids kept for loop verification (~6 MB each at 512×384): the same recent keyframes are
+# candidates for several new keyframes in a row.
+PYRAMID_CACHE = 8
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,8 @@ class IcpFrontEnd:
         self.predictor = predictor
         self.icp = ProjectiveIcp(cfg.icp, open3d_device(device))
         self._keyframe_pyramid = None
+        self._keyframe_frame: Frame | None = None  # the frame whose pyramid that is
+        self._pyramids: dict[int, object] = {}  # a few keyframes' pyramids (loop candidates recur), by id(frame)
 
     def fresh_pointmap(self, frame: Frame) -> Pointmap:
         return self.predictor.keyframe_pointmap(frame)
@@ -69,16 +74,23 @@ class IcpFrontEnd:
     def start_keyframe(self, frame: Frame, prediction=None, pointmap: Pointmap | None = None) -> Pointmap:
         """The pointmap of a frame that becomes a keyframe; remembers its pyramid as the ICP target."""
         self._keyframe_pyramid = prediction if prediction is not None else self.icp.pyramid(frame.depth, frame.K)
+        self._keyframe_frame = frame
         return pointmap if pointmap is not None else self.fresh_pointmap(frame)
 
-    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray) -> PairPass:
-        """No network: keyframe j's sensor points moved into camera i by the current estimate T_ij."""
+    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray, pixels: torch.Tensor | None = None) -> PairPass:
+        """No network: keyframe j's sensor points moved into camera i by the current estimate T_ij (only the
+        flat ``pixels`` of j when given: the backend keeps a grid of them)."""
         pm_i, pm_j = kf_i.pointmap, kf_j.pointmap
         T = torch.as_tensor(T_ij, dtype=pm_j.X.dtype, device=pm_j.X.device)
-        X_ji = pm_j.X @ T[:3, :3].T + T[:3, 3]
-        X_ji = torch.where(pm_j.C[..., None] > 0, X_ji, torch.zeros_like(X_ji))  # no depth, no point
+        X_j, C_j = pm_j.X.reshape(-1, 3), pm_j.C.reshape(-1)
+        if pixels is not None:
+            X_j, C_j = X_j[pixels], C_j[pixels]
+        X_ji = X_j @ T[:3, :3].T + T[:3, 3]
+        X_ji = torch.where(C_j[:, None] > 0, X_ji, torch.zeros_like(X_ji))  # no depth, no point
+        if pixels is None:
+            X_ji, C_j = X_ji.reshape(pm_j.X.shape), pm_j.C
         K = torch.as_tensor(kf_i.K, dtype=pm_i.X.dtype, device=pm_i.X.device)
-        return PairPass(pm_i.X, pm_i.C, X_ji, pm_j.C, K=K)  # sensor points lie on their pixel rays
+        return PairPass(pm_i.X, pm_i.C, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
 
     def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, retrieval, features_c, features_k) -> np.ndarray | None:
         """T_ck from feature matches + depth (RANSAC), refined by ICP; None when either fails."""
@@ -87,9 +99,22 @@ class IcpFrontEnd:
         guess = retrieval.relative_pose(features_c, kf_c.frame, features_k, kf_k.frame)
         if guess is None:
             return None
-        r = self.icp.align(self.icp.pyramid(kf_k.frame.depth, kf_k.frame.K),
-                           self.icp.pyramid(kf_c.frame.depth, kf_c.frame.K), guess.T_ab)
+        r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess.T_ab)
         return r.T_target_source if r.ok else None
+
+    def _pyramid(self, frame: Frame):
+        """The current keyframe's pyramid when ``frame`` is its frame (loop candidates are verified against
+        the new keyframe), else one built now."""
+        if frame is self._keyframe_frame:
+            return self._keyframe_pyramid
+        key = id(frame)
+        pyramid = self._pyramids.pop(key, None)
+        if pyramid is None or pyramid[0] is not frame:
+            pyramid = (frame, self.icp.pyramid(frame.depth, frame.K))
+        self._pyramids[key] = pyramid  # most recently used last
+        while len(self._pyramids) > PYRAMID_CACHE:
+            self._pyramids.pop(next(iter(self._pyramids)))
+        return pyramid[1]
 
     def predict(self, frame: Frame, keyframe: Keyframe):
         return self.icp.pyramid(frame.depth, frame.K)
@@ -143,8 +168,9 @@ class PointmapFrontEnd:
             return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
         return self.fresh_pointmap(frame)  # a fresh start
 
-    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray | None = None) -> PairPass:
-        """The scaled pass F(I^i, I^j) (the pose estimate is not needed: the network relates the views)."""
+    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray | None = None, pixels=None) -> PairPass:
+        """The scaled pass F(I^i, I^j) (the pose estimate is not needed: the network relates the views; the
+        network predicts every pixel, so ``pixels`` is ignored)."""
         pred = self.scale(self.predictor.predict_pair(kf_i.frame, kf_j.frame), kf_i.frame)
         return PairPass(pred.X_ii, pred.C_ii, pred.X_ji, pred.C_ji)
 

@@ -32,6 +32,7 @@ DATA = SHARED_DATA
 TUM = DATA / "tum_fr1_rpy_first30"
 ICL = DATA / "icl_nuim_livingroom1_clean_first100"
 REDWOOD = DATA / "open3d_sample_redwood_livingroom1_noisy5"
+KITCHEN = DATA / "7scenes_redkitchen_first500"
 
 ICL_CALIBRATION_YAML = "fx: 525.0\nfy: 525.0\ncx: 319.5\ncy: 239.5\ndepth_scale: 1000\n"
 ICL_CALIBRATION = Calibration(525.0, 525.0, 319.5, 239.5, 1000.0)
@@ -57,6 +58,11 @@ def icl() -> Path:
 @pytest.fixture
 def redwood() -> Path:
     return _require(REDWOOD)
+
+
+@pytest.fixture
+def kitchen() -> Path:
+    return _require(KITCHEN)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -168,20 +174,48 @@ def test_tum_association_gives_the_30_pairs_of_associate_py(tum):
         np.testing.assert_array_equal(frame.depth, Resampler(640, 480, TUM_FR1).depth(raw))
 
 
-def test_tum_gt_is_the_nearest_gt_stamp_within_20ms(tum):
+def test_tum_gt_is_interpolated_at_each_rgb_stamp(tum):
+    # Every frame's GT is the SE(3) interpolation between the two 100 Hz mocap samples around its stamp:
+    # the camera centre on the segment between them, at the stamp's fraction of the way (checked by hand
+    # here, independently of the slerp code), and a proper rotation.
     sequence = open_sequence(tum)
     assert sequence.has_gt and sequence.gt_path == tum / "groundtruth.txt"
     gt_lines = [line for line in sequence.gt_path.read_text().splitlines() if not line.startswith("#")]
     gt = np.array([[float(x) for x in line.split()] for line in gt_lines])
     assert sequence.gt_poses.shape == (30, 4, 4)
     for position, stamp in enumerate(sequence.stamps):
-        nearest = np.argmin(np.abs(gt[:, 0] - stamp))
-        assert abs(gt[nearest, 0] - stamp) <= 0.02
+        after = int(np.searchsorted(gt[:, 0], stamp))
+        t0, t1 = gt[after - 1, 0], gt[after, 0]
+        assert t0 <= stamp <= t1 and t1 - t0 <= 0.02
+        a = (stamp - t0) / (t1 - t0)
         pose = sequence.gt_poses[position]
-        np.testing.assert_allclose(pose[:3, 3], gt[nearest, 1:4])
+        # 1e-9 m: float64 rounding of a 1.3 m position
+        np.testing.assert_allclose(pose[:3, 3], (1 - a) * gt[after - 1, 1:4] + a * gt[after, 1:4], atol=1e-9)
         np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-9)
         assert np.linalg.det(pose[:3, :3]) == pytest.approx(1.0)
     np.testing.assert_array_equal(sequence[3].pose_gt, sequence.gt_poses[3])
+
+
+def test_interpolated_pose_matches_hand_computed_slerp():
+    from pow3rmap.io.trajectory import interpolate_poses
+
+    # Two samples 10 ms apart: a 90° turn about z and a 1 m move along x. A quarter of the way: 22.5°
+    # about z and 0.25 m (hand-computed); the samples themselves are returned exactly; a query before the
+    # first sample, after the last or in a gap wider than the tolerance has no pose.
+    T0, T1 = np.eye(4), np.eye(4)
+    T1[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T1[:3, 3] = [1.0, 0.0, 0.0]
+    stamps = np.array([10.0, 10.01, 20.0])
+    poses = np.stack([T0, T1, T1])
+    out = interpolate_poses(stamps, poses, np.array([10.0025, 10.0, 10.01, 9.999, 15.0, 20.001]), 0.02)
+    c, s = np.cos(np.pi / 8), np.sin(np.pi / 8)
+    expected = np.eye(4)
+    expected[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    expected[:3, 3] = [0.25, 0.0, 0.0]
+    np.testing.assert_allclose(out[0], expected, atol=1e-12)  # float64 rounding
+    np.testing.assert_allclose(out[1], T0, atol=1e-12)
+    np.testing.assert_allclose(out[2], T1, atol=1e-12)
+    assert np.isnan(out[3:]).all()
 
 
 def test_tum_stride_and_max_frames(tum):
@@ -219,7 +253,7 @@ def test_tum_association_is_one_to_one_greedy(tum, tmp_path):
     assert not sequence.has_gt and sequence.gt_path is None
 
 
-def test_tum_frames_without_gt_within_20ms_get_none(tum, tmp_path):
+def test_tum_frames_outside_the_gt_span_get_none(tum, tmp_path):
     sequence_dir = _copy_tum(tum, tmp_path / "seq", count=3)
     first_stamp = float(_tum_entries(sequence_dir / "rgb.txt")[0][0])
     gt_lines = [l for l in (tum / "groundtruth.txt").read_text().splitlines() if not l.startswith("#")]
@@ -388,6 +422,85 @@ def test_7scenes_layout_with_invalid_65535_and_pose_files(icl, tmp_path):
     assert (frame.depth[:, :80] == 0).all()  # raw columns < 100 ↔ output columns < 80
     assert (frame.depth[:, 81:] < 10).all()
     np.testing.assert_allclose(frame.timestamp, 1 / 30)
+
+
+def test_3dmatch_layout_reads_the_shared_kitchen(kitchen):
+    # The 3DMatch / tsdf-fusion layout: JPEG colour, mm depth with 0 = invalid, per-frame pose files and
+    # camera-intrinsics.txt as the sequence's own calibration (no --calib needed).
+    sequence = open_sequence(kitchen, stride=8)
+    assert sequence.format == "3dmatch" and len(sequence) == 63  # frames 0, 8, ..., 496
+    assert sequence.calibration == Calibration(585.0, 585.0, 320.0, 240.0, 1000.0)
+    assert sequence.calibration_source.endswith("camera-intrinsics.txt")
+    # 640x480 -> 512x384: K scaled by 0.8 about integer pixel centres (cx' = 0.8·(320 + 0.5) - 0.5).
+    np.testing.assert_allclose(sequence.K, [[468.0, 0, 255.9], [0, 468.0, 191.9], [0, 0, 1]], atol=1e-9)
+    frame = sequence[2]
+    assert frame.index == 16 and frame.name == "frame-000016.color.jpg"
+    _assert_network_frame(frame, sequence.K)
+    np.testing.assert_allclose(frame.timestamp, 16 / 30)
+    raw = _raw_depth(kitchen / "frame-000016.depth.png")
+    np.testing.assert_array_equal(frame.depth, Resampler(640, 480, sequence.calibration).depth(raw / np.float32(1000)))
+    assert 0.3 < frame.depth[frame.depth > 0].min() and frame.depth.max() < 6.0  # Kinect v1 range, metres
+    # The pose file, projected onto SO(3) (KinectFusion's rotations are orthonormal to 2.4e-4 only).
+    pose = np.loadtxt(kitchen / "frame-000016.pose.txt")
+    np.testing.assert_allclose(sequence.gt_poses[2], pose, atol=1e-3)
+    R = sequence.gt_poses[2][:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_array_equal(sequence.gt_poses[2][:3, 3], pose[:3, 3])
+
+
+def _copy_kitchen(kitchen: Path, dst: Path, count: int = 3) -> Path:
+    dst.mkdir()
+    shutil.copy(kitchen / "camera-intrinsics.txt", dst)
+    for i in range(count):
+        for suffix in ("color.jpg", "depth.png", "pose.txt"):
+            shutil.copy(kitchen / f"frame-{i:06d}.{suffix}", dst)
+    return dst
+
+
+@pytest.mark.parametrize(("content", "rule"), [
+    ("585 0 320\n0 585 240\n", "3 lines of 3 numbers"),
+    ("585 0 320\n0 585 240\n0 0 2\n", "no skew, last row 0 0 1"),
+    ("585 1 320\n0 585 240\n0 0 1\n", "no skew, last row 0 0 1"),
+    ("585 0 x\n0 585 240\n0 0 1\n", "cannot parse intrinsic"),
+    ("0 0 320\n0 585 240\n0 0 1\n", "non-zero"),
+])
+def test_3dmatch_malformed_intrinsics_is_one_line(kitchen, tmp_path, content, rule):
+    sequence_dir = _copy_kitchen(kitchen, tmp_path / "seq")
+    (sequence_dir / "camera-intrinsics.txt").write_text(content)
+    with pytest.raises(CalibrationError) as info:
+        open_sequence(sequence_dir)
+    message = str(info.value)
+    assert rule in message and "camera-intrinsics.txt" in message and "\n" not in message
+
+
+@pytest.mark.parametrize(("matrix", "rule"), [
+    (np.diag([2.0, 2.0, 2.0, 1.0]), "not a rigid 4x4 pose"),  # scaled
+    (np.diag([1.0, 1.0, -1.0, 1.0]), "not a rigid 4x4 pose"),  # a reflection
+    (np.array([[1, 0.3, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), "not a rigid 4x4 pose"),  # shear
+])
+def test_3dmatch_pose_that_is_not_rigid_is_one_line(kitchen, tmp_path, matrix, rule):
+    sequence_dir = _copy_kitchen(kitchen, tmp_path / "seq")
+    np.savetxt(sequence_dir / "frame-000001.pose.txt", matrix)
+    with pytest.raises(TrajectoryError) as info:
+        open_sequence(sequence_dir)
+    message = str(info.value)
+    assert rule in message and "frame-000001.pose.txt" in message and "\n" not in message
+
+
+def test_3dmatch_marks_65535_invalid_too_and_calib_wins(kitchen, tmp_path):
+    sequence_dir = _copy_kitchen(kitchen, tmp_path / "seq")
+    depth_path = sequence_dir / "frame-000001.depth.png"
+    depth = _raw_depth(depth_path)
+    depth[:, :100] = 65535
+    cv2.imwrite(str(depth_path), depth)
+    frame = open_sequence(sequence_dir)[1]
+    assert (frame.depth[:, :80] == 0).all()
+    other = Calibration(500.0, 500.0, 320.0, 240.0, 1000.0)
+    assert open_sequence(sequence_dir, calib=other).calibration == other  # --calib > camera-intrinsics.txt
+    # Without camera-intrinsics.txt PNG frames are plain 7-Scenes, JPEG ones no known layout.
+    (sequence_dir / "camera-intrinsics.txt").unlink()
+    with pytest.raises(FormatError):
+        open_sequence(sequence_dir)
 
 
 def test_replica_layout_with_traj_txt(icl, tmp_path):

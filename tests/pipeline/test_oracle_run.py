@@ -5,6 +5,7 @@ site, the Sim(3) solve and keyframe fusion. fr1/rpy: 30 frames of fast hand-held
 """
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -64,7 +65,41 @@ def test_perturbed_oracle_degrades_gracefully(tmp_path):
     assert ape(gt, traj, align="se3", max_diff=0.02).rmse < 0.003
 
 
-def test_oracle_needs_gt_for_every_frame(tmp_path, capsys):
-    sample = Path(__file__).resolve().parents[2] / "pow3rmap" / "data" / "sample_icl_livingroom1"
+@pytest.mark.parametrize("gt", ["none", "elsewhere"])
+def test_oracle_without_gt_for_any_frame_is_one_line(tmp_path, capsys, gt):
+    # The bundled sample without its trajectory.log (no GT at all), or with one that covers other frames.
+    sample = tmp_path / "sample"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "pow3rmap" / "data" / "sample_icl_livingroom1", sample)
+    log = sample / "trajectory.log"
+    if gt == "none":
+        log.unlink()
+    else:  # the same poses, renumbered as frames 100-104 (the sample has 0-39)
+        lines = log.read_text().splitlines()
+        log.write_text("\n".join(f"{int(l.split()[0]) + 100} {int(l.split()[1]) + 100} {l.split()[2]}"
+                                 if n % 5 == 0 else l for n, l in enumerate(lines)) + "\n")
     assert main(["-q", "run", str(sample), "--model", "oracle", "--out", str(tmp_path / "o")]) == 2
-    assert "needs a ground-truth pose for every frame" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    expected = "has no ground truth" if gt == "none" else "has a ground-truth pose for none of its frames"
+    assert "needs ground-truth poses" in err and expected in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_oracle_skips_the_frames_before_the_gt_starts(tmp_path, capsys):
+    # As on full TUM sequences, whose mocap starts a few milliseconds after the first image: here the GT
+    # file begins between frames 2 and 3, so frames 0-2 have no pose. They are passed over with one
+    # warning and counted; the rest runs at the exact oracle's accuracy (bound as above).
+    seq = tmp_path / "seq"
+    shutil.copytree(TUM, seq)
+    stamps = [float(line.split()[0]) for line in (seq / "rgb.txt").read_text().splitlines()
+              if line and not line.startswith("#")]
+    lines = (seq / "groundtruth.txt").read_text().splitlines()
+    start = (stamps[2] + stamps[3]) / 2
+    (seq / "groundtruth.txt").write_text("\n".join(l for l in lines if l.startswith("#") or float(l.split()[0]) > start))
+    out = tmp_path / "out"
+    assert main(["run", str(seq), "--model", "oracle", "--out", str(out)]) == 0  # warnings on
+    assert capsys.readouterr().err.count("3 of 30 frames have no ground-truth pose") == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_without_gt"] == 3 and summary["frames"] == 27 and summary["lost_frames"] == 0
+    traj = read_tum(out / "trajectory.txt")
+    assert traj.stamps[0] == pytest.approx(stamps[3], abs=1e-6)
+    assert ape(read_tum(seq / "groundtruth.txt"), traj, align="se3", max_diff=0.02).rmse < 0.003
