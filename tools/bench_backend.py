@@ -23,6 +23,7 @@ the graph: ``--memory-only`` measures just that, for several chunk sizes, at ``-
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import sys
@@ -84,7 +85,8 @@ def bench_memory(N: int, args) -> list[dict]:
     edges_mb, data_mb = graph_mb(G)
     rows = []
     for chunk in args.chunks:
-        cfg = BackendConfig(max_iter=args.max_iter, step_tol=0.0, cost_tol=0.0, chunk_correspondences=chunk)
+        cfg = BackendConfig(max_iter=args.max_iter, step_tol=0.0, cost_tol=0.0, chunk_correspondences=chunk,
+                            solve_cache_mb=args.cache_mb)
         t0 = time.perf_counter()
         out = {}
         working = solve_working_mb(lambda: out.setdefault("s", solve_graph(P, G.data, directed, [0], cfg)), device)
@@ -142,11 +144,17 @@ def main(argv=None) -> int:
     ap.add_argument("--chunks", type=int, nargs="+", default=[1 << 16, 1 << 20],
                     help="backend.chunk_correspondences values for --memory-only")
     ap.add_argument("--max-iter", type=int, default=2, help="Gauss-Newton iterations for --memory-only")
+    ap.add_argument("--cache-mb", type=int, default=BackendConfig().solve_cache_mb,
+                    help="backend.solve_cache_mb for --memory-only")
     args = ap.parse_args(argv)
+    if args.memory_only and "MALLOC_MMAP_THRESHOLD_" not in os.environ and argv is None:
+        # glibc then returns every freed block over 64 kB at once, so the resident set follows live memory
+        # and the high-water mark measures the solve; the variable is read at process start, hence the re-exec.
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"})
     if args.memory_only:
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}, "
               f"{args.width}x{args.height}, correspondences on every {args.stride}th pixel row/column, "
-              f"{args.max_iter} Gauss-Newton iterations")
+              f"{args.max_iter} Gauss-Newton iterations, fixed-plane cache {args.cache_mb} MiB")
         print(f"{'KF':>5} {'corr':>11} {'chunk':>9} {'edges MiB':>9} {'KF data MiB':>11} {'solve working MiB':>17} "
               f"{'solve s':>8} {'s/iter':>7} {'cost ratio':>10} {'peak RSS MiB':>12}")
         for N in args.sizes:
