@@ -62,6 +62,31 @@ def test_point_cloud_is_coloured_and_in_the_world_frame(tmp_path):
     assert dist.min() > 0.5 and np.percentile(dist, 99) < 3.5
 
 
+def test_point_cloud_colours_are_the_image_pixels_through_two_other_readers(tmp_path):
+    # One keyframe, no voxel averaging: every point is one pixel of frame 0 (the world frame), so its colour must
+    # be that pixel's, exactly, whichever reader opens the file. Open3D's legacy reader (what most scripts call)
+    # turns uchar into /255 floats; plyfile (an independent parser) reads the raw properties.
+    import open3d as o3d
+    import plyfile
+
+    from pow3rmap.io.datasets import open_sequence
+
+    out, _ = _run(tmp_path, str(SAMPLE), "--max-frames", "1", "--set", "map.voxel_size=0")
+    frame = open_sequence(SAMPLE)[0]
+    vertex = plyfile.PlyData.read(str(out / "pointcloud.ply"))["vertex"]
+    assert [p.name for p in vertex.properties] == ["x", "y", "z", "red", "green", "blue"]
+    assert all(vertex[c].dtype == np.uint8 for c in ("red", "green", "blue"))
+    xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float64)
+    rgb = np.stack([vertex["red"], vertex["green"], vertex["blue"]], 1)
+    u = np.rint(frame.K[0, 0] * xyz[:, 0] / xyz[:, 2] + frame.K[0, 2]).astype(int)
+    v = np.rint(frame.K[1, 1] * xyz[:, 1] / xyz[:, 2] + frame.K[1, 2]).astype(int)
+    np.testing.assert_array_equal(rgb, frame.rgb[v, u])
+    assert rgb.mean() > 40  # a lit living room, not a black cloud
+    legacy = o3d.io.read_point_cloud(str(out / "pointcloud.ply"))
+    np.testing.assert_allclose(np.asarray(legacy.points), xyz, atol=1e-6)  # float32 coordinates
+    np.testing.assert_array_equal(np.rint(np.asarray(legacy.colors) * 255).astype(np.uint8), rgb)
+
+
 def test_stride_and_max_frames(tmp_path):
     out, summary = _run(tmp_path, str(SAMPLE), "--stride", "2", "--max-frames", "7")
     est = read_tum(out / "trajectory.txt")
