@@ -52,7 +52,8 @@ Calibration precedence
 4. for TUM sequences, the known Freiburg camera (fr1/fr2/fr3), identified from the recording epoch of
    the sequence's own time stamps (fr1 May 2011, fr2 Sept/Oct 2011, fr3 July 2012). If the folder name
    also says ``freiburgN`` and disagrees, or the stamps fit no epoch, it is an error asking for
-   ``--calib``;
+   ``--calib``; for 7-Scenes sequences, the dataset's one published depth camera (585, 585, 320, 240,
+   depth in mm), with a warning that names the values;
 5. otherwise `CalibrationError` naming what was looked for.
 """
 
@@ -120,6 +121,8 @@ _TUM_CAMERAS = MappingProxyType(
 # fr3 July 2012. Identifying the camera from the data itself, not from the folder name.
 _TUM_EPOCHS = MappingProxyType({1: (1305.0e6, 1306.0e6), 2: (1311.0e6, 1315.0e6), 3: (1341.0e6, 1342.0e6)})
 _ETH3D_DEPTH_SCALE = 5000.0
+# Microsoft 7-Scenes' published depth camera (Kinect v1): one calibration for every scene, depth in millimetres.
+_SEVEN_SCENES_CAMERA = Calibration(585.0, 585.0, 320.0, 240.0, 1000.0)
 _THREEDMATCH_INTRINSICS = "camera-intrinsics.txt"
 _THREEDMATCH_DEPTH_SCALE = 1000.0  # millimetres
 # A pose file's rotation may deviate from orthonormal by this much (max |RᵀR − I|) and still count as rigid:
@@ -633,6 +636,11 @@ def _resolve_calibration(
         return _read_3dmatch_intrinsics(intrinsics), str(intrinsics)
     if fmt == "tum":
         return _tum_calibration(root, source_stamps), "known TUM camera (from time stamps)"
+    if fmt == "7scenes":
+        c = _SEVEN_SCENES_CAMERA
+        logger.warning("%s: no calibration given; using 7-Scenes' published depth camera (fx %g, fy %g, cx %g, "
+                       "cy %g, depth in mm); pass --calib to use another", root, c.fx, c.fy, c.cx, c.cy)
+        return c, "7-Scenes' published depth camera"
     raise CalibrationError(
         f"no calibration for this '{fmt}' sequence: looked for the calib argument (--calib) and "
         f"{sequence_yaml.name} in the sequence folder; write one with keys fx fy cx cy depth_scale "

@@ -503,6 +503,16 @@ def test_3dmatch_marks_65535_invalid_too_and_calib_wins(kitchen, tmp_path):
         open_sequence(sequence_dir)
 
 
+def test_7scenes_without_calib_uses_the_published_camera_with_one_warning(icl, tmp_path, caplog):
+    sequence_dir = _make_7scenes(icl, tmp_path / "seq-01", count=1)
+    with caplog.at_level("WARNING", logger="pow3rmap"):
+        sequence = open_sequence(sequence_dir)
+    assert sequence.calibration == Calibration(585.0, 585.0, 320.0, 240.0, 1000.0)
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "fx 585, fy 585, cx 320, cy 240" in warnings[0] and "--calib" in warnings[0]
+    assert open_sequence(sequence_dir, calib=ICL_CALIBRATION).calibration is ICL_CALIBRATION  # --calib still wins
+
+
 def test_replica_layout_with_traj_txt(icl, tmp_path):
     sequence_dir = tmp_path / "room0"
     (sequence_dir / "results").mkdir(parents=True)
