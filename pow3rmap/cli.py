@@ -143,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     geo.add_argument("--ref", required=True, metavar="PLY", help="reference cloud (e.g. from `eval reference`)")
     geo.add_argument("--est-traj", metavar="FILE", help="estimated trajectory (keyframes.txt) for alignment")
     geo.add_argument("--gt-traj", metavar="FILE", help="ground-truth trajectory for alignment")
+    geo.add_argument("--align", choices=("sim3", "se3", "none"), default="sim3",
+                     help="how the trajectories align the map: sim3 (the paper: rotation, translation, scale), "
+                          "se3 (rigid: a metric map stays metric) or none (default sim3)")
     geo.add_argument("--samples", type=int, default=200_000, metavar="N", help="points per cloud (200000)")
     geo.add_argument("--threshold", type=float, default=0.05, metavar="M", help="F-score threshold in m (0.05)")
     geo.add_argument("--seed", type=int, default=0, help="subsampling seed (0)")
@@ -317,7 +320,8 @@ def _cmd_eval_traj(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_geometry(args: argparse.Namespace) -> int:
-    from .eval.geometry import align_points, alignment_problem, evaluate_geometry, read_cloud, write_cloud
+    from .eval.geometry import (align_points, alignment_problem, evaluate_geometry, read_cloud, scale_uncertainty,
+                                write_cloud)
     from .eval.trajectory import ape
     from .io.trajectory import read_trajectory
 
@@ -330,10 +334,13 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
     alignment = None
     if args.est_traj is not None:
         gt_traj, est_traj = read_trajectory(args.gt_traj), read_trajectory(args.est_traj)
-        alignment = ape(gt_traj, est_traj, align="sim3")
-        problem = alignment_problem(gt_traj, est_traj, alignment)
+        alignment = ape(gt_traj, est_traj, align=args.align)
+        problem = alignment_problem(gt_traj, est_traj, alignment) if args.align != "none" else ""
         if problem:  # asked for explicitly: computed, but not silently
             log.warning("%s; the numbers below may reflect the tilt, not the map", problem)
+        scale_problem = scale_uncertainty(gt_traj, est_traj, alignment) if args.align == "sim3" else ""
+        if scale_problem:
+            log.warning("%s", scale_problem)
         est = align_points(est, alignment)
     result = evaluate_geometry(est, ref, samples=args.samples, threshold=args.threshold, seed=args.seed,
                                est_path=args.est, ref_path=args.ref)
@@ -346,10 +353,12 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
         from .io.trajectory import Trajectory
 
         aligned = Trajectory.from_matrices(est_traj.stamps, _aligned_poses(est_traj, alignment))
-        plot_trajectories_topview(gt_traj, aligned, args.topview, title=f"ATE {alignment.rmse * 100:.2f} cm (Sim3)")
+        plot_trajectories_topview(gt_traj, aligned, args.topview,
+                                  title=f"ATE {alignment.rmse * 100:.2f} cm ({args.align})")
     d = result.to_dict()
     if alignment is not None:
         d["alignment_scale"] = alignment.scale
+        d["alignment"] = args.align
     if args.json:
         print(json.dumps(d))
     else:

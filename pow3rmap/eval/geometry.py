@@ -183,6 +183,27 @@ def alignment_problem(gt: Trajectory, est: Trajectory, ape_result: ApeResult, ma
             f"direction, under {MIN_SPREAD_OVER_ATE:g}x the ATE ({ape_result.rmse * 1000:.2f} mm)")
 
 
+# A Sim(3) alignment fixes scale from the trajectory's extent; its relative error is about ATE / extent. Above this
+# the scale is called uncertain (e.g. 4 keyframes 1 cm off over 40 cm: 2.5 %, and a 1 cm map reads 2-3 cm).
+MAX_SCALE_UNCERTAINTY = 0.005
+
+
+def scale_uncertainty(gt: Trajectory, est: Trajectory, ape_result: ApeResult, max_diff: float = 0.01) -> str:
+    """'' when the Sim(3) of ``ape(gt, est)`` fixes the map's scale well, else why not (one line): the ATE over
+    the RMS extent of the matched GT positions is above `MAX_SCALE_UNCERTAINTY`."""
+    from .trajectory import associate
+
+    i, _ = associate(gt, est, max_diff=max_diff)
+    P = gt.positions[i] - gt.positions[i].mean(axis=0)
+    extent = float(np.sqrt((P ** 2).sum(axis=1).mean())) if len(P) else 0.0
+    uncertainty = ape_result.rmse / extent if extent > 0 else float("inf")
+    if uncertainty <= MAX_SCALE_UNCERTAINTY:
+        return ""
+    return (f"the trajectory fixes the map's scale only to about {uncertainty:.1%} (ATE {ape_result.rmse * 100:.2f} cm "
+            f"over an extent of {extent * 100:.1f} cm; scale found {ape_result.scale:.4f}); a metric map is better "
+            "scored with --align se3")
+
+
 def align_points(points: np.ndarray, ape_result: ApeResult) -> np.ndarray:
     """Apply the trajectory alignment Sim(3): ``scale · R · p + t`` for each row of (N, 3) `points`.
 

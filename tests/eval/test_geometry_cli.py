@@ -76,3 +76,53 @@ def test_reference_without_gt_is_an_error(tmp_path, capsys):
     (seq / "trajectory.log").unlink()
     assert main(["eval", "reference", str(seq), "--out", str(tmp_path / "r.ply")]) == 2
     assert not (tmp_path / "r.ply").exists()
+
+
+def test_align_se3_undoes_a_known_rigid_offset_and_none_does_not(run_and_reference, tmp_path, capsys):
+    # The run's map and trajectory moved together by a known rigid motion (40° about a tilted axis, 1.5 m):
+    # --align se3 must find that motion from the trajectories (scale exactly 1) and score the map as at the
+    # GT pose, within 1 mm of the Chamfer of the unmoved map with se3; --align none leaves it 1.5 m away.
+    from scipy.spatial.transform import Rotation
+
+    from pow3rmap.eval.geometry import read_cloud, write_cloud
+    from pow3rmap.io.trajectory import Trajectory, read_trajectory, write_tum
+
+    run, ref = run_and_reference
+    G = np.eye(4)
+    G[:3, :3] = Rotation.from_rotvec(np.deg2rad(40) * np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3])).as_matrix()
+    G[:3, 3] = [1.0, -0.5, 1.0]
+    points, colours = read_cloud(run / "pointcloud.ply")
+    write_cloud(tmp_path / "moved.ply", points @ G[:3, :3].T + G[:3, 3], colours)
+    traj = read_trajectory(run / "trajectory.txt")
+    write_tum(tmp_path / "moved.txt", Trajectory.from_matrices(traj.stamps, G @ traj.matrices()))
+
+    def chamfer(cloud, est_traj, align):
+        capsys.readouterr()
+        assert main(["eval", "geometry", "--est", str(cloud), "--ref", str(ref), "--est-traj", str(est_traj),
+                     "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log"), "--align", align, "--json"]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    unmoved = chamfer(run / "pointcloud.ply", run / "trajectory.txt", "se3")
+    moved = chamfer(tmp_path / "moved.ply", tmp_path / "moved.txt", "se3")
+    assert moved["alignment"] == "se3" and moved["alignment_scale"] == 1.0
+    assert abs(moved["chamfer"] - unmoved["chamfer"]) < 0.001 and moved["chamfer"] < 0.015
+    none = chamfer(tmp_path / "moved.ply", tmp_path / "moved.txt", "none")
+    assert none["alignment"] == "none" and none["chamfer"] > 0.5
+
+
+def test_sim3_warns_when_the_trajectory_cannot_fix_the_scale(run_and_reference, tmp_path, capsys):
+    # The run's 5 poses (a few centimetres of motion) with 1 cm of noise on each position: a Sim(3) then takes
+    # its scale from an extent not much larger than the ATE, and says so; with the exact poses it does not.
+    from pow3rmap.io.trajectory import Trajectory, read_trajectory, write_tum
+
+    run, ref = run_and_reference
+    traj = read_trajectory(run / "trajectory.txt")
+    T = traj.matrices().copy()
+    T[:, :3, 3] += 0.01 * np.random.default_rng(0).standard_normal((len(T), 3))
+    write_tum(tmp_path / "noisy.txt", Trajectory.from_matrices(traj.stamps, T))
+    for est_traj, warned in ((tmp_path / "noisy.txt", True), (run / "trajectory.txt", False)):
+        capsys.readouterr()
+        assert main(["eval", "geometry", "--est", str(run / "pointcloud.ply"), "--ref", str(ref), "--est-traj",
+                     str(est_traj), "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log")]) == 0
+        err = capsys.readouterr().err
+        assert ("fixes the map's scale only to about" in err and "--align se3" in err) == warned, err
