@@ -127,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     panel.add_argument("--force", action="store_true", help="re-run sequences that already have results")
     panel.add_argument("--root", metavar="DIR", help="folder the sequence paths are relative to (overrides the panel's root)")
     panel.add_argument("--only", metavar="NAME[,NAME]", help="run only these sequences of the panel")
+    panel.add_argument("--align", choices=("sim3", "se3", "none"),
+                       help="how the trajectory aligns each map for Chamfer (default: the panel's align keys, else sim3)")
     panel.add_argument("--ray", metavar="ADDRESS",
                        help="run on this Ray cluster, one GPU per sequence (host:port, auto; optional extra: ray)")
     panel.set_defaults(handler=_cmd_eval_panel)
@@ -288,7 +290,7 @@ def _cmd_eval_panel(args: argparse.Namespace) -> int:
         raise Pow3rmapError("--jobs must be >= 1")
     only = [n.strip() for n in args.only.split(",") if n.strip()] if args.only is not None else None
     results = run_panel(args.panel, args.out, jobs=jobs, force=args.force, ray_address=args.ray, gpus=gpus,
-                        root=args.root, only=only, show_progress=not args.quiet)
+                        root=args.root, only=only, show_progress=not args.quiet, align=args.align)
     failed = sum(r.status == "failed" for r in results)
     print(f"pow3rmap: {len(results)} sequences, {failed} failed; tables in {Path(args.out) / 'results.md'}")
     return 0

@@ -20,6 +20,8 @@ Panel file (YAML)::
         reference: room.ply             # optional GT geometry for Chamfer: a cloud, or `gt-depth` for the
                                         # paper's reference (GT depth at GT poses, `eval reference`)
         reference_every: 20             # optional: frames used for a gt-depth reference (every N-th)
+        align: sim3                     # optional: how the trajectory aligns the map for Chamfer: sim3 (the
+                                        # paper, default), se3 (rigid: a metric map stays metric) or none
 
 Every problem of the file (unknown keys, missing sequences, duplicate names) is reported together, before
 anything runs. Each sequence runs as its own ``pow3rmap run`` process, then is evaluated, in one unit of work
@@ -60,9 +62,11 @@ from ..io.atomic import atomic_path
 
 log = logging.getLogger(__name__)
 
-SEQUENCE_KEYS = {"name", "path", "dataset", "gt", "format", "calib", "reference", "reference_every", "model",
+SEQUENCE_KEYS = {"name", "path", "dataset", "gt", "format", "calib", "reference", "reference_every", "align", "model",
                  "config", "stride", "set"}
-DEFAULT_KEYS = {"model", "config", "stride", "set", "format", "calib", "dataset", "reference", "reference_every"}
+DEFAULT_KEYS = {"model", "config", "stride", "set", "format", "calib", "dataset", "reference", "reference_every",
+                "align"}
+ALIGNMENTS = ("sim3", "se3", "none")
 TOP_KEYS = {"name", "root", "defaults", "sequences"}
 GT_DEPTH_REFERENCE = "gt-depth"  # `reference:` value for the paper's reference cloud
 AUC_MAX_THRESHOLD = 0.5  # metres
@@ -87,6 +91,7 @@ class PanelSequence:
     config: Path | None = None
     stride: int | None = None
     set: tuple[str, ...] = ()
+    align: str = "sim3"  # how the all-frame trajectory aligns the map for Chamfer (ALIGNMENTS)
 
 
 @dataclass
@@ -104,11 +109,12 @@ class SequenceResult:
     ate_all_sim3: float = float("nan")
     ate_all_se3: float = float("nan")
     chamfer: float = float("nan")
+    chamfer_align: str = ""  # the alignment the Chamfer was computed after ('' when there is none)
     extra: dict = field(default_factory=dict)
 
 
-def load_panel(path: str | Path, root: str | Path | None = None,
-               only: Iterable[str] | None = None) -> tuple[str, list[PanelSequence]]:
+def load_panel(path: str | Path, root: str | Path | None = None, only: Iterable[str] | None = None,
+               align_override: str | None = None) -> tuple[str, list[PanelSequence]]:
     """Read and check a panel file; every problem is collected and raised together.
 
     `root` overrides the file's ``root`` (sequence paths are relative to it); `only` keeps the named
@@ -186,9 +192,13 @@ def load_panel(path: str | Path, root: str | Path | None = None,
         if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
             problems.append(f"{name}: 'set' must be a list of 'section.key=value' strings")
             sets = []
+        align = merged.get("align", "sim3") if align_override is None else align_override
+        if align not in ALIGNMENTS:
+            problems.append(f"{name}: 'align' must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
+            align = "sim3"
         seq = PanelSequence(name, seq_path, str(merged.get("dataset", "panel")), gt, merged.get("format"),
                             optional["calib"], ref_value, every, merged.get("model"), optional["config"], stride,
-                            tuple(sets))
+                            tuple(sets), align)
         problems += [f"{name}: {p}" for p in _config_problems(seq)]
         sequences.append(seq)
     if wanted is not None:
@@ -316,10 +326,12 @@ def _evaluate(seq: PanelSequence, out: Path, references: Path) -> SequenceResult
             except TrajectoryError as exc:  # e.g. fewer than 3 keyframes to align: that number is absent
                 result.extra[f"ate_{key}_{align}"] = str(exc)
     if seq.reference is not None and complete:
-        if ("all", "sim3") in alignments:
-            _chamfer(seq, out, gt, frames, alignments["all", "sim3"], sequence, references, result)
+        if seq.align == "none":
+            alignments["all", "none"] = ape(gt, frames, align="none", max_diff=0.02)
+        if ("all", seq.align) in alignments:
+            _chamfer(seq, out, gt, frames, alignments["all", seq.align], sequence, references, result)
         else:
-            result.extra["chamfer_error"] = result.extra["ate_all_sim3"]
+            result.extra["chamfer_error"] = result.extra[f"ate_all_{seq.align}"]
     return result
 
 
@@ -340,7 +352,8 @@ def _chamfer(seq, out, gt, frames, alignment, sequence, references, result) -> N
                 write_cloud(tmp, points, colours)
     else:
         ref_path = seq.reference
-    problem = alignment_problem(gt, frames, alignment, max_diff=0.02)  # a rotation-only run cannot place a map
+    # a rotation-only run cannot place a map (unless it is not moved at all)
+    problem = alignment_problem(gt, frames, alignment, max_diff=0.02) if seq.align != "none" else ""
     if problem:
         result.extra["chamfer_error"] = problem
         return
@@ -348,6 +361,7 @@ def _chamfer(seq, out, gt, frames, alignment, sequence, references, result) -> N
     ref, _ = read_cloud(ref_path)
     geometry = evaluate_geometry(align_points(est, alignment), ref, est_path=out / "pointcloud.ply", ref_path=ref_path)
     result.chamfer = geometry.chamfer
+    result.chamfer_align = seq.align
     result.extra.update(accuracy=geometry.accuracy, completion=geometry.completion, fscore=geometry.fscore,
                         reference=str(ref_path))
 
@@ -400,16 +414,17 @@ def local_pool(jobs: int, gpus: list[str] | None = None) -> Executor:
 
 def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = False, *,
               ray_address: str | None = None, gpus: list[str] | None = None, root: str | Path | None = None,
-              only: Iterable[str] | None = None, show_progress: bool = False) -> list[SequenceResult]:
+              only: Iterable[str] | None = None, show_progress: bool = False,
+              align: str | None = None) -> list[SequenceResult]:
     """Run and evaluate every sequence of a panel; write results.csv/json/md into ``out``.
 
     With `ray_address` the sequences go to that Ray cluster (one GPU each) instead of a local pool of
     `jobs` (sharing `gpus`, CUDA device ids, one per running sequence); the rows and tables are the same
-    either way.
+    either way. `align` overrides every sequence's Chamfer alignment (the panel's ``align`` keys).
     """
     from ..runner import check_output_dir
 
-    name, sequences = load_panel(panel, root=root, only=only)
+    name, sequences = load_panel(panel, root=root, only=only, align_override=align)
     out = Path(out).resolve()
     check_output_dir(out, overwrite=True)  # a file, or not writable: one line, before anything runs
     if ray_address is not None:

@@ -112,6 +112,18 @@ def test_chamfer_against_the_gt_depth_reference_matches_eval_geometry(tmp_path, 
                  "--est-traj", str(run / "trajectory.txt"), "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log"),
                  "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["chamfer"] == pytest.approx(r.chamfer, abs=1e-9)
+    assert r.chamfer_align == "sim3"
+    # --align se3 (the finished run is reused): recorded with the row, and again the geometry tool's number.
+    (r_se3,) = run_panel(panel, tmp_path / "out", align="se3")
+    assert r_se3.chamfer_align == "se3" and 0.002 < r_se3.chamfer < 0.02
+    assert main(["-q", "eval", "geometry", "--est", str(run / "pointcloud.ply"), "--ref", str(reference),
+                 "--est-traj", str(run / "trajectory.txt"), "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log"),
+                 "--align", "se3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["chamfer"] == pytest.approx(r_se3.chamfer, abs=1e-9)
+    assert "chamfer_align" in (tmp_path / "out" / "results.csv").read_text().splitlines()[0]
+    panel.write_text(panel.read_text().replace("reference_every: 1,", "reference_every: 1, align: affine,"))
+    with pytest.raises(PanelError, match="'align' must be one of sim3, se3, none"):
+        run_panel(panel, tmp_path / "out2")
 
 
 @pytest.mark.skipif(not TUM_RPY.is_dir(), reason="../shared/data/tum_fr1_rpy_first30 is not present")
