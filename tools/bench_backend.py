@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))  # run from a checkout without installing
 from pow3rmap.backend.solver import _assemble, _Problem, _sparse_cholesky_solve, solve_graph  # noqa: E402
 from pow3rmap.backend.synthetic import make_graph, perturb  # noqa: E402
 from pow3rmap.config import BackendConfig  # noqa: E402
+from pow3rmap.device import is_cuda  # noqa: E402
 from pow3rmap.geometry.lie import Sim3  # noqa: E402
 
 
@@ -56,7 +57,7 @@ def _status_mb(key: str) -> float:
 
 def solve_working_mb(fn, device: torch.device) -> float:
     """MiB that ``fn`` needs beyond what the process holds when it starts (peak minus current)."""
-    if device.type == "cuda":
+    if is_cuda(device):
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()

@@ -43,7 +43,7 @@ import torch
 
 from ..config import Config
 from ..frames import Frame
-from ..geometry.camera import backproject_depth
+from ..geometry.camera import pixel_rays
 from ..geometry.lie import Sim3
 from ..mapping.keyframes import Keyframe, KeyframeMap
 from ..models.base import Pointmap
@@ -145,7 +145,7 @@ class Backend:
         self.keyframe_ms: dict[int, float] = {}  # backend wall time each keyframe caused (edges, loops, solves)
         self.solves: list[SolveRecord] = []
         self._rays: torch.Tensor | None = None
-        self.timer = StageTimer()  # describe, query, verify, edges, check, solve (ms, all keyframes)
+        self.timer = StageTimer()  # describe, query, verify, edges, check (ms, all keyframes); solves: stats.solve_ms
         self._window: set[int] | None = set()  # keyframes the pending solve frees; None = all (global)
         self._lock = threading.Lock()  # keyframe poses: written by the solve, read by the front end
         self._thread: threading.Thread | None = None
@@ -251,7 +251,8 @@ class Backend:
         if ms.size:
             s.update(keyframe_ms_median=float(np.median(ms)), keyframe_ms_p95=float(np.percentile(ms, 95)),
                      keyframe_ms_max=float(ms.max()))
-        s["stage_ms"] = {k: round(v, 3) for k, v in self.timer.totals_ms.items()}  # totals over the run
+        stages = {**self.timer.totals_ms, "solve": self.stats.solve_ms} if self.stats.solves else self.timer.totals_ms
+        s["stage_ms"] = {k: round(v, 3) for k, v in stages.items()}  # totals over the run
         return s
 
     # -- edges ------------------------------------------------------------------------------------
@@ -313,22 +314,21 @@ class Backend:
         return extra[k] if extra and k in extra else self.map.keyframes[k]
 
     def _edge(self, i: int, j: int, kind: str, extra: dict | None = None, measured: bool = False) -> Edge:
-        """Both directions of (i, j) from the front end's passes; the initial T_ij from the current poses."""
+        """Both directions of (i, j) from the front end's passes; the initial T_ij from the current poses
+        (kept with the edge when ``measured``: the front end matched from a measured relative pose)."""
         with self.timer("edges"):
-            return self._edge_directions(i, j, kind, extra, measured)
-
-    def _edge_directions(self, i: int, j: int, kind: str, extra: dict | None, measured: bool) -> Edge:
-        kf_i, kf_j = self._keyframe(i, extra), self._keyframe(j, extra)
-        T_ij = np.linalg.inv(kf_i.T_WC) @ kf_j.T_WC
-        stride = self._pixel_stride
-        H, W = kf_i.pointmap.C.shape
-        grid = None if stride == 1 else grid_pixels(H, W, stride, kf_i.pointmap.C.device)
-        fwd, f_fwd = match_direction(i, j, self.frontend.pair_pass(kf_i, kf_j, T_ij, grid), kf_i.pointmap.C,
-                                     kf_j.pointmap.C, self.weights, self.cfg.matching, stride, self._budget)
-        bwd, f_bwd = match_direction(j, i, self.frontend.pair_pass(kf_j, kf_i, np.linalg.inv(T_ij), grid),
-                                     kf_j.pointmap.C, kf_i.pointmap.C, self.weights, self.cfg.matching, stride,
-                                     self._budget)
-        return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd), T_ij=T_ij if measured else None)
+            kf_i, kf_j = self._keyframe(i, extra), self._keyframe(j, extra)
+            T_ij = np.linalg.inv(kf_i.T_WC) @ kf_j.T_WC
+            stride = self._pixel_stride
+            H, W = kf_i.pointmap.C.shape
+            grid = None if stride == 1 else grid_pixels(H, W, stride, kf_i.pointmap.C.device)
+            directions = []
+            for a, b, T, kf_a, kf_b in ((i, j, T_ij, kf_i, kf_j), (j, i, np.linalg.inv(T_ij), kf_j, kf_i)):
+                directions.append(match_direction(a, b, self.frontend.pair_pass(kf_a, kf_b, T, grid), kf_a.pointmap.C,
+                                                  kf_b.pointmap.C, self.weights, self.cfg.matching, stride,
+                                                  self._budget))
+            (fwd, f_fwd), (bwd, f_bwd) = directions
+            return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd), T_ij=T_ij if measured else None)
 
     def _candidate(self, c: int, k: int, kind: str, extra: dict | None = None, features_j=None,
                    T_ck: np.ndarray | None = None, redundant_if_explained: bool = False) -> _Candidate:
@@ -363,7 +363,7 @@ class Backend:
         uv = []
         for T in (T_now, T_ck):
             P = X @ T[:3, :3].T + T[:3, 3]
-            z = np.maximum(P[:, 2], 1e-6)
+            z = np.maximum(P[:, 2], 1e-6)  # a point behind the camera lands far away: it counts as disagreeing
             uv.append(np.stack([K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]], -1))
         return float(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))
 
@@ -445,7 +445,8 @@ class Backend:
         poses = Sim3.from_matrix(torch.as_tensor(T, dtype=torch.float64, device=self.device)).data
         rows = [self._anchored_rows(k, kf) for k, kf in zip(ids, chosen)]
         if self._rays is None:  # every keyframe shares K: the pixel rays are computed once
-            self._rays = keyframe_data(chosen[:1], self.cfg.sites.anchor, self.device, rows[:1]).rays
+            H, W = chosen[0].pointmap.C.shape
+            self._rays = pixel_rays(H, W, torch.as_tensor(chosen[0].K, dtype=torch.float64)).float().to(self.device)
         data = keyframe_data(chosen, anchor=self.cfg.sites.anchor, device=self.device, rows=rows, rays=self._rays)
         return poses, data, {k: r for r, k in enumerate(ids)}
 
@@ -463,10 +464,6 @@ class Backend:
     def _solve(self, window: set[int] | None, trigger: int) -> None:
         """One solve over ``window`` (None = every keyframe): the edges touching it, their other keyframes
         fixed, plus the graph's gauge keyframes."""
-        with self.timer("solve"):
-            self._solve_once(window, trigger)
-
-    def _solve_once(self, window: set[int] | None, trigger: int) -> None:
         t0 = time.perf_counter()
         N = len(self.map)
         everything = [d for d in self.graph.directed() if d.i < N and d.j < N]
@@ -549,6 +546,6 @@ def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device,
     H, W = first.pointmap.C.shape
     K = torch.as_tensor(first.K, dtype=torch.float64)
     if rays is None:
-        rays = backproject_depth(torch.ones(H, W, dtype=torch.float64), K).reshape(-1, 3).float().to(device)  # K⁻¹·[u, v, 1]
+        rays = pixel_rays(H, W, K).float().to(device)
     return KeyframeData(torch.stack([z for z, _ in rows]), torch.stack([C for _, C in rows]),
                         rays, K.float().to(device), H, W)

@@ -81,15 +81,15 @@ def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canon
     """
     H, W = pair.X_ii.shape[:2]
     P = H * W
-    grid = None if stride == 1 else grid_pixels(H, W, stride, pair.X_ji.device)
+    grid = pair.pixels  # the pass moved only the caller's grid of j's pixels
+    if grid is None and stride > 1:
+        grid = grid_pixels(H, W, stride, pair.X_ji.device)
 
     def kept(x: Tensor) -> Tensor:  # (P, ...) → the stride grid's pixels
         return x if grid is None else x[grid]
 
     C_ii = pair.C_ii.reshape(P)
-    if pair.pixels is not None:  # the pass moved only some of j's pixels (they must be the grid's)
-        if grid is None or pair.pixels.shape != grid.shape:
-            raise ValueError("a PairPass of selected pixels must hold the stride grid's")
+    if pair.pixels is not None:  # the pass moved only those pixels of j (the caller's stride grid)
         X_ji, C_ji = pair.X_ji, pair.C_ji
     else:
         X_ji, C_ji = kept(pair.X_ji.reshape(P, 3)), kept(pair.C_ji.reshape(P))

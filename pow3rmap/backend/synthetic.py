@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..geometry.camera import backproject_depth
+from ..geometry.camera import pixel_rays
 from ..geometry.lie import Sim3
 from .graph import DirectedEdge
 from .solver import KeyframeData
@@ -38,11 +38,6 @@ class SyntheticGraph:
 def intrinsics(H: int, W: int) -> Tensor:
     f = 0.5 * W  # a 90° field of view: neighbouring keyframes on the lap overlap widely
     return torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
-
-
-def pixel_rays(H: int, W: int, K: Tensor) -> Tensor:
-    """(H·W, 3) K⁻¹·[u, v, 1] in float64, row-major pixels."""
-    return backproject_depth(torch.ones(H, W, dtype=torch.float64), K).reshape(-1, 3)
 
 
 def trajectory(N: int, radius: float = 1.0, seed: int = 0) -> Tensor:

@@ -165,16 +165,21 @@ def evaluate_geometry(
 MIN_SPREAD_OVER_ATE = 3.0
 
 
+def _matched_gt_positions(gt: Trajectory, est: Trajectory, max_diff: float) -> np.ndarray:
+    """(M, 3) the GT positions matched to ``est`` (as `ape` associates them), centred on their mean."""
+    from .trajectory import associate
+
+    i, _ = associate(gt, est, max_diff=max_diff)
+    return gt.positions[i] - gt.positions[i].mean(axis=0)
+
+
 def alignment_problem(gt: Trajectory, est: Trajectory, ape_result: ApeResult, max_diff: float = 0.01) -> str:
     """'' when the Sim(3) of ``ape(gt, est)`` can place a map, else why not (one line).
 
     The test: the RMS spread of the matched GT positions along their second principal direction must be
     at least `MIN_SPREAD_OVER_ATE` × the alignment's RMSE. `max_diff` as for the ape call.
     """
-    from .trajectory import associate
-
-    i, _ = associate(gt, est, max_diff=max_diff)
-    P = gt.positions[i] - gt.positions[i].mean(axis=0)
+    P = _matched_gt_positions(gt, est, max_diff)
     sv = np.linalg.svd(P, compute_uv=False) / np.sqrt(max(len(P), 1))
     spread = float(sv[1]) if len(sv) > 1 else 0.0
     if spread >= MIN_SPREAD_OVER_ATE * ape_result.rmse:
@@ -191,10 +196,7 @@ MAX_SCALE_UNCERTAINTY = 0.005
 def scale_uncertainty(gt: Trajectory, est: Trajectory, ape_result: ApeResult, max_diff: float = 0.01) -> str:
     """'' when the Sim(3) of ``ape(gt, est)`` fixes the map's scale well, else why not (one line): the ATE over
     the RMS extent of the matched GT positions is above `MAX_SCALE_UNCERTAINTY`."""
-    from .trajectory import associate
-
-    i, _ = associate(gt, est, max_diff=max_diff)
-    P = gt.positions[i] - gt.positions[i].mean(axis=0)
+    P = _matched_gt_positions(gt, est, max_diff)
     extent = float(np.sqrt((P ** 2).sum(axis=1).mean())) if len(P) else 0.0
     uncertainty = ape_result.rmse / extent if extent > 0 else float("inf")
     if uncertainty <= MAX_SCALE_UNCERTAINTY:

@@ -145,6 +145,11 @@ def backproject_depth(depth: Tensor, K: Tensor) -> Tensor:
     return torch.stack([x, y, depth], dim=-1)
 
 
+def pixel_rays(H: int, W: int, K: Tensor) -> Tensor:
+    """K⁻¹·[u, v, 1] of every pixel, row-major: (H·W, 3) in K's dtype and device (z = 1 on every ray)."""
+    return backproject_depth(torch.ones(H, W, dtype=K.dtype, device=K.device), K).reshape(-1, 3)
+
+
 def ray_constrain(X: Tensor, K: Tensor) -> Tensor:
     """Keep each point's depth z and put it on its own pixel's ray (x, y are discarded).
 

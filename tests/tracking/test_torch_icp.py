@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from pow3rmap.backend.synthetic import intrinsics, pixel_rays, room_depth
+from pow3rmap.backend.synthetic import intrinsics, room_depth
+from pow3rmap.geometry.camera import pixel_rays
 from pow3rmap.geometry.lie import SE3, Sim3
 from pow3rmap.testing import DEVICES
 from pow3rmap.tracking.torch_icp import icp_point_to_plane, vertex_pyramid
