@@ -1,5 +1,3 @@
-# pow3rmap defaults, every key. Presets name this file with 'base: default.yaml' and override a few keys.
-# Regenerate with: pow3rmap config > configs/default.yaml
 data:
   format: null
   calib: null
@@ -26,6 +24,12 @@ icp:
   max_cost_rise: 0.05
   cost_floor: 0.0001
   min_inlier_fraction: 0.3
+feature_pose:
+  when: suspect
+  agree_px: 20.0
+  min_inliers: 20
+  unverified_min_overlap: 0.5
+  max_features: 1000
 sites:
   scale: true
   scale_min_pixels: 50

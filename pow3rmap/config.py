@@ -106,12 +106,58 @@ class IcpConfig:
         default=1e-4,
     )
     min_inlier_fraction: float = _doc("Lost when fewer valid pixels than this fraction are inliers.", default=0.30)
+    target: Literal["keyframe", "local_model"] = _doc(
+        "Sensor front end: what a frame is aligned with. keyframe = the current keyframe's depth (the paper's "
+        "frame-to-keyframe structure); local_model = the depth of the last model_keyframes keyframes rendered at "
+        "the frame's predicted pose (frame-to-model, as KinectFusion).",
+        default="keyframe",
+    )
+    model_keyframes: int = _doc("Keyframes rendered into the local model (icp.target local_model).", default=3)
 
     def __post_init__(self) -> None:
         if not self.iterations or min(self.iterations) < 1:
             raise ConfigError(f"icp.iterations must be a non-empty list of positive integers, got {self.iterations}")
+        if self.model_keyframes < 1:
+            raise ConfigError(f"icp.model_keyframes must be >= 1, got {self.model_keyframes}")
         if self.huber <= 0 or self.gate <= 0 or self.depth_max <= 0:
             raise ConfigError("icp.huber, icp.gate and icp.depth_max must be > 0 (metres)")
+
+
+@dataclass(frozen=True)
+class FeaturePoseConfig:
+    """Sensor front end: a second, feature-based pose for a frame (SIFT matches to the keyframe, lifted by the
+    frame's depth, PnP RANSAC), which checks ICP and restarts it when ICP converged to the wrong place."""
+
+    when: Literal["suspect", "always", "lost", "never"] = _doc(
+        "When the feature pose is computed: suspect = when ICP is lost or its overlap would make the frame a "
+        "keyframe (the frames that moved furthest from the keyframe, where ICP's start is worst), always = every "
+        "frame, lost = only when ICP is lost, never = ICP from the motion prior alone.",
+        default="suspect",
+    )
+    agree_px: float = _doc(
+        "ICP and feature poses agree when the frame's points moved by each land within this median distance in "
+        "the keyframe image (pixels at network resolution); a frame whose ICP pose disagrees is re-tracked from "
+        "the feature pose, and lost when that does not agree either.",
+        default=20.0,
+    )
+    min_inliers: int = _doc("Fewest RANSAC inliers for a feature pose ('not enough support' below).", default=20)
+    unverified_min_overlap: float = _doc(
+        "A suspect frame whose feature pose has not enough support keeps its ICP pose only when ICP's inlier "
+        "fraction is at least this (0..1); below it the frame is lost. Measured: a blurred frame after an "
+        "8-frame gap on TUM fr1/rpy converges 25 cm off at 0.34, while unverifiable frames tracked correctly "
+        "stay above 0.5.",
+        default=0.5,
+    )
+    max_features: int = _doc(
+        "SIFT features per image for the feature pose (strongest first); retrieval indexes the strongest "
+        "retrieval.max_features of them. 1000 finds 82 inliers where 300 find 12 (kitchen, 30 cm apart).",
+        default=1000,
+    )
+
+    def __post_init__(self) -> None:
+        if self.agree_px <= 0 or self.min_inliers < 6 or self.max_features < 6:
+            raise ConfigError("feature_pose.agree_px must be > 0, feature_pose.min_inliers and "
+                              "feature_pose.max_features >= 6 (PnP needs 6)")
 
 
 @dataclass(frozen=True)
@@ -437,6 +483,7 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
+    feature_pose: FeaturePoseConfig = field(default_factory=FeaturePoseConfig)
     sites: SitesConfig = field(default_factory=SitesConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

@@ -130,7 +130,8 @@ class Pipeline:
         with self.timer("track"):
             track = self._track(prediction, keyframe)
         if not track.ok:
-            return self._record(self._lost(frame, keyframe, track.reason, track.score))
+            return self._record(self._lost(frame, keyframe, track.reason, track.score,
+                                           self.frontend.frame_features(prediction)))
         self._consecutive_lost = 0
         T_WC = self._keyframe_pose(reference) @ track.T_kf
         with self.timer("decide"):
@@ -171,6 +172,7 @@ class Pipeline:
     def summary(self) -> dict:
         """Backend and relocalisation counters for summary.json."""
         out = {"relocalisations": self.relocalisations}
+        out.update(self.frontend.summary())
         if self.hybrid is not None:
             out["hybrid"] = dict(self.hybrid_counts)
         if self.backend is not None:
@@ -197,19 +199,9 @@ class Pipeline:
                                        by_icp=True))
 
     def _track(self, prediction, keyframe: Keyframe):
-        """Track from the motion prior; ICP, which converges only locally, gets a second try from the last
-        frame's pose when the first one is lost or would make a keyframe (a wrong velocity, e.g. after a
-        gap in the input, otherwise sends every later frame into a poor local optimum)."""
-        T_init = self._initial_T_kf_f(keyframe)
-        track = self.frontend.track(prediction, keyframe, T_init)
-        if self.frontend.name != "icp" or np.array_equal(T_init, self._T_kf_prev):
-            return track
-        if track.ok and not self.frontend.is_new_keyframe(track):
-            return track
-        retry = self.frontend.track(prediction, keyframe, self._T_kf_prev)
-        if retry.ok and (not track.ok or retry.score > track.score):
-            return retry
-        return track
+        """Track from the motion prior; the front end may also try the last frame's pose (ICP converges only
+        locally) and check the result by other means (the sensor front end's feature pose)."""
+        return self.frontend.track(prediction, keyframe, self._initial_T_kf_f(keyframe), self._T_kf_prev)
 
     def _confident_points(self, pointmap) -> int:
         """Pixels above the map's confidence threshold (one host read per keyframe, for the progress bar)."""
@@ -250,7 +242,8 @@ class Pipeline:
         relocalisation, or a guess after a loss: ``tracked`` False) and hand it to the backend."""
         with self.timer("map"):
             pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
-            k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame))
+            k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame,
+                                      self.frontend.keyframe_features()))
             self.map_points += self._confident_points(pointmap)
         self._T_kf_prev = np.eye(4)
         if self.backend is not None:
@@ -270,7 +263,7 @@ class Pipeline:
                                                      frame.timestamp, frame.K.copy(), pointmap))
             self.map_points += self._confident_points(pointmap)
 
-    def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float) -> StepResult:
+    def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float, features=None) -> StepResult:
         self.lost_frames += 1
         self._consecutive_lost += 1
         self.frontend.on_lost()
@@ -281,7 +274,7 @@ class Pipeline:
             log.warning("frame %d: tracking lost (%s); %d lost so far", frame.index, reason, self.lost_frames)
         if self.backend is not None:
             with self.timer("reloc"):
-                reloc = self.backend.relocalise(frame)
+                reloc = self.backend.relocalise(frame, features)
             if reloc is not None:
                 # Continue from the relocalised pose, not the stale pre-loss one (spec §14 item 4).
                 self.relocalisations += 1

@@ -45,6 +45,7 @@ from ..config import Config
 from ..frames import Frame
 from ..geometry.camera import pixel_rays
 from ..geometry.lie import Sim3
+from ..geometry.pose_agreement import disagreement_px
 from ..mapping.keyframes import Keyframe, KeyframeMap
 from ..models.base import Pointmap
 from ..timing import StageTimer
@@ -74,6 +75,8 @@ class BackendStats:
     reloc_attempts: int = 0
     reloc_successes: int = 0
     redundant_candidates: int = 0
+    loop_no_pose: int = 0  # candidates without a relative pose (too little feature support, or ICP failed)
+    loop_low_fraction: int = 0  # candidates whose edge's match fraction is below backend.min_match_fraction
     local_solves: int = 0
     global_solves: int = 0
     last_cost: float = float("nan")
@@ -183,20 +186,21 @@ class Backend:
             self._request_solve(self._solve_window(k, new, constraints))
         self._charge(k, (time.perf_counter() - t0) * 1e3)
 
-    def relocalise(self, frame: Frame) -> Relocalisation | None:
-        """Try to place a lost frame against the map; None when retrieval or the matches say no."""
+    def relocalise(self, frame: Frame, features=None) -> Relocalisation | None:
+        """Try to place a lost frame against the map; None when retrieval or the matches say no.
+        ``features``: the frame's SIFT when tracking computed it already."""
         if self.retrieval is None or not self.cfg.reloc.enabled or not self.map:
             return None
         self.wait()
         self.stats.reloc_attempts += 1
-        features = self.retrieval.describe(frame)
+        full, features = features, self.retrieval.describe(frame, known=features)
         hits = self.retrieval.query(features)  # retrieval.k candidates above retrieval.min_score
         if not hits:
             return None
         n = len(self.map)
         pointmap = self.frontend.fresh_pointmap(frame)
         first = self.map.keyframes[hits[0][0]]
-        probe = Keyframe(frame.index, frame.timestamp, first.T_WC.copy(), frame.K.copy(), pointmap, frame)
+        probe = Keyframe(frame.index, frame.timestamp, first.T_WC.copy(), frame.K.copy(), pointmap, frame, full)
         T_first_new = self._relative_pose(first, probe, hits[0][0], features)
         if T_first_new is None:
             return None
@@ -283,7 +287,7 @@ class Backend:
             return []
         kf = self.map.keyframes[k]
         with self.timer("describe"):
-            features = self.retrieval.describe(kf.frame)
+            features = self.retrieval.describe(kf.frame, known=kf.features)
         too_recent = set(range(max(0, k - self.cfg.retrieval.min_gap), k + 1))
         hops = self.cfg.backend.redundant_hops
         near = self._within({k}, hops) if hops and self.frontend.needs_initial_pose else set()
@@ -299,7 +303,11 @@ class Backend:
             if cand.redundant:
                 self.stats.redundant_candidates += 1
                 continue
-            if cand.edge is not None and cand.fraction >= self.cfg.backend.min_match_fraction:
+            if cand.edge is None:
+                self.stats.loop_no_pose += 1
+            elif cand.fraction < self.cfg.backend.min_match_fraction:
+                self.stats.loop_low_fraction += 1
+            else:
                 self._accept(cand.edge)
                 accepted.append(cand.edge)
                 log.info("loop closure: keyframe %d ↔ %d (match fraction %.2f)", c, k, cand.fraction)
@@ -357,15 +365,7 @@ class Backend:
         X = kf_k.pointmap.X[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1, 3)
         C = kf_k.pointmap.C[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1)
         X = X[(C > 0) & torch.isfinite(X).all(-1)].double().cpu().numpy()
-        if len(X) == 0:
-            return 0.0
-        K = np.asarray(kf_c.K, dtype=np.float64)
-        uv = []
-        for T in (T_now, T_ck):
-            P = X @ T[:3, :3].T + T[:3, 3]
-            z = np.maximum(P[:, 2], 1e-6)  # a point behind the camera lands far away: it counts as disagreeing
-            uv.append(np.stack([K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]], -1))
-        return float(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))
+        return disagreement_px(X, kf_c.K, T_now, T_ck)
 
     def _relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, c: int, features_k) -> np.ndarray | None:
         """T_ck (k's camera into c's) to start matching from: from the pass (network front ends) or

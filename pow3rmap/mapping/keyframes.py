@@ -24,6 +24,8 @@ class Keyframe:
         K: (3, 3) float64 intrinsics at the pointmap's resolution.
         pointmap: canonical pointmap in the keyframe's camera frame (replaced as passes are fused).
         frame: the source frame (image and sensor depth, needed for two-view passes against it).
+        features: its SIFT `LocalFeatures` when the front end computed them (the sensor front end's feature
+            pose); retrieval then indexes these instead of describing the frame again.
     """
 
     frame_index: int
@@ -32,6 +34,7 @@ class Keyframe:
     K: np.ndarray
     pointmap: Pointmap
     frame: Frame | None = None
+    features: object | None = None
 
 
 @dataclass

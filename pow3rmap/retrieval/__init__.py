@@ -53,8 +53,14 @@ class Retrieval:
         self.predictor = predictor if self.kind == TOKENS else None
         self.database = RetrievalDatabase(codebook)
 
-    def describe(self, frame: Frame) -> LocalFeatures:
-        """The frame's local features (SIFT on its image, or tokens of an unconditioned encoder pass)."""
+    def describe(self, frame: Frame, known: LocalFeatures | None = None) -> LocalFeatures:
+        """The frame's local features (SIFT on its image, or tokens of an unconditioned encoder pass).
+        ``known``: SIFT of this frame computed elsewhere (the sensor tracker's, strongest first): its strongest
+        ``max_features`` are used instead of extracting them again (same keypoints as a fresh extraction)."""
+        if self.kind == SIFT and known is not None and known.kind == SIFT:
+            n = self.max_features
+            return LocalFeatures(known.descriptors[:n], known.keypoints[:n], SIFT, known.whitened,
+                                 None if known.strength is None else known.strength[:n])
         if self.kind == SIFT:
             return extract_sift(frame, self.max_features)
         tokens = self.predictor.retrieval_tokens(frame)

@@ -8,6 +8,7 @@ Both expose the same small interface, so the pipeline does not know which it dri
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,8 +24,10 @@ from ..frames import Frame
 from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
 from ..mapping.keyframes import Keyframe
 from ..models.base import Pointmap, Predictor
+from ..retrieval.relative_pose import relative_pose
 from .icp import ProjectiveIcp
 from .pointmap_tracker import PointmapTracker
+from .sensor_tracking import SensorFrame, SensorTracker
 
 
 # Points used to align two views of one keyframe for a relative pose (plenty for 6 DoF, cheap on a CPU).
@@ -64,8 +67,9 @@ class IcpFrontEnd:
         self.cfg = cfg
         self.predictor = predictor
         self.icp = ProjectiveIcp(cfg.icp, open3d_device(device))
-        self._keyframe_pyramid = None
-        self._keyframe_frame: Frame | None = None  # the frame whose pyramid that is
+        self.tracker = SensorTracker(self.icp, cfg.feature_pose, cfg.keyframes.min_overlap)
+        self._keyframe: SensorFrame | None = None
+        self._recent: deque[Keyframe] = deque(maxlen=cfg.icp.model_keyframes)  # the local model's keyframes
         self._pyramids: dict[int, object] = {}  # a few keyframes' pyramids (loop candidates recur), by id(frame)
 
     def fresh_pointmap(self, frame: Frame) -> Pointmap:
@@ -73,9 +77,24 @@ class IcpFrontEnd:
 
     def start_keyframe(self, frame: Frame, prediction=None, pointmap: Pointmap | None = None) -> Pointmap:
         """The pointmap of a frame that becomes a keyframe; remembers its pyramid as the ICP target."""
-        self._keyframe_pyramid = prediction if prediction is not None else self.icp.pyramid(frame.depth, frame.K)
-        self._keyframe_frame = frame
+        self._keyframe = prediction if prediction is not None else self.predict(frame, None)
         return pointmap if pointmap is not None else self.fresh_pointmap(frame)
+
+    def keyframe_features(self):
+        """SIFT of the current keyframe for the feature pose (computed now if tracking has not yet needed it;
+        retrieval indexes the strongest of them, so a keyframe is described once), or None when the feature
+        pose is off."""
+        if self.cfg.feature_pose.when == "never":
+            return None
+        return self._keyframe.sift(self.cfg.feature_pose.max_features)
+
+    def summary(self) -> dict:
+        """summary.json ``tracking``: what the feature check did."""
+        return {"tracking": self.tracker.counts.as_dict()}
+
+    def frame_features(self, prediction):
+        """The frame's SIFT when tracking computed it (a lost frame's relocalisation reuses it), else None."""
+        return prediction.features if isinstance(prediction, SensorFrame) else None
 
     def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray, pixels: torch.Tensor | None = None) -> PairPass:
         """No network: keyframe j's sensor points moved into camera i by the current estimate T_ij (only the
@@ -93,10 +112,16 @@ class IcpFrontEnd:
         return PairPass(pm_i.X, pm_i.C, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
 
     def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, retrieval, features_c, features_k) -> np.ndarray | None:
-        """T_ck from feature matches + depth (RANSAC), refined by ICP; None when either fails."""
-        if retrieval is None or features_c is None or features_k is None:
+        """T_ck from feature matches + depth (PnP RANSAC), refined by ICP; None when either fails.
+
+        The keyframes' own SIFT (``feature_pose.max_features``, kept with the keyframe) are matched when they
+        exist: the retrieval's 300 strongest leave too few inliers between views far apart, which is where
+        loop closure matters."""
+        features_c = kf_c.features if kf_c.features is not None else features_c
+        features_k = kf_k.features if kf_k.features is not None else features_k
+        if features_c is None or features_k is None:
             return None
-        guess = retrieval.relative_pose(features_c, kf_c.frame, features_k, kf_k.frame)
+        guess = relative_pose(features_c, kf_c.frame, features_k, kf_k.frame, min_inliers=self.cfg.feature_pose.min_inliers)
         if guess is None:
             return None
         r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess.T_ab)
@@ -105,8 +130,8 @@ class IcpFrontEnd:
     def _pyramid(self, frame: Frame):
         """The current keyframe's pyramid when ``frame`` is its frame (loop candidates are verified against
         the new keyframe), else one built now."""
-        if frame is self._keyframe_frame:
-            return self._keyframe_pyramid
+        if self._keyframe is not None and frame is self._keyframe.frame:
+            return self._keyframe.pyramid
         key = id(frame)
         pyramid = self._pyramids.pop(key, None)
         if pyramid is None or pyramid[0] is not frame:
@@ -116,15 +141,24 @@ class IcpFrontEnd:
             self._pyramids.pop(next(iter(self._pyramids)))
         return pyramid[1]
 
-    def predict(self, frame: Frame, keyframe: Keyframe):
-        return self.icp.pyramid(frame.depth, frame.K)
+    def predict(self, frame: Frame, keyframe: Keyframe | None) -> SensorFrame:
+        return SensorFrame(frame, self.icp.pyramid(frame.depth, frame.K))
 
     def scale(self, prediction, frame: Frame):
         return prediction  # sensor depth is metric
 
-    def track(self, prediction, keyframe: Keyframe, T_kf_init: np.ndarray) -> Track:
-        r = self.icp.align(prediction, self._keyframe_pyramid, T_kf_init)
-        return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction)
+    def track(self, prediction: SensorFrame, keyframe: Keyframe, T_kf_init: np.ndarray,
+              T_kf_prev: np.ndarray) -> Track:
+        """ICP from the motion prior (and from the last frame's pose ``T_kf_prev``), checked by the feature
+        pose (`SensorTracker`)."""
+        model = None
+        if self.cfg.icp.target == "local_model":
+            if not self._recent or self._recent[-1] is not keyframe:
+                self._recent.append(keyframe)
+            model = (list(self._recent), keyframe)
+        t = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
+        r = t.icp
+        return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction, detail=t)
 
     def is_new_keyframe(self, track: Track) -> bool:
         return track.score < self.cfg.keyframes.min_overlap
@@ -201,7 +235,8 @@ class PointmapFrontEnd:
         s = depth_scale_factor(prediction.X_ii, self._depth(frame, prediction.X_ii), self.cfg.sites.scale_min_pixels)
         return prediction.scaled(s)
 
-    def track(self, prediction, keyframe: Keyframe, T_kf_init: np.ndarray) -> Track:
+    def track(self, prediction, keyframe: Keyframe, T_kf_init: np.ndarray, T_kf_prev: np.ndarray) -> Track:
+        """Sim(3) tracking from ``T_kf_init`` (the Gauss-Newton solve converges from far; ``T_kf_prev`` unused)."""
         r = self.tracker.track(prediction, keyframe, T_kf_init)
         return Track(r.T_kf, r.ok, r.reason, r.omega, detail=r)
 
@@ -213,6 +248,16 @@ class PointmapFrontEnd:
         pm = keyframe.pointmap
         X, C = fuse_most_confident(pm.X, pm.C, track.detail.X_kk, track.detail.C_kk)
         keyframe.pointmap = Pointmap(X=X, C=C, rgb=pm.rgb)
+
+    def keyframe_features(self):
+        """None: retrieval describes two-view keyframes itself (tokens or SIFT)."""
+        return None
+
+    def frame_features(self, prediction):
+        return None
+
+    def summary(self) -> dict:
+        return {}
 
     def on_lost(self) -> None:
         """A lost frame's matches are no warm start for the next one: start from the identity again."""

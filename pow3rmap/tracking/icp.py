@@ -147,3 +147,20 @@ class ProjectiveIcp:
         elif inlier_fraction < self.cfg.min_inlier_fraction:
             reason = f"only {inlier_fraction:.0%} of valid pixels are inliers"
         return IcpResult(T_np, inlier_fraction, rmse, ok=not reason, reason=reason)
+
+    def overlap(self, source: DepthPyramid, target: DepthPyramid, T_target_source: np.ndarray) -> float:
+        """The inlier fraction of ``source`` against ``target`` at a given pose (one finest-level association,
+        the pose is not moved): the keyframe criterion of a frame aligned with something else."""
+        import open3d as o3d
+
+        T = o3d.core.Tensor(np.asarray(T_target_source, dtype=np.float64), device=self.device)
+        try:
+            r = o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane(
+                source.vertices[0].as_tensor(), target.vertices[0].as_tensor(), target.normals[0].as_tensor(),
+                source.intrinsics[0], T, self.cfg.gate, self.cfg.huber)
+        except RuntimeError as exc:
+            if "Singular" not in str(exc):
+                raise
+            return 0.0
+        inliers = float(r.fitness) * source.vertices[0].rows * source.vertices[0].columns
+        return inliers / max(source.valid_counts[0], 1)

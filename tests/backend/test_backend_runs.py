@@ -131,8 +131,8 @@ class _FailingTracks:
         self.step += 1
         return self._frontend.predict(frame, keyframe)
 
-    def track(self, prediction, keyframe, T_init):
-        track = self._frontend.track(prediction, keyframe, T_init)
+    def track(self, prediction, keyframe, T_init, T_prev):
+        track = self._frontend.track(prediction, keyframe, T_init, T_prev)
         if self.step in self._lost:
             return dataclasses.replace(track, ok=False, reason="forced by the test")
         return track

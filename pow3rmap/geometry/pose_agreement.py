@@ -1,0 +1,46 @@
+"""How far apart two estimates of one relative pose are, in the pixels a user would see them differ.
+
+Both the sensor tracker (ICP pose against the feature pose) and the backend (a measured loop pose
+against the current poses) ask the same question; a distance in pixels weighs rotation and translation
+by what they do to the image, at the depth the points actually have.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def sample_points(depth: np.ndarray, K: np.ndarray, stride: int) -> np.ndarray:
+    """(N, 3) float64 camera-frame points of every ``stride``-th pixel with valid depth (metres).
+
+    Args: depth (H, W) metres, 0 or non-finite = none; K (3, 3) at (H, W).
+    """
+    d = np.asarray(depth)[::stride, ::stride].astype(np.float64)
+    rows, cols = np.nonzero(np.isfinite(d) & (d > 0))
+    z = d[rows, cols]
+    K = np.asarray(K, dtype=np.float64)
+    u, v = cols * stride, rows * stride  # integer pixel centres, as everywhere in pow3rmap
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
+def disagreement_px(points: np.ndarray, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Median distance (pixels) between ``points`` projected by T_a and by T_b with K.
+
+    Args:
+        points: (N, 3) points in the source camera (metres).
+        K: (3, 3) intrinsics of the target camera.
+        T_a, T_b: (4, 4) two estimates of the source → target pose.
+
+    Returns:
+        The median over the points; 0.0 when there are none. A point that lands behind the camera under
+        either pose is projected from 1 µm depth, so it counts as far apart.
+    """
+    if len(points) == 0:
+        return 0.0
+    K = np.asarray(K, dtype=np.float64)
+    uv = []
+    for T in (T_a, T_b):
+        P = points @ T[:3, :3].T + T[:3, 3]
+        z = np.maximum(P[:, 2], 1e-6)
+        uv.append(np.stack([K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]], -1))
+    return float(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))

@@ -1,0 +1,165 @@
+"""Sensor front end tracking: point-to-plane ICP, checked and restarted by a feature-based pose.
+
+ICP converges only from a start inside its basin. From the motion prior that holds at 30 Hz with slow
+motion; after a gap, a jump or at a low frame rate it can converge to a wrong pose that still explains
+most pixels (26 cm off across an 8-frame gap on TUM fr1/rpy, 63 cm on the 7-Scenes kitchen at stride 16),
+and nothing in ICP's own residuals tells. A second, independent pose does: SIFT matches between the
+frame and its keyframe, lifted by the frame's depth, give a PnP RANSAC pose (`retrieval.relative_pose`)
+whose error (1-5 cm, 0.2-2.5° on the kitchen at stride 16) is far inside ICP's basin.
+
+Per frame (``feature_pose.when: suspect``, the default):
+
+1. ICP from the motion prior; when it is lost or would make a keyframe, a second ICP from the last
+   frame's pose (a wrong velocity after a gap sends the first one astray); the better one is kept.
+2. A frame is *suspect* when ICP is lost or its overlap is below ``keyframes.min_overlap``: those are the
+   frames furthest from their keyframe, where the start is worst, and every wrong track we measured was
+   one of them. Only suspect frames pay for SIFT (~40 ms on a 2-core CPU), so at 30 Hz it runs on the few
+   frames that become keyframes, whose SIFT the retrieval needs anyway.
+3. The feature pose. None ("not enough support": too few matches with depth, or RANSAC inliers) leaves
+   the decision to ICP, which must then clear ``unverified_min_overlap`` (0.5). Otherwise, when ICP's pose lands the frame's points within ``agree_px`` of the
+   feature pose's, ICP stands; else ICP is restarted from the feature pose and kept if it converges and
+   agrees; else the frame is lost (and relocalisation tries it against the map). A frame whose two poses
+   disagree is never tracked silently.
+
+``always`` checks every frame, ``lost`` only lost frames, ``never`` not at all (ICP alone, as before).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import FeaturePoseConfig
+from ..frames import Frame
+from ..geometry.pose_agreement import disagreement_px, sample_points
+from ..mapping.keyframes import Keyframe
+from ..retrieval.features import LocalFeatures, extract_sift
+from ..retrieval.relative_pose import relative_pose
+from .icp import DepthPyramid, IcpResult, ProjectiveIcp
+from .local_model import local_model_depth
+
+# Every 8th pixel of the frame's depth (~3000 points at 512×384) measures the disagreement of two poses.
+AGREEMENT_STRIDE = 8
+
+
+@dataclass
+class SensorFrame:
+    """The sensor front end's per-frame "prediction": the frame, its ICP pyramid, its SIFT once computed."""
+
+    frame: Frame
+    pyramid: DepthPyramid
+    features: LocalFeatures | None = None
+
+    def sift(self, max_features: int) -> LocalFeatures:
+        if self.features is None:
+            self.features = extract_sift(self.frame, max_features)
+        return self.features
+
+
+@dataclass
+class TrackingCounts:
+    """What the feature check did over a run (summary.json ``tracking``)."""
+
+    feature_checks: int = 0  # frames whose feature pose was computed
+    agreed: int = 0  # ICP's pose agreed with the feature pose
+    restarted: int = 0  # ICP disagreed (or was lost) and converged from the feature pose instead
+    rejected: int = 0  # neither ICP agreed with the feature pose: the frame was lost
+    not_enough_support: int = 0  # too few feature matches or inliers: ICP alone decided
+    unverified_lost: int = 0  # of those, lost: ICP's overlap too small to trust without a check
+    icp_retries: int = 0  # second ICP from the last frame's pose
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class SensorTrack:
+    """``icp``: the ICP result that stands (``ok`` False: lost, with ``reason``); ``by``: which start it came
+    from (``prior``, ``previous`` or ``features``); ``disagreement_px``: against the feature pose (nan: none)."""
+
+    icp: IcpResult
+    by: str
+    disagreement_px: float = float("nan")
+
+
+class SensorTracker:
+    """Frame → keyframe ICP with the feature check of the module docstring."""
+
+    def __init__(self, icp: ProjectiveIcp, cfg: FeaturePoseConfig, min_overlap: float):
+        self.icp = icp
+        self.cfg = cfg
+        self.min_overlap = min_overlap
+        self.counts = TrackingCounts()
+
+    def track(self, source: SensorFrame, target: SensorFrame, T_init: np.ndarray, T_prev: np.ndarray,
+              model: tuple[list[Keyframe], Keyframe] | None = None) -> SensorTrack:
+        """T_target_source of frame ``source`` against keyframe ``target`` from the motion prior ``T_init``
+        and the last frame's pose ``T_prev`` (both (4, 4), source → target). ``model``: (keyframes, current
+        keyframe) to render a local model from (``icp.target: local_model``) for the first alignment."""
+        r, by = self._align_model(source, target, T_init, *model) if model else None, "model"
+        if r is None or not r.ok:
+            r, by = self.icp.align(source.pyramid, target.pyramid, T_init), "prior"
+        if self._suspect(r) and not np.array_equal(T_init, T_prev):
+            self.counts.icp_retries += 1
+            retry = self.icp.align(source.pyramid, target.pyramid, T_prev)
+            if retry.ok and (not r.ok or retry.inlier_fraction > r.inlier_fraction):
+                r, by = retry, "previous"
+        if not self._wants_features(r):
+            return SensorTrack(r, by)
+        self.counts.feature_checks += 1
+        feature = relative_pose(target.sift(self.cfg.max_features), target.frame, source.sift(self.cfg.max_features),
+                                source.frame, min_inliers=self.cfg.min_inliers)
+        if feature is None:
+            self.counts.not_enough_support += 1
+            if r.ok and r.inlier_fraction < self.cfg.unverified_min_overlap:
+                self.counts.unverified_lost += 1
+                why = (f"not enough feature support to verify ICP at {r.inlier_fraction:.0%} overlap "
+                       f"(< feature_pose.unverified_min_overlap {self.cfg.unverified_min_overlap:g})")
+                r = IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
+            return SensorTrack(r, by)
+        points = sample_points(source.frame.depth, source.frame.K, AGREEMENT_STRIDE)
+        K = target.frame.K
+        apart = disagreement_px(points, K, r.T_target_source, feature.T_ab)
+        if r.ok and apart <= self.cfg.agree_px:
+            self.counts.agreed += 1
+            return SensorTrack(r, by, apart)
+        restart = self.icp.align(source.pyramid, target.pyramid, feature.T_ab)
+        apart_restart = disagreement_px(points, K, restart.T_target_source, feature.T_ab)
+        if restart.ok and apart_restart <= self.cfg.agree_px:
+            self.counts.restarted += 1
+            return SensorTrack(restart, "features", apart_restart)
+        if not r.ok and not restart.ok:
+            return SensorTrack(r, by, apart)  # ICP failed from every start: lost for ICP's own reason
+        self.counts.rejected += 1
+        why = (f"ICP and feature poses disagree by {min(apart, apart_restart):.0f} px "
+               f"(> feature_pose.agree_px {self.cfg.agree_px:g})")
+        lost = IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
+        return SensorTrack(lost, by, min(apart, apart_restart))
+
+    def _align_model(self, source: SensorFrame, target: SensorFrame, T_init: np.ndarray, keyframes: list[Keyframe],
+                     current: Keyframe) -> IcpResult:
+        """ICP against the local model rendered at ``T_init``; its overlap is measured against the keyframe,
+        which the keyframe criterion is about."""
+        frame = source.frame
+        depth = local_model_depth(keyframes, current, T_init, frame.K, frame.depth.shape)
+        r = self.icp.align(source.pyramid, self.icp.pyramid(depth, frame.K), np.eye(4))
+        if not r.ok:
+            return r
+        T = T_init @ r.T_target_source
+        overlap = self.icp.overlap(source.pyramid, target.pyramid, T)
+        ok = overlap >= self.icp.cfg.min_inlier_fraction
+        return IcpResult(T, overlap, r.rmse, ok=ok, reason="" if ok else f"only {overlap:.0%} overlap with the keyframe")
+
+    def _suspect(self, r: IcpResult) -> bool:
+        return not r.ok or r.inlier_fraction < self.min_overlap
+
+    def _wants_features(self, r: IcpResult) -> bool:
+        when = self.cfg.when
+        if when == "never":
+            return False
+        if when == "always":
+            return True
+        if when == "lost":
+            return not r.ok
+        return self._suspect(r)

@@ -1,0 +1,159 @@
+"""Sensor front end tracking on real frames: the feature check against false tracks, losses that are found
+without being forced, relocalisation after a jump, the kitchen at a low frame rate, and the parts.
+
+Data from ../shared (skipped with a reason when absent): TUM fr1/rpy (30 frames of fast hand-held rotation,
+motion-capture ground truth) and 7-Scenes redkitchen (500 frames with revisits, KinectFusion ground truth).
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from pow3rmap.config import load_config
+from pow3rmap.eval.trajectory import ape
+from pow3rmap.geometry.pose_agreement import disagreement_px, sample_points
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.io.trajectory import Trajectory
+from pow3rmap.pipeline import LOST, RELOCALISED, TRACKED, Pipeline
+from pow3rmap.runner import rigid_part
+from pow3rmap.testing import SHARED_DATA
+from pow3rmap.tracking.local_model import render_depth
+
+TUM = SHARED_DATA / "tum_fr1_rpy_first30"
+KITCHEN = SHARED_DATA / "7scenes_redkitchen_first500"
+needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason="../shared/data/tum_fr1_rpy_first30 is not present")
+needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason="../shared/data/7scenes_redkitchen_first500 is not present")
+CPU = torch.device("cpu")
+
+
+def _run(seq, indices, *sets):
+    pipeline = Pipeline(load_config(None, list(sets)), CPU)
+    results = [pipeline.step(seq[i]) for i in indices]
+    pipeline.finish()
+    return pipeline, results
+
+
+def _tracking_errors_m(pipeline, results, seq, indices):
+    """Per tracked frame: the translation error (m) of its tracked pose relative to its keyframe, against GT."""
+    G = seq.gt_poses
+    out = {}
+    for i, r in zip(indices, results):
+        if r.status == TRACKED and r.tracked_against >= 0:
+            kf = pipeline.map.keyframes[r.tracked_against]
+            T_gt = np.linalg.inv(G[kf.frame_index]) @ G[i]
+            out[i] = float(np.linalg.norm((np.linalg.inv(T_gt) @ r.T_tracked)[:3, 3]))
+    return out
+
+
+# -- false tracks across dropped frames -------------------------------------------------------------------
+
+
+@needs_tum
+def test_an_eight_frame_gap_is_tracked_from_the_feature_pose_not_into_a_wrong_minimum():
+    # Frames 12-19 dropped (a USB camera stalling): frame 20 is 8 frames (~27 cm of view motion) from frame 11.
+    seq = open_sequence(TUM)
+    keep = list(range(0, 12)) + list(range(20, 30))
+    pipeline, results = _run(seq, keep)
+    errors = _tracking_errors_m(pipeline, results, seq, keep)
+    # With the check: frame 20 is tracked, 2.8 cm off its GT pose relative to the keyframe (measured; PnP on
+    # blurred Kinect frames restarts ICP in the right basin). 5 cm: the accuracy of ICP on fr1/rpy per frame.
+    assert results[keep.index(20)].status == TRACKED
+    assert errors[20] < 0.05
+    assert pipeline.summary()["tracking"]["restarted"] >= 1
+    # Without it, ICP converges 26 cm off (measured) and calls it tracked: the false track the check removes.
+    pipeline_off, results_off = _run(seq, keep, "feature_pose.when=never")
+    assert _tracking_errors_m(pipeline_off, results_off, seq, keep)[20] > 0.15
+
+
+@needs_tum
+def test_a_gap_the_features_cannot_verify_is_lost_never_tracked_wrongly():
+    # Frames 8-15 dropped: frame 16 is blurred, SIFT finds too few matches with its keyframe ("not enough
+    # support") and ICP's 34 % overlap is below feature_pose.unverified_min_overlap; without the check ICP
+    # tracks it 25 cm off (measured). Every frame must be lost, relocalised, or tracked within 5 cm (measured
+    # worst 2.5 cm).
+    seq = open_sequence(TUM)
+    keep = list(range(0, 8)) + list(range(16, 30))
+    pipeline, results = _run(seq, keep)
+    tracking = pipeline.summary()["tracking"]
+    assert tracking["not_enough_support"] >= 1 and tracking["unverified_lost"] >= 1
+    assert results[keep.index(16)].status == LOST
+    assert "not enough feature support" in results[keep.index(16)].reason
+    assert max(_tracking_errors_m(pipeline, results, seq, keep).values()) < 0.05
+
+
+@needs_tum
+def test_a_jump_back_is_lost_and_relocalised_without_forcing_the_loss():
+    # Frames 0-29, then frame 2 again (a kidnapped camera, ~40° away from the last keyframe): ICP finds 18 %
+    # overlap, the frame is lost by itself, retrieval finds the early keyframes and relocalisation places it.
+    seq = open_sequence(TUM)
+    keep = list(range(0, 30)) + list(range(2, 10))
+    pipeline, results = _run(seq, keep)
+    assert results[30].status == RELOCALISED
+    assert pipeline.relocalisations >= 1
+    poses = pipeline.poses()
+    # The revisited frames against their own first-pass poses (same images, same place): measured 0.2-2.3 cm;
+    # 4 cm is twice the per-frame accuracy of the sensor front end on fr1/rpy (two poses compared).
+    revisit = [float(np.linalg.norm((np.linalg.inv(poses[i]) @ poses[30 + n])[:3, 3])) for n, i in enumerate(keep[30:])]
+    assert max(revisit) < 0.04
+
+
+# -- the kitchen at a low frame rate ------------------------------------------------------------------------
+
+
+@needs_kitchen
+def test_kitchen_every_16th_frame_is_tracked_without_loss_and_closes_loops():
+    # 32 frames, 12 cm and 4.5° apart (median; at most 21 cm and 11.5°). Before the feature check: 4 lost,
+    # 13.3 cm ATE. Now: 0 lost, all-frame SE3 ATE 3.1 cm (measured); the goal is 4 cm. The camera revisits
+    # the counter: loop edges must be accepted (measured 20 of 41 candidates).
+    seq = open_sequence(KITCHEN, stride=16)
+    indices = list(range(len(seq)))
+    pipeline, results = _run(seq, indices)
+    assert pipeline.lost_frames == 0
+    assert all(r.status in ("init", TRACKED) for r in results)
+    assert pipeline.summary()["backend"]["loop_edges"] >= 1
+    stamps = np.array([r.timestamp for r in results])
+    est = Trajectory.from_matrices(stamps, np.stack(rigid_part(pipeline.poses())))
+    gt = Trajectory.from_matrices(stamps, seq.gt_poses)
+    assert ape(gt, est, align="se3", max_diff=0.02).rmse < 0.04
+
+
+# -- the parts ------------------------------------------------------------------------------------------------
+
+
+@needs_tum
+def test_a_frame_without_texture_has_not_enough_support_and_falls_back_to_icp():
+    # A frame whose image is one grey level has valid depth but no SIFT: the feature path reports "not enough
+    # support", ICP alone decides (it is the same view, so it tracks), counted, no exception.
+    seq = open_sequence(TUM)
+    pipeline = Pipeline(load_config(None, ["feature_pose.when=always"]), CPU)
+    pipeline.step(seq[0])
+    blank = dataclasses.replace(seq[1], rgb=np.full_like(seq[1].rgb, 128))
+    result = pipeline.step(blank)
+    assert result.status == TRACKED
+    tracking = pipeline.summary()["tracking"]
+    assert tracking["feature_checks"] == 1 and tracking["not_enough_support"] == 1
+
+
+def test_pose_disagreement_is_the_pixel_shift_of_the_points():
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    depth = np.full((480, 640), 2.0, np.float32)
+    points = sample_points(depth, K, 16)
+    assert points.shape == (30 * 40, 3) and np.allclose(points[:, 2], 2.0)
+    T = np.eye(4)
+    assert disagreement_px(points, K, T, T) == 0.0
+    moved = np.eye(4)
+    moved[0, 3] = 0.02  # 2 cm sideways at 2 m depth: f·0.02/2 = 5 px for every point
+    assert disagreement_px(points, K, T, moved) == pytest.approx(5.0, abs=1e-9)
+    assert disagreement_px(points[:0], K, T, moved) == 0.0
+
+
+def test_the_local_model_keeps_the_nearest_point_per_pixel():
+    K = torch.tensor([[100.0, 0, 2], [0, 100.0, 2], [0, 0, 1]])
+    # Two points on the ray of pixel (2, 2) at 1 m and 3 m, one at pixel (0, 2) at 2 m, one behind the camera.
+    points = torch.tensor([[0.0, 0.0, 3.0], [0.0, 0.0, 1.0], [-0.04, 0.0, 2.0], [0.0, 0.0, -1.0]])
+    depth = render_depth(points, K, 5, 5)
+    assert depth[2, 2] == pytest.approx(1.0)
+    assert depth[2, 0] == pytest.approx(2.0)
+    assert int((depth > 0).sum()) == 2

@@ -1,0 +1,111 @@
+#!/usr/bin/env python3
+"""Benchmark: the sensor front end's tracking at several frame rates, beside Open3D's dense SLAM, one process.
+
+For each stride (default 1, 2, 8 and 16: 30 Hz down to 1.9 Hz) the frames are read once, before timing, and
+run through:
+
+- ``default``: pow3rmap's sensor front end as configured (feature check on suspect frames);
+- ``ICP only``: the same with ``feature_pose.when=never`` (ICP from the motion prior and the last pose, no
+  feature check: the front end before the check), the baseline the check is measured against;
+- every ``--variant NAME KEY=VALUE[,KEY=VALUE]`` given (for example ``--variant "local model"
+  icp.target=local_model`` or ``--variant "check always" feature_pose.when=always``);
+- Open3D's ``t.pipelines.slam.Model`` (frame-to-model ICP against a raycast of its TSDF).
+
+Per run: frames, FPS and its ratio to Open3D's, lost frames, relocalisations, loop edges of candidates,
+what the feature check did (checks, ICP restarts from the feature pose, frames rejected, not enough support),
+and ATE (keyframes Sim3, all frames SE3, final poses). Markdown table on stdout, ``--json`` for every number.
+
+    python tools/bench_tracking.py ../shared/data/7scenes_redkitchen_first500 --strides 1 2 8 16
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
+sys.path.insert(0, str(HERE))
+
+from bench_long import ate, cm, kf_ate, run, warm_up_solver  # noqa: E402
+from bench_sensor import load_frames, run_open3d_slam  # noqa: E402
+
+from pow3rmap.config import load_config  # noqa: E402
+from pow3rmap.device import resolve_device  # noqa: E402
+
+
+def row(stride: int, name: str, r: dict, gt, o3d_fps: float) -> dict:
+    s = r["summary"]
+    fps = len(r["times"]) / sum(r["times"])
+    return {
+        "stride": stride, "run": name, "frames": len(r["times"]), "fps": fps, "fps_ratio": fps / o3d_fps,
+        "keyframes": r["keyframes"], "lost": r["lost"], "relocalisations": r["relocalisations"],
+        "loop_edges": s.get("loop_edges", 0), "loop_candidates": s.get("loop_candidates", 0),
+        "tracking": r["tracking"],
+        "ate_kf_sim3": kf_ate(gt, r["kf_stamps"], r["kf_poses"]), "ate_all_se3": ate(gt, r["stamps"], r["poses"]),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("seq")
+    p.add_argument("--strides", type=int, nargs="+", default=[1, 2, 8, 16])
+    p.add_argument("--max-frames", type=int)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--set", action="append", default=[], help="pow3rmap config override for every run")
+    p.add_argument("--variant", nargs=2, action="append", default=[], metavar=("NAME", "KEY=VALUE[,KEY=VALUE]"),
+                   help="one more run per stride with these overrides")
+    p.add_argument("--no-open3d", action="store_true")
+    p.add_argument("--json", help="write every number to this file")
+    args = p.parse_args(argv)
+
+    device = resolve_device(args.device)
+    variants = [("default", []), ("ICP only", ["feature_pose.when=never"])]
+    variants += [(name, sets.split(",")) for name, sets in args.variant]
+    rows = []
+    t0 = time.perf_counter()
+    for stride in args.strides:
+        flags = {"data.stride": stride, "data.max_frames": args.max_frames}
+        cfg = load_config(overrides=args.set, flags=flags)
+        seq, frames, stamps, gt = load_frames(args.seq, cfg, None)
+        if stride == args.strides[0]:  # warm-up (lazy imports, first allocations) of every system
+            run(frames[:3], cfg, device)
+            run_open3d_slam(frames[:3], device)
+            warm_up_solver(device)
+        o3d_fps = float("nan")
+        if not args.no_open3d:
+            o3d_T, o3d_t = run_open3d_slam(frames, device)
+            o3d_fps = len(o3d_t) / sum(o3d_t)
+        for name, sets in variants:
+            r = run(frames, load_config(overrides=[*args.set, *sets], flags=flags), device)
+            rows.append(row(stride, name, r, gt, o3d_fps))
+        if not args.no_open3d:
+            rows.append({"stride": stride, "run": "Open3D dense SLAM", "frames": len(o3d_t), "fps": o3d_fps,
+                         "fps_ratio": 1.0, "ate_kf_sim3": None, "ate_all_se3": ate(gt, stamps, o3d_T)})
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"{args.seq}, device {device}, {time.perf_counter() - t0:.0f} s in all; peak RSS {peak:.0f} MiB")
+    print("| stride | run | frames | FPS | vs Open3D | lost | relocalised | loop edges / candidates | feature checks "
+          "(restarted / rejected / no support) | ATE KF Sim3 / all SE3 (cm) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if r["run"] == "Open3D dense SLAM":
+            print(f"| {r['stride']} | {r['run']} | {r['frames']} | {r['fps']:.1f} | 1.00× | – | – | – | – | "
+                  f"– / {cm(r['ate_all_se3'])} |")
+            continue
+        t = r["tracking"]
+        checks = (f"{t.get('feature_checks', 0)} ({t.get('restarted', 0)} / {t.get('rejected', 0)} / "
+                  f"{t.get('not_enough_support', 0)})")
+        print(f"| {r['stride']} | {r['run']} | {r['frames']} | {r['fps']:.1f} | {r['fps_ratio']:.2f}× | {r['lost']} | "
+              f"{r['relocalisations']} | {r['loop_edges']} / {r['loop_candidates']} | {checks} | "
+              f"{cm(r['ate_kf_sim3'])} / {cm(r['ate_all_se3'])} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "peak_rss_mib": peak}, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
