@@ -85,7 +85,8 @@ def main(argv=None) -> int:
             rows.append(row(stride, name, r, gt, o3d_fps))
         if not args.no_open3d:
             rows.append({"stride": stride, "run": "Open3D dense SLAM", "frames": len(o3d_t), "fps": o3d_fps,
-                         "fps_ratio": 1.0, "ate_kf_sim3": None, "ate_all_se3": ate(gt, stamps, o3d_T)})
+                         "fps_ratio": 1.0, "ate_all_sim3": kf_ate(gt, stamps, o3d_T),
+                         "ate_all_se3": ate(gt, stamps, o3d_T)})
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"{args.seq}, device {device}, {time.perf_counter() - t0:.0f} s in all; peak RSS {peak:.0f} MiB")
     print("| stride | run | frames | FPS | vs Open3D | lost | relocalised | loop edges / candidates | feature checks "
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
     for r in rows:
         if r["run"] == "Open3D dense SLAM":
             print(f"| {r['stride']} | {r['run']} | {r['frames']} | {r['fps']:.1f} | 1.00× | – | – | – | – | "
-                  f"– / {cm(r['ate_all_se3'])} |")
+                  f"{cm(r['ate_all_sim3'])} (all frames) / {cm(r['ate_all_se3'])} |")
             continue
         t = r["tracking"]
         checks = (f"{t.get('feature_checks', 0)} ({t.get('restarted', 0)} / {t.get('rejected', 0)} / "

@@ -36,6 +36,11 @@ def test_bundled_sample_end_to_end(tmp_path, capsys):
     for key in ("frames", "keyframes", "lost_frames", "wall_s", "fps", "stage_ms", "model", "device", "version"):
         assert key in summary
     assert summary["frames"] == 40 and summary["lost_frames"] == 0 and summary["model"] == "sensor"
+    # The feature check's counters: every keyframe after the first was a suspect frame (its ICP overlap fell
+    # below keyframes.min_overlap), so at least one check ran; on clean synthetic frames none is rejected.
+    tracking = summary["tracking"]
+    assert tracking["feature_checks"] >= summary["keyframes"] - 1 >= 1
+    assert tracking["rejected"] == 0
     est = read_tum(out / "trajectory.txt")
     assert len(est) == 40
     assert np.allclose(est.stamps, np.arange(40) / 30.0)  # ICL has no stamps: index / 30 s

@@ -122,18 +122,30 @@ def test_kitchen_every_16th_frame_is_tracked_without_loss_and_closes_loops():
 # -- the parts ------------------------------------------------------------------------------------------------
 
 
+def _textureless(frame):
+    return dataclasses.replace(frame, rgb=np.full_like(frame.rgb, 128))
+
+
+def _depth_in_a_patch(frame):
+    depth = np.zeros_like(frame.depth)
+    depth[200:240, 300:340] = frame.depth[200:240, 300:340]
+    return dataclasses.replace(frame, depth=depth)
+
+
 @needs_tum
-def test_a_frame_without_texture_has_not_enough_support_and_falls_back_to_icp():
-    # A frame whose image is one grey level has valid depth but no SIFT: the feature path reports "not enough
-    # support", ICP alone decides (it is the same view, so it tracks), counted, no exception.
+@pytest.mark.parametrize("spoil", [_textureless, _depth_in_a_patch], ids=["no-texture", "depth-in-a-patch"])
+def test_a_frame_without_feature_support_falls_back_to_icp_or_is_lost(spoil):
+    # A frame with one grey level (no SIFT), or with depth in a 40×40 patch only (matches cannot be lifted):
+    # the feature path reports "not enough support", ICP decides, it is counted, and nothing raises.
     seq = open_sequence(TUM)
     pipeline = Pipeline(load_config(None, ["feature_pose.when=always"]), CPU)
     pipeline.step(seq[0])
-    blank = dataclasses.replace(seq[1], rgb=np.full_like(seq[1].rgb, 128))
-    result = pipeline.step(blank)
-    assert result.status == TRACKED
+    result = pipeline.step(spoil(seq[1]))
+    assert result.status in (TRACKED, LOST)
     tracking = pipeline.summary()["tracking"]
     assert tracking["feature_checks"] == 1 and tracking["not_enough_support"] == 1
+    if spoil is _textureless:  # the same view with full depth: ICP alone tracks it
+        assert result.status == TRACKED
 
 
 def test_pose_disagreement_is_the_pixel_shift_of_the_points():
