@@ -24,6 +24,8 @@ icp:
   max_cost_rise: 0.05
   cost_floor: 0.0001
   min_inlier_fraction: 0.3
+  target: keyframe
+  model_keyframes: 3
 feature_pose:
   when: suspect
   agree_px: 20.0

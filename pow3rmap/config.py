@@ -143,9 +143,10 @@ class FeaturePoseConfig:
     min_inliers: int = _doc("Fewest RANSAC inliers for a feature pose ('not enough support' below).", default=20)
     unverified_min_overlap: float = _doc(
         "A suspect frame whose feature pose has not enough support keeps its ICP pose only when ICP's inlier "
-        "fraction is at least this (0..1); below it the frame is lost. Measured: a blurred frame after an "
-        "8-frame gap on TUM fr1/rpy converges 25 cm off at 0.34, while unverifiable frames tracked correctly "
-        "stay above 0.5.",
+        "fraction is at least this (0..1); below it the frame is lost. ICP's false tracks measured on TUM fr1/rpy "
+        "gaps had 0.34-0.44 overlap, but correct tracks that low occur too, so overlap alone cannot tell them "
+        "apart: below 0.5 an unchecked track is not trusted (a lost frame costs a relocalisation, a wrong one "
+        "the map).",
         default=0.5,
     )
     max_features: int = _doc(
