@@ -57,6 +57,7 @@ keyframes:
   omega_threshold: 0.333
   map_only: true
   map_only_omega: 0.45
+  map_only_overlap: 0.9
   map_only_min_gap: 5
   map_only_max: 200
   reinit_after_lost: 3

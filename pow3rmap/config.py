@@ -270,10 +270,16 @@ class KeyframeConfig:
         default=0.333,
     )
     map_only: bool = _doc(
-        "Two-view front ends: store map-only keyframes (geometry for the map, no estimator state; paper III-F).",
+        "Store map-only keyframes (geometry for the map, no estimator state; paper III-F), in every front end.",
         default=True,
     )
-    map_only_omega: float = _doc("A tracked frame with omega_threshold <= ω_k < this becomes map-only.", default=0.45)
+    map_only_omega: float = _doc("Two-view front ends: a tracked frame with omega_threshold <= ω_k < this becomes "
+                                 "map-only.", default=0.45)
+    map_only_overlap: float = _doc(
+        "Sensor front end: a tracked frame whose ICP overlap with its keyframe is min_overlap <= overlap < this "
+        "becomes map-only (it sees a part of the scene its keyframe does not).",
+        default=0.9,
+    )
     map_only_min_gap: int = _doc("At least this many input frames between two map-only keyframes.", default=5)
     map_only_max: int = _doc("At most this many map-only keyframes per sequence.", default=200)
     reinit_after_lost: int = _doc(

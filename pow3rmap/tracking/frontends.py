@@ -170,8 +170,12 @@ class IcpFrontEnd:
         """ICP keeps no per-frame state."""
 
     def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
-        """ICP-tracked frames never add points to the map."""
-        return None
+        """The frame's back-projected sensor depth when its ICP overlap says it sees what its keyframe does
+        not (``keyframes.min_overlap`` <= overlap < ``keyframes.map_only_overlap``)."""
+        kf = self.cfg.keyframes
+        if not kf.map_only or not (kf.min_overlap <= track.score < kf.map_only_overlap):
+            return None
+        return self.fresh_pointmap(frame)
 
 
 class PointmapFrontEnd:

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from pow3rmap.cli import main
+from pow3rmap.io.trajectory import read_tum
 from pow3rmap.mapping.store import MAP_ONLY, MapSnapshot
-from pow3rmap.testing import BUNDLED_SAMPLE, SHARED_DATA
+from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_DATA
 
 TUM = SHARED_DATA / "tum_fr1_rpy_first30"
 
@@ -43,6 +44,74 @@ def test_map_only_cap(tmp_path):
     assert (snap.kind == MAP_ONLY).sum() == 1
 
 
-def test_the_sensor_front_end_adds_none(tmp_path):
-    snap = _run(tmp_path / "sensor", seq=BUNDLED_SAMPLE, model="sensor")
-    assert not (snap.kind == MAP_ONLY).any()
+# -- the sensor front end's map-only frames --------------------------------------------------------------
+
+ICL100 = SHARED_DATA / "icl_nuim_livingroom1_clean_first100"
+
+
+def _clean_reference(seq_dir, log_name: str, every: int) -> np.ndarray:
+    """Clean depth of every ``every``-th frame at the poses of a .log trajectory, in the first frame's camera
+    (the run's world frame), so the map needs no alignment: its gauge is the same first frame."""
+    import torch
+
+    from pow3rmap.geometry.camera import backproject_depth
+    from pow3rmap.io.datasets import open_sequence
+    from pow3rmap.io.trajectory import read_open3d_log_matrices
+
+    calib = None if (seq_dir / "calibration.yaml").is_file() else REPO / "configs" / "calib" / "augmented_icl_nuim.yaml"
+    seq = open_sequence(seq_dir, format="icl", calib=calib)
+    _, poses = read_open3d_log_matrices(seq_dir / log_name)
+    T0_inv = np.linalg.inv(poses[0])
+    clouds = []
+    for i in range(0, len(seq), every):
+        f = seq[i]
+        X = backproject_depth(torch.from_numpy(f.depth), torch.from_numpy(f.K)).numpy()[f.depth > 0].astype(np.float64)
+        T = T0_inv @ poses[f.index]
+        clouds.append(X @ T[:3, :3].T + T[:3, 3])
+    return np.concatenate(clouds)
+
+
+def _completion(run_dir, reference) -> float:
+    from pow3rmap.eval.geometry import evaluate_geometry, read_cloud
+
+    return evaluate_geometry(read_cloud(run_dir / "pointcloud.ply")[0], reference).completion
+
+
+def _sensor_run(out, seq, *sets):
+    args = ["-q", "run", str(seq), "--out", str(out)]
+    if seq == ICL100:
+        args += ["--calib", str(REPO / "configs" / "calib" / "augmented_icl_nuim.yaml")]
+    for s in sets:
+        args += ["--set", s]
+    assert main(args) == 0
+    return MapSnapshot.load(out / "map.npz")
+
+
+def test_sensor_runs_of_the_bundled_demo_keep_map_only_frames_that_complete_the_map(tmp_path):
+    # The bundled 40 clean frames make 2 keyframes; frames that see what their keyframe does not (ICP overlap
+    # 0.75-0.9) are kept for the map, one every 5 frames at most.
+    with_mo = _sensor_run(tmp_path / "with", BUNDLED_SAMPLE)
+    without = _sensor_run(tmp_path / "without", BUNDLED_SAMPLE, "keyframes.map_only=false")
+    # The map only: the trajectory is the same, up to the ~1e-8 m by which any two sensor runs differ (Open3D's
+    # threaded ICP reductions), far below 1 µm.
+    for name in ("trajectory.txt", "keyframes.txt"):
+        a, b = read_tum(tmp_path / "with" / name), read_tum(tmp_path / "without" / name)
+        assert np.array_equal(a.stamps, b.stamps) and np.abs(a.positions - b.positions).max() < 1e-6, name
+    assert (with_mo.kind == MAP_ONLY).sum() >= 3 and not (without.kind == MAP_ONLY).any()
+    reference = _clean_reference(BUNDLED_SAMPLE, "reference_open3d_estimate.log", every=4)
+    c_with, c_without = _completion(tmp_path / "with", reference), _completion(tmp_path / "without", reference)
+    # Measured 4.4 → 4.1 mm (6 %): the two keyframes already see most of this short clip; 2 % is a margin that
+    # the ~1e-8 m run-to-run jitter of the poses cannot produce.
+    assert c_with < 0.98 * c_without
+
+
+@pytest.mark.skipif(not ICL100.is_dir(), reason="../shared/data/icl_nuim_livingroom1_clean_first100 is not present")
+def test_sensor_map_only_frames_cover_a_fast_clean_sweep(tmp_path):
+    # 100 frames of clean ICL-NUIM depth, 2.4 cm per frame: 2 keyframes. Measured completion against the clean
+    # depth of every 5th frame: 19.9 mm from the keyframes alone, 4.4 mm with the map-only frames (the issue's
+    # goal is 6 mm; Chamfer 12.3 → 5.0 mm, goal 7 mm).
+    _sensor_run(tmp_path / "with", ICL100)
+    _sensor_run(tmp_path / "without", ICL100, "keyframes.map_only=false")
+    reference = _clean_reference(ICL100, "trajectory_open3d_estimated_211.log", every=5)
+    c_with, c_without = _completion(tmp_path / "with", reference), _completion(tmp_path / "without", reference)
+    assert c_with < 0.006 and c_with < 0.5 * c_without
