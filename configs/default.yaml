@@ -140,4 +140,5 @@ reloc:
 runtime:
   device: auto
   threads: null
+  deterministic: true
 

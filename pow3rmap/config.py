@@ -481,6 +481,12 @@ class RuntimeConfig:
 
     device: Literal["auto", "cpu", "cuda"] = _doc("Compute device; auto = CUDA when present, else CPU.", default="auto")
     threads: int | None = _doc("CPU threads for torch; null = torch's default.", default=None)
+    deterministic: bool = _doc(
+        "`run` gives byte-identical outputs run to run on the CPU (wall times aside): Open3D's kernels run on one "
+        "thread, whose sums have one order. Costs the sensor front end's ICP 36 -> 59 ms per frame on a 2-core CPU; "
+        "false = Open3D's threads (runs differ by ~1e-7 m). CUDA kernels stay non-deterministic either way.",
+        default=True,
+    )
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,8 @@ Everything else receives a `torch.device` and allocates on it, so the same code 
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import torch
 
 from .errors import DeviceError
@@ -42,3 +44,21 @@ def open3d_device(device: torch.device):
     if device.type == "cuda":
         return o3d.core.Device(f"CUDA:{device.index or 0}")
     return o3d.core.Device("CPU:0")
+
+
+@contextmanager
+def deterministic_open3d(enabled: bool):
+    """Within the block, Open3D runs its CPU kernels on one thread when ``enabled``: its threaded ICP and
+    reductions sum in a varying order (two runs differ by ~1e-7 m), one thread sums in one order, so CPU runs
+    are byte-identical. The previous thread count is restored afterwards."""
+    if not enabled:
+        yield
+        return
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)

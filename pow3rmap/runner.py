@@ -68,6 +68,14 @@ def _existing_parent(path: Path) -> Path:
 def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool = False,
                 record: str | None = None) -> int:
     """Run SLAM on ``seq`` (default: the bundled sample) and write the outputs to ``out``."""
+    from .device import deterministic_open3d
+
+    with deterministic_open3d(cfg.runtime.deterministic):
+        return _run(cfg, seq, out, show_progress, overwrite, record)
+
+
+def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool,
+         record: str | None) -> int:
     import torch
 
     from .device import resolve_device

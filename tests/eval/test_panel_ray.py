@@ -76,7 +76,7 @@ def test_the_bundled_panel_on_ray_gives_the_local_rows(cluster, tmp_path):
             if isinstance(value, float) and math.isnan(value):
                 assert math.isnan(row[key]), key
             else:
-                # Sensor runs differ run to run by ~1e-8 m (Open3D's threaded ICP sums in another order).
+                # Runs with Open3D's threads differ by ~1e-7 m (its ICP sums in another order); 1 µm allows for that.
                 assert row[key] == pytest.approx(value, abs=1e-6), key
         # Each run held exactly one of the cluster's GPUs (Ray's CUDA_VISIBLE_DEVICES for the task).
         assert row["extra"]["cuda_visible_devices"] in {"0", "1"}

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from pow3rmap.cli import main
-from pow3rmap.io.trajectory import read_tum
 from pow3rmap.mapping.store import MAP_ONLY, MapSnapshot
 from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_DATA
 
@@ -92,16 +91,14 @@ def test_sensor_runs_of_the_bundled_demo_keep_map_only_frames_that_complete_the_
     # 0.75-0.9) are kept for the map, one every 5 frames at most.
     with_mo = _sensor_run(tmp_path / "with", BUNDLED_SAMPLE)
     without = _sensor_run(tmp_path / "without", BUNDLED_SAMPLE, "keyframes.map_only=false")
-    # The map only: the trajectory is the same, up to the ~1e-8 m by which any two sensor runs differ (Open3D's
-    # threaded ICP reductions), far below 1 µm.
+    # The map only: the trajectory is the same, byte for byte (runs are deterministic on the CPU).
     for name in ("trajectory.txt", "keyframes.txt"):
-        a, b = read_tum(tmp_path / "with" / name), read_tum(tmp_path / "without" / name)
-        assert np.array_equal(a.stamps, b.stamps) and np.abs(a.positions - b.positions).max() < 1e-6, name
+        assert (tmp_path / "with" / name).read_bytes() == (tmp_path / "without" / name).read_bytes(), name
     assert (with_mo.kind == MAP_ONLY).sum() >= 3 and not (without.kind == MAP_ONLY).any()
     reference = _clean_reference(BUNDLED_SAMPLE, "reference_open3d_estimate.log", every=4)
     c_with, c_without = _completion(tmp_path / "with", reference), _completion(tmp_path / "without", reference)
-    # Measured 4.4 → 4.1 mm (6 %): the two keyframes already see most of this short clip; 2 % is a margin that
-    # the ~1e-8 m run-to-run jitter of the poses cannot produce.
+    # Measured 4.4 → 4.1 mm (6 %): the two keyframes already see most of this short clip; 2 % leaves room for
+    # the subsampling of the two clouds.
     assert c_with < 0.98 * c_without
 
 

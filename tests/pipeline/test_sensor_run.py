@@ -219,3 +219,26 @@ def test_the_progress_bar_counts_map_points():
         int((m.pointmap.C > 0.5).sum()) for m in pipeline.map.map_only)
     assert pipeline.map_points == expected > 100_000  # one 512×384 keyframe is ~196k pixels
     assert (_short(950), _short(196_608), _short(2_400_000)) == ("950", "197k", "2.4M")
+
+
+def _without_timings(summary: dict) -> dict:
+    """summary.json less what measures time (it differs run to run by nature)."""
+    timed = ("wall_s", "fps", "stage_ms", "keyframe_ms_median", "keyframe_ms_p95", "keyframe_ms_max", "solve_ms")
+    out = {k: v for k, v in summary.items() if k not in timed}
+    if "backend" in out:
+        out["backend"] = _without_timings(out["backend"])
+    return out
+
+
+def test_two_runs_give_byte_identical_outputs(tmp_path):
+    # runtime.deterministic (the default) runs Open3D's CPU kernels on one thread: its threaded ICP sums in a
+    # varying order, which made two runs differ by ~1e-7 m. Every file must now be the same, byte for byte,
+    # and summary.json in everything but its timings.
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        assert main(["-q", "run", str(SAMPLE), "--out", str(out)]) == 0
+    for name in OUTPUTS:
+        if name != "summary.json":
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    load = lambda d: _without_timings(json.loads((d / "summary.json").read_text()))  # noqa: E731
+    assert load(a) == load(b)
