@@ -8,6 +8,9 @@ by what they do to the image, at the depth the points actually have.
 from __future__ import annotations
 
 import numpy as np
+import torch
+
+from .camera import backproject_depth
 
 
 def sample_points(depth: np.ndarray, K: np.ndarray, stride: int) -> np.ndarray:
@@ -15,12 +18,10 @@ def sample_points(depth: np.ndarray, K: np.ndarray, stride: int) -> np.ndarray:
 
     Args: depth (H, W) metres, 0 or non-finite = none; K (3, 3) at (H, W).
     """
-    d = np.asarray(depth)[::stride, ::stride].astype(np.float64)
-    rows, cols = np.nonzero(np.isfinite(d) & (d > 0))
-    z = d[rows, cols]
-    K = np.asarray(K, dtype=np.float64)
-    u, v = cols * stride, rows * stride  # integer pixel centres, as everywhere in pow3rmap
-    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    d = torch.from_numpy(np.asarray(depth, dtype=np.float64))
+    X = backproject_depth(d, torch.from_numpy(np.asarray(K, dtype=np.float64)))[::stride, ::stride].reshape(-1, 3)
+    z = X[:, 2]
+    return X[torch.isfinite(z) & (z > 0)].numpy()
 
 
 def disagreement_px(points: np.ndarray, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> float:

@@ -156,9 +156,8 @@ class IcpFrontEnd:
             if not self._recent or self._recent[-1] is not keyframe:
                 self._recent.append(keyframe)
             model = (list(self._recent), keyframe)
-        t = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
-        r = t.icp
-        return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction, detail=t)
+        r = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
+        return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction)
 
     def is_new_keyframe(self, track: Track) -> bool:
         return track.score < self.cfg.keyframes.min_overlap

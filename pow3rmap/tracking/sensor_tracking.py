@@ -73,16 +73,6 @@ class TrackingCounts:
         return dict(self.__dict__)
 
 
-@dataclass(frozen=True)
-class SensorTrack:
-    """``icp``: the ICP result that stands (``ok`` False: lost, with ``reason``); ``by``: which start it came
-    from (``prior``, ``previous`` or ``features``); ``disagreement_px``: against the feature pose (nan: none)."""
-
-    icp: IcpResult
-    by: str
-    disagreement_px: float = float("nan")
-
-
 class SensorTracker:
     """Frame → keyframe ICP with the feature check of the module docstring."""
 
@@ -93,20 +83,21 @@ class SensorTracker:
         self.counts = TrackingCounts()
 
     def track(self, source: SensorFrame, target: SensorFrame, T_init: np.ndarray, T_prev: np.ndarray,
-              model: tuple[list[Keyframe], Keyframe] | None = None) -> SensorTrack:
+              model: tuple[list[Keyframe], Keyframe] | None = None) -> IcpResult:
         """T_target_source of frame ``source`` against keyframe ``target`` from the motion prior ``T_init``
-        and the last frame's pose ``T_prev`` (both (4, 4), source → target). ``model``: (keyframes, current
-        keyframe) to render a local model from (``icp.target: local_model``) for the first alignment."""
-        r, by = self._align_model(source, target, T_init, *model) if model else None, "model"
+        and the last frame's pose ``T_prev`` (both (4, 4), source → target): the ICP result that stands
+        (``ok`` False: lost, with its reason). ``model``: (keyframes, current keyframe) to render a local model
+        from (``icp.target: local_model``) for the first alignment."""
+        r = self._align_model(source, target, T_init, *model) if model else None
         if r is None or not r.ok:
-            r, by = self.icp.align(source.pyramid, target.pyramid, T_init), "prior"
+            r = self.icp.align(source.pyramid, target.pyramid, T_init)
         if self._suspect(r) and not np.array_equal(T_init, T_prev):
             self.counts.icp_retries += 1
             retry = self.icp.align(source.pyramid, target.pyramid, T_prev)
             if retry.ok and (not r.ok or retry.inlier_fraction > r.inlier_fraction):
-                r, by = retry, "previous"
+                r = retry
         if not self._wants_features(r):
-            return SensorTrack(r, by)
+            return r
         self.counts.feature_checks += 1
         feature = relative_pose(target.sift(self.cfg.max_features), target.frame, source.sift(self.cfg.max_features),
                                 source.frame, min_inliers=self.cfg.min_inliers)
@@ -117,25 +108,24 @@ class SensorTracker:
                 why = (f"not enough feature support to verify ICP at {r.inlier_fraction:.0%} overlap "
                        f"(< feature_pose.unverified_min_overlap {self.cfg.unverified_min_overlap:g})")
                 r = IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
-            return SensorTrack(r, by)
+            return r
         points = sample_points(source.frame.depth, source.frame.K, AGREEMENT_STRIDE)
         K = target.frame.K
         apart = disagreement_px(points, K, r.T_target_source, feature.T_ab)
         if r.ok and apart <= self.cfg.agree_px:
             self.counts.agreed += 1
-            return SensorTrack(r, by, apart)
+            return r
         restart = self.icp.align(source.pyramid, target.pyramid, feature.T_ab)
         apart_restart = disagreement_px(points, K, restart.T_target_source, feature.T_ab)
         if restart.ok and apart_restart <= self.cfg.agree_px:
             self.counts.restarted += 1
-            return SensorTrack(restart, "features", apart_restart)
+            return restart
         if not r.ok and not restart.ok:
-            return SensorTrack(r, by, apart)  # ICP failed from every start: lost for ICP's own reason
+            return r  # ICP failed from every start: lost for ICP's own reason
         self.counts.rejected += 1
         why = (f"ICP and feature poses disagree by {min(apart, apart_restart):.0f} px "
                f"(> feature_pose.agree_px {self.cfg.agree_px:g})")
-        lost = IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
-        return SensorTrack(lost, by, min(apart, apart_restart))
+        return IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
 
     def _align_model(self, source: SensorFrame, target: SensorFrame, T_init: np.ndarray, keyframes: list[Keyframe],
                      current: Keyframe) -> IcpResult:
