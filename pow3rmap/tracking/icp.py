@@ -106,28 +106,14 @@ class ProjectiveIcp:
         """Estimate T_target_source, starting from ``init_T_target_source`` (4, 4)."""
         import open3d as o3d
 
-        kernel = o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane
         T = o3d.core.Tensor(np.asarray(init_T_target_source, dtype=np.float64), device=self.device)
         finest_costs: list[float] = []
         fitness = 0.0
         # iterations are configured coarse→fine: level L-1 first.
         for level, n_iter in zip(reversed(range(source.levels)), self.cfg.iterations):
             for _ in range(n_iter):
-                try:
-                    r = kernel(
-                        source.vertices[level].as_tensor(),
-                        target.vertices[level].as_tensor(),
-                        target.normals[level].as_tensor(),
-                        source.intrinsics[level],
-                        T,
-                        self.cfg.gate,
-                        self.cfg.huber,
-                    )
-                except RuntimeError as exc:
-                    # Open3D reports a degenerate system (a single plane, too few associations) only
-                    # as a RuntimeError whose text says so; that is a tracking failure, anything else a bug.
-                    if "Singular" not in str(exc):
-                        raise
+                r = self._step(source, target, level, T)
+                if r is None:
                     return IcpResult(T.cpu().numpy(), 0.0, math.nan, ok=False,
                                      reason=f"singular normal equations at pyramid level {level}")
                 T = r.transformation @ T  # the kernel returns the increment of one Gauss-Newton step
@@ -135,8 +121,7 @@ class ProjectiveIcp:
                     finest_costs.append(float(r.inlier_rmse))
                     fitness = float(r.fitness)
         T_np = T.cpu().numpy()
-        inliers = fitness * source.vertices[0].rows * source.vertices[0].columns
-        inlier_fraction = inliers / max(source.valid_counts[0], 1)
+        inlier_fraction = self._inlier_fraction(source, fitness)
         rmse = finest_costs[-1] if finest_costs else math.nan
         reason = ""
         if not np.all(np.isfinite(T_np)):
@@ -154,13 +139,27 @@ class ProjectiveIcp:
         import open3d as o3d
 
         T = o3d.core.Tensor(np.asarray(T_target_source, dtype=np.float64), device=self.device)
+        r = self._step(source, target, 0, T)
+        return 0.0 if r is None else self._inlier_fraction(source, float(r.fitness))
+
+    def _step(self, source: DepthPyramid, target: DepthPyramid, level: int, T):
+        """One Gauss-Newton step of Open3D's kernel at ``level`` from pose T (an o3d Tensor), or None when its
+        normal equations are singular."""
+        import open3d as o3d
+
         try:
-            r = o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane(
-                source.vertices[0].as_tensor(), target.vertices[0].as_tensor(), target.normals[0].as_tensor(),
-                source.intrinsics[0], T, self.cfg.gate, self.cfg.huber)
+            return o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane(
+                source.vertices[level].as_tensor(), target.vertices[level].as_tensor(),
+                target.normals[level].as_tensor(), source.intrinsics[level], T, self.cfg.gate, self.cfg.huber)
         except RuntimeError as exc:
+            # Open3D reports a degenerate system (a single plane, too few associations) only as a
+            # RuntimeError whose text says so; that is a tracking failure, anything else a bug.
             if "Singular" not in str(exc):
                 raise
-            return 0.0
-        inliers = float(r.fitness) * source.vertices[0].rows * source.vertices[0].columns
+            return None
+
+    @staticmethod
+    def _inlier_fraction(source: DepthPyramid, fitness: float) -> float:
+        """Open3D's fitness (inliers / all finest-level pixels) as a fraction of the valid source pixels."""
+        inliers = fitness * source.vertices[0].rows * source.vertices[0].columns
         return inliers / max(source.valid_counts[0], 1)
