@@ -130,8 +130,7 @@ class Pipeline:
         with self.timer("track"):
             track = self._track(prediction, keyframe)
         if not track.ok:
-            return self._record(self._lost(frame, keyframe, track.reason, track.score,
-                                           self.frontend.frame_features(prediction)))
+            return self._record(self._lost(frame, keyframe, track.reason, track.score, prediction))
         self._consecutive_lost = 0
         T_WC = self._keyframe_pose(reference) @ track.T_kf
         with self.timer("decide"):
@@ -263,7 +262,9 @@ class Pipeline:
                                                      frame.timestamp, frame.K.copy(), pointmap))
             self.map_points += self._confident_points(pointmap)
 
-    def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float, features=None) -> StepResult:
+    def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float, prediction=None) -> StepResult:
+        """A lost frame: relocalised (a new keyframe built from its ``prediction``: the sensor front end's
+        pyramid and SIFT are reused), re-anchored after too many in a row, or kept at the last tracked pose."""
         self.lost_frames += 1
         self._consecutive_lost += 1
         self.frontend.on_lost()
@@ -274,12 +275,12 @@ class Pipeline:
             log.warning("frame %d: tracking lost (%s); %d lost so far", frame.index, reason, self.lost_frames)
         if self.backend is not None:
             with self.timer("reloc"):
-                reloc = self.backend.relocalise(frame, features)
+                reloc = self.backend.relocalise(frame, self.frontend.frame_features(prediction))
             if reloc is not None:
                 # Continue from the relocalised pose, not the stale pre-loss one (spec §14 item 4).
                 self.relocalisations += 1
                 log.info("frame %d: relocalised against keyframe %d", frame.index, reloc.edges[0].i)
-                self._add_keyframe(frame, reloc.T_WC, reloc=reloc)
+                self._add_keyframe(frame, reloc.T_WC, prediction, reloc=reloc)
                 self._consecutive_lost = 0
                 return StepResult(frame.index, frame.timestamp, reloc.T_WC, RELOCALISED, True, score, reason,
                                   reference=len(self.map) - 1)
