@@ -372,7 +372,7 @@ class Backend:
         feature RANSAC refined by ICP (sensor)."""
         features_c = self._features.get(c)
         with self.timer("verify"):
-            return self.frontend.relative_pose(kf_c, kf_k, self.retrieval, features_c, features_k)
+            return self.frontend.relative_pose(kf_c, kf_k, features_c, features_k)
 
     # -- the solve --------------------------------------------------------------------------------
 

@@ -111,7 +111,7 @@ class IcpFrontEnd:
         K = torch.as_tensor(kf_i.K, dtype=pm_i.X.dtype, device=pm_i.X.device)
         return PairPass(pm_i.X, pm_i.C, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
 
-    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, retrieval, features_c, features_k) -> np.ndarray | None:
+    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c, features_k) -> np.ndarray | None:
         """T_ck from feature matches + depth (PnP RANSAC), refined by ICP; None when either fails.
 
         The keyframes' own SIFT (``feature_pose.max_features``, kept with the keyframe) are matched when they
@@ -211,8 +211,7 @@ class PointmapFrontEnd:
         pred = self.scale(self.predictor.predict_pair(kf_i.frame, kf_j.frame), kf_i.frame)
         return PairPass(pred.X_ii, pred.C_ii, pred.X_ji, pred.C_ji)
 
-    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, retrieval=None, features_c=None,
-                      features_k=None) -> np.ndarray | None:
+    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c=None, features_k=None) -> np.ndarray | None:
         """T_ck from one pass F(I^c, I^k): k's points in both cameras (X_jj, X_ji), rigidly aligned."""
         pred = self.scale(self.predictor.predict_pair(kf_c.frame, kf_k.frame), kf_c.frame)
         usable = ((pred.C_ji > 0) & (pred.C_jj > 0) & torch.isfinite(pred.X_ji).all(-1)
