@@ -51,9 +51,9 @@ ICL100 = SHARED_DATA / "icl_nuim_livingroom1_clean_first100"
 def _clean_reference(seq_dir, log_name: str, every: int) -> np.ndarray:
     """Clean depth of every ``every``-th frame at the poses of a .log trajectory, in the first frame's camera
     (the run's world frame), so the map needs no alignment: its gauge is the same first frame."""
-    import torch
+    import dataclasses
 
-    from pow3rmap.geometry.camera import backproject_depth
+    from pow3rmap.eval.geometry import build_reference
     from pow3rmap.io.datasets import open_sequence
     from pow3rmap.io.trajectory import read_open3d_log_matrices
 
@@ -61,13 +61,8 @@ def _clean_reference(seq_dir, log_name: str, every: int) -> np.ndarray:
     seq = open_sequence(seq_dir, format="icl", calib=calib)
     _, poses = read_open3d_log_matrices(seq_dir / log_name)
     T0_inv = np.linalg.inv(poses[0])
-    clouds = []
-    for i in range(0, len(seq), every):
-        f = seq[i]
-        X = backproject_depth(torch.from_numpy(f.depth), torch.from_numpy(f.K)).numpy()[f.depth > 0].astype(np.float64)
-        T = T0_inv @ poses[f.index]
-        clouds.append(X @ T[:3, :3].T + T[:3, 3])
-    return np.concatenate(clouds)
+    frames = [dataclasses.replace(seq[i], pose_gt=T0_inv @ poses[seq[i].index]) for i in range(0, len(seq), every)]
+    return build_reference(frames, every=1, depth_max=10.0)[0]  # clean depth: nothing to cull (ICL ends at 2.7 m)
 
 
 def _completion(run_dir, reference) -> float:
