@@ -106,6 +106,7 @@ backend:
   mode: single
   solve: auto
   scope: local
+  scale: auto
   local_hops: 2
   global_px: 6.0
   redundant_px: 1.0

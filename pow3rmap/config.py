@@ -360,6 +360,12 @@ class BackendConfig:
         "optimises all keyframes over all edges (the paper).",
         default="local",
     )
+    scale: Literal["auto", "free", "fixed"] = _doc(
+        "free: every keyframe's scale is optimised with its pose (Sim(3), the paper); fixed: scales are held (SE(3)); "
+        "auto = fixed for the sensor front end, whose depth is metric (a free scale drifts there by several per cent "
+        "between loop closures and bends the fused map), free for the two-view front ends.",
+        default="auto",
+    )
     local_hops: int = _doc("A local solve frees the new edges' keyframes and their neighbours this many edges away.",
                            default=2)
     global_px: float = _doc(

@@ -136,6 +136,8 @@ class Backend:
         if policy == "auto":
             policy = "on_loop" if frontend.name == "icp" else "every_keyframe"
         self._solve_every_keyframe = policy == "every_keyframe"
+        scale = cfg.backend.scale
+        self._fix_scale = frontend.metric_depth if scale == "auto" else scale == "fixed"
         stride = cfg.backend.pixel_stride
         self._pixel_stride = stride if stride is not None else (SENSOR_PIXEL_STRIDE if frontend.name == "icp" else 1)
         budget = cfg.backend.max_correspondences
@@ -480,7 +482,8 @@ class Backend:
         poses, data, local = self._snapshot(ids)
         fixed = [local[k] for k in ids if k not in free]
         fixed += [local[k] for k in _unanchored_components(ids, directed, set(ids) - free)]
-        solution = solve_graph(poses, data, _reindexed(directed, local), fixed, self.cfg.backend)
+        solution = solve_graph(poses, data, _reindexed(directed, local), fixed, self.cfg.backend,
+                              fix_scale=self._fix_scale)
         new = Sim3(solution.poses).matrix().cpu().numpy()
         with self._lock:
             keyframes = self.map.keyframes

@@ -321,6 +321,16 @@ def _assemble(i: Tensor, j: Tensor, M: Tensor, v: Tensor, poses: Sim3, variable:
     return H.tocsr(), g
 
 
+def _without_scale(H: sp.csr_matrix, g: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The system with every pose's σ (tangent index 6) removed: its row and column zeroed and a unit
+    diagonal put in their place, so the solution has δσ = 0 and the other six components solve the
+    SE(3) system exactly."""
+    keep = np.ones(H.shape[0])
+    keep[6::7] = 0.0
+    D = sp.diags(keep)
+    return (D @ H @ D + sp.diags(1.0 - keep)).tocsr(), g * keep
+
+
 def _unconstrained(H: sp.csr_matrix) -> np.ndarray:
     """Block indices whose 7×7 diagonal block is zero (no valid residual touches that pose)."""
     return np.flatnonzero(H.diagonal().reshape(-1, 7).sum(axis=1) <= 0.0)
@@ -362,7 +372,7 @@ def median_pixel_error(edges: list[DirectedEdge], poses: Tensor, data: KeyframeD
 
 @torch.no_grad()
 def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fixed: list[int],
-                cfg: BackendConfig) -> GraphSolution:
+                cfg: BackendConfig, *, fix_scale: bool = False) -> GraphSolution:
     """Gauss-Newton over all keyframe poses, at most ``cfg.max_iter`` steps.
 
     Args:
@@ -371,6 +381,8 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
         edges: directed edges (only those with correspondences).
         fixed: keyframe indices held fixed (the gauge; see `graph.gauge_keyframes`).
         cfg: σ's, Huber threshold, iterations, tolerances.
+        fix_scale: hold every keyframe's scale where it is (the σ component of each update is 0), so the solve
+            is over SE(3): for metric depth, whose keyframes must all keep scale 1.
 
     Returns:
         GraphSolution; a non-factorising system is a status, not an exception.
@@ -408,6 +420,8 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
             fixed = sorted(set(fixed) | {free[b] for b in loose})
         if not free:
             break
+        if fix_scale:
+            H, g = _without_scale(H, g)
         x = _sparse_cholesky_solve(H, g)
         if x is None:
             status = SINGULAR

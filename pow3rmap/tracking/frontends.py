@@ -61,6 +61,7 @@ class IcpFrontEnd:
 
     name = "icp"
     learned_confidence = False  # C is a valid-depth indicator: the backend weights matches by q ≡ 1
+    metric_depth = True  # sensor depth: the backend holds every keyframe's scale at 1 (backend.scale auto)
     needs_initial_pose = True  # keyframe pairs are matched from a relative pose (no two-view pass)
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):
@@ -182,6 +183,7 @@ class PointmapFrontEnd:
 
     name = "pointmap"
     learned_confidence = True  # the backend's Q = φ(√(C·C)) of Eq. 7
+    metric_depth = False  # predictions up to a scale per pass: the backend optimises Sim(3) (the paper)
     needs_initial_pose = False  # a two-view pass relates any two keyframes by itself
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):

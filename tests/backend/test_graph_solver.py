@@ -147,3 +147,22 @@ def test_a_loop_edge_closes_drift():
     assert end_error(open_chain.poses) > 0.12
     assert end_error(closed.poses) < 0.4 * end_error(open_chain.poses)
     assert end_error(closed.poses) < 0.06
+
+
+def test_fixed_scale_keeps_every_scale_and_still_solves_the_rigid_part(graph):
+    # Metric depth (the sensor front end): the solve must not move any keyframe's scale. From poses
+    # perturbed in rotation and translation only (scales exactly 1, as the truth's), the fixed-scale
+    # solve keeps every scale bit for bit and lands where a fixed-scale solve from the true poses lands
+    # (measured 0.25 µm apart; 1 mm allowed), at the cost the free solve reaches (measured 1e-4 apart).
+    assert torch.allclose(Sim3(graph.poses).scale, torch.ones((), dtype=torch.float64))
+    P = perturb(graph.poses, rotation=0.02, translation=0.05, log_scale=0.0, seed=4)
+    cfg = BackendConfig(max_iter=20)
+    fixed = solve_graph(P, graph.data, graph.edges, [0], cfg, fix_scale=True)
+    floor = solve_graph(graph.poses, graph.data, graph.edges, [0], cfg, fix_scale=True)
+    free = solve_graph(P, graph.data, graph.edges, [0], cfg)
+    assert fixed.ok and free.ok and floor.ok
+    assert torch.equal(Sim3(fixed.poses).scale, Sim3(P).scale)
+    assert float(Sim3(free.poses).scale.log().abs().max()) > 1e-4  # the free solve does move scale here
+    assert _pose_error(fixed.poses, floor.poses)[0] < 1e-3
+    assert fixed.final_cost == pytest.approx(free.final_cost, rel=1e-3)
+    assert fixed.final_cost < 0.05 * fixed.initial_cost

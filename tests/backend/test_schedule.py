@@ -52,6 +52,10 @@ def test_local_schedule_lands_where_global_solves_do_on_the_kitchen_loops():
     A = np.stack([k.T_WC for k in local.map])
     B = np.stack([k.T_WC for k in full.map])
     assert np.abs(A[:, :3, 3] - B[:, :3, 3]).max() < 0.01
+    # Sensor depth is metric, so backend.scale auto holds every keyframe's scale at 1 (a free Sim(3) let it
+    # drift by up to 7 % on the whole kitchen, which bent the fused map by centimetres).
+    for T in (A, B):
+        assert np.abs(np.cbrt(np.linalg.det(T[:, :3, :3])) - 1.0).max() < 1e-9
     # The local schedule's solves are cheaper: fewer correspondences linearised in all.
     lin = lambda p: sum(s.correspondences * (s.iterations + 1) for s in p.backend.solves)  # noqa: E731
     assert lin(local) < lin(full)
