@@ -247,11 +247,15 @@ def rigid_part(T_WC) -> np.ndarray:
 def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
     """Fused coloured cloud of a map snapshot to a PLY file; returns the number of points written."""
     from .io.ply import write_point_cloud
+    from .mapping.voxel_cloud import voxel_union
 
-    points, colours = snapshot.world_points(conf_threshold, depth_max)
+    if voxel_size > 0:
+        points, colours = voxel_union(snapshot, conf_threshold, depth_max, voxel_size)
+    else:
+        points, colours = snapshot.world_points(conf_threshold, depth_max)
     if len(points) == 0:
         raise OutputError(f"no map point has confidence above {conf_threshold}; lower the threshold", path)
-    return write_point_cloud(path, points, colours, voxel_size)
+    return write_point_cloud(path, points, colours)
 
 
 def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device) -> int:

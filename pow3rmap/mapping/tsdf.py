@@ -104,7 +104,9 @@ def integrate_tsdf(
     """
     if voxel_size <= 0 or trunc_voxels <= 0 or depth_max <= 0:
         raise ValueError("voxel_size, trunc_voxels and depth_max must be positive")
-    return _integrate(snapshot, voxel_size, trunc_voxels, depth_max, conf_threshold, block_count, device)
+    # Open3D's bindings take only Python floats for these (an int is a TypeError).
+    return _integrate(snapshot, float(voxel_size), float(trunc_voxels), float(depth_max), conf_threshold, block_count,
+                      device)
 
 
 def _integrate(snapshot, voxel_size, trunc_voxels, depth_max, conf_threshold, block_count, device):
