@@ -66,9 +66,9 @@ map:
   voxel_size: 0.01
   depth_max: 6.0
 tsdf:
-  mesh_at_end: false
+  mesh_at_end: true
   voxel_size: 0.01
-  trunc_voxels: 4.0
+  trunc_voxels: 3.0
   depth_max: 4.0
   conf_threshold: 0.5
   weight_threshold: 0.5

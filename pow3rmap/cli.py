@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device (default auto)")
     run.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
     run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
+    run.add_argument("--no-mesh", action="store_true",
+                     help="skip mesh.ply and surface.ply (the TSDF fusion of the map; tsdf.mesh_at_end)")
     run.add_argument("--record", metavar="FILE.rrd",
                      help="write a rerun recording of the run (open with `rerun FILE.rrd`; extra: viewer)")
     run.add_argument("--colour-calib", metavar="YAML",
@@ -245,6 +247,7 @@ def _resolve_config(args: argparse.Namespace):
         "model.checkpoint": getattr(args, "checkpoint", None) or os.environ.get("POW3RMAP_CHECKPOINT"),
         "runtime.device": getattr(args, "device", None),
         "hybrid.enabled": None if getattr(args, "mode", None) is None else args.mode == "hybrid",
+        "tsdf.mesh_at_end": False if getattr(args, "no_mesh", False) else None,
     }
     return load_config(args.config, args.set, flags)
 

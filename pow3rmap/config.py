@@ -302,10 +302,11 @@ class MapConfig:
 class TsdfConfig:
     """TSDF fusion of the map for mesh export (Open3D VoxelBlockGrid, marching cubes)."""
 
-    mesh_at_end: bool = _doc("`run` also writes mesh.ply (TSDF of the final map) into its output folder.",
-                             default=False)
+    mesh_at_end: bool = _doc("`run` also writes mesh.ply (TSDF of the final map) and surface.ply (its vertices as a "
+                             "cloud) into its output folder (`run --no-mesh` sets false).", default=True)
     voxel_size: float = _doc("Voxel edge (metres).", default=0.01)
-    trunc_voxels: float = _doc("Truncation distance in voxels.", default=4.0)
+    trunc_voxels: float = _doc("Truncation distance in voxels (3 measured best of 3, 4 and 6 on ICL and the kitchen).",
+                               default=3.0)
     depth_max: float = _doc("Depth beyond this is not fused (metres).", default=4.0)
     conf_threshold: float = _doc("Pixels with confidence at or below this are not fused.", default=0.5)
     weight_threshold: float = _doc(

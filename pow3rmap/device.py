@@ -5,6 +5,7 @@ Everything else receives a `torch.device` and allocates on it, so the same code 
 
 from __future__ import annotations
 
+import os
 from contextlib import contextmanager
 
 import torch
@@ -58,6 +59,20 @@ def deterministic_open3d(enabled: bool):
 
     previous = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
+
+
+@contextmanager
+def open3d_threads(threads: int | None):
+    """Within the block, Open3D's CPU kernels may use ``threads`` threads (None: one per core), whatever an
+    enclosing `deterministic_open3d` set; for work whose result does not depend on the thread count."""
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(int(threads) if threads else (os.cpu_count() or 1))
     try:
         yield
     finally:

@@ -5,7 +5,9 @@ complete, so a folder never holds half-written files):
 
 - ``trajectory.txt``  TUM format, one line per processed frame (dataset time stamps)
 - ``keyframes.txt``   TUM format, keyframes only
-- ``pointcloud.ply``  coloured fused cloud of the keyframes
+- ``pointcloud.ply``  coloured raw union of the map's entries, averaged per voxel
+- ``mesh.ply``        TSDF fusion of the same entries (``tsdf.mesh_at_end``, default on; ``--no-mesh``)
+- ``surface.ply``     the mesh's vertices as a coloured cloud: points sampled on the fused surface
 - ``map.npz``         the keyframe store (`pow3rmap.mapping.store`), from which ``export`` rebuilds maps
 - ``summary.json``    counts, timings, model, device, version
 - ``config.yaml``     the resolved configuration
@@ -30,6 +32,7 @@ from .errors import DatasetError, DepthError, ImageReadError, Pow3rmapError
 log = logging.getLogger(__name__)
 
 OUTPUT_FILES = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "map.npz", "summary.json", "config.yaml")
+MESH_FILES = ("mesh.ply", "surface.ply")
 MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
 NO_GT = "no ground truth"  # a frame the oracle passes over
 
@@ -48,7 +51,7 @@ def check_output_dir(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise OutputError("the output path exists and is not a folder", out)
     if out.is_dir():
-        previous = [name for name in OUTPUT_FILES if (out / name).exists()]
+        previous = [name for name in OUTPUT_FILES + MESH_FILES if (out / name).exists()]
         if previous and not overwrite:
             raise OutputError(f"holds a previous run ({', '.join(previous)}); pass --overwrite to replace it", out)
     parent = out if out.is_dir() else _existing_parent(out)
@@ -154,22 +157,32 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
         summary["error"] = f"{type(crash).__name__}: {crash}"
     if recording is not None:
         recording.finish(pipeline)
-    write_outputs(out_dir, cfg, pipeline, summary)
+    mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
     if crash is not None:
         raise crash  # the outputs of the frames before it are in place
     print(f"pow3rmap: {summary['frames']} frames, {summary['keyframes']} keyframes, "
           f"{summary['lost_frames']} lost, {summary['fps']:.1f} FPS; outputs in {out_dir}")
+    if mesh_error is not None:
+        raise mesh_error  # one line, exit 2; every other output is in place
     return 130 if interrupted else 0
 
 
-def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
-    """Write every output into a staging folder, then move the complete files into ``out_dir``."""
+def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> OutputError | None:
+    """Write every output into a staging folder, then move the complete files into ``out_dir``.
+
+    A mesh that cannot be made (empty TSDF) or written (no room) does not cost the other outputs: they are
+    moved in, ``summary.json`` holds ``mesh_error``, and the error is returned for the caller to report.
+    ``summary["output_s"]`` gets each product's seconds (store, cloud, mesh: TSDF, clean-up and both files).
+    """
+    from .device import open3d_threads
     from .io.trajectory import Trajectory, write_tum
     from .mapping.store import MapSnapshot
 
     out_dir = out_dir.absolute()
     staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
     staging.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    mesh_error = None
     try:
         res = pipeline.results
         write_tum(staging / "trajectory.txt",
@@ -177,15 +190,33 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
         kfs = list(pipeline.map)
         write_tum(staging / "keyframes.txt",
                   Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs])))
+        t0 = time.perf_counter()
         snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
         snapshot.save(staging / "map.npz")
+        t1 = time.perf_counter()
         summary["map_points"] = export_point_cloud(snapshot, staging / "pointcloud.ply", cfg.map.conf_threshold,
                                                    cfg.map.voxel_size, cfg.map.depth_max)
+        seconds.update(store=t1 - t0, cloud=time.perf_counter() - t1)
         names = list(OUTPUT_FILES)
         if cfg.tsdf.mesh_at_end:
-            summary["mesh_faces"] = export_mesh(snapshot, staging / "mesh.ply", cfg.tsdf, cfg.tsdf.conf_threshold,
-                                                pipeline.device)
-            names.append("mesh.ply")
+            t0 = time.perf_counter()
+            try:
+                # Every Open3D thread: the mesh is put in a canonical order, so threads cannot change the files.
+                with open3d_threads(cfg.runtime.threads):
+                    summary["mesh_faces"], summary["surface_points"] = export_mesh(
+                        snapshot, staging / "mesh.ply", cfg.tsdf, cfg.tsdf.conf_threshold, pipeline.device,
+                        surface=staging / "surface.ply")
+                names += list(MESH_FILES)
+            except OutputError as exc:
+                mesh_error = OutputError(exc.rule, out_dir / "mesh.ply")
+            except OSError as exc:  # no room, quota, ...: the rest of the run is still worth keeping
+                mesh_error = OutputError(f"cannot write the mesh ({exc.strerror or exc}); the other outputs are "
+                                         "written", out_dir / "mesh.ply")
+            seconds["mesh"] = time.perf_counter() - t0
+            if mesh_error is not None:
+                summary["mesh_error"] = str(mesh_error)
+                log.warning("%s", mesh_error)
+        summary["output_s"] = seconds
         (staging / "config.yaml").write_text(cfg.to_yaml(), encoding="utf-8")
         (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -193,6 +224,7 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> None:
             os.replace(staging / name, out_dir / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+    return mesh_error
 
 
 def _step_one(sequence, i: int, pipeline, needs_gt: bool = False) -> str:
@@ -258,10 +290,14 @@ def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: 
     return write_point_cloud(path, points, colours)
 
 
-def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device) -> int:
-    """TSDF fusion of a map snapshot, marching cubes, optional clean-up; returns the number of faces."""
+def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surface: Path | None = None) -> tuple[int, int]:
+    """TSDF fusion of a map snapshot, marching cubes, optional clean-up; returns (faces, surface points).
+
+    ``surface``, if given, also gets the final mesh's vertices and colours as a point cloud (points on the
+    fused surface, in the mesh's canonical order)."""
     from .device import open3d_device
-    from .mapping.tsdf import clean_mesh, extract_mesh, integrate_tsdf, write_mesh
+    from .io.ply import write_point_cloud
+    from .mapping.tsdf import canonical_order, clean_mesh, extract_mesh, integrate_tsdf, write_mesh
 
     if path.suffix.lower() not in (".ply", ".obj"):
         raise OutputError("a mesh is written as .ply or .obj", path)
@@ -274,9 +310,16 @@ def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device) -> int
         raise OutputError("the TSDF holds no surface (lower tsdf.weight_threshold or the confidence threshold)",
                           path)
     if cfg.clean or cfg.decimate_to_faces:
-        mesh = clean_mesh(mesh, decimate_to_faces=cfg.decimate_to_faces)
+        mesh = canonical_order(clean_mesh(mesh, decimate_to_faces=cfg.decimate_to_faces))
     write_mesh(path, mesh)
-    return int(mesh.triangle.indices.shape[0])
+    points = 0
+    if surface is not None:
+        V = mesh.vertex.positions.cpu().numpy()
+        rgb = None
+        if "colors" in mesh.vertex:
+            rgb = np.clip(np.rint(mesh.vertex.colors.cpu().numpy() * 255.0), 0, 255).astype(np.uint8)
+        points = write_point_cloud(surface, V, rgb)
+    return int(mesh.triangle.indices.shape[0]), points
 
 
 def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None,
@@ -296,7 +339,7 @@ def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, 
         _existing_parent(target.parent)
         device = resolve_device(cfg.runtime.device)
         threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
-        faces = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
+        faces, _ = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
         print(f"pow3rmap: mesh of {faces} faces from {len(snapshot)} map entries written to {target}")
         if pcd is None:
             return 0

@@ -28,7 +28,7 @@ import open3d as o3d
 from ..geometry.lie import open3d_extrinsic
 from .store import MapSnapshot
 
-__all__ = ["integrate_tsdf", "extract_mesh", "clean_mesh", "write_mesh", "rigid_pose_and_scale"]
+__all__ = ["integrate_tsdf", "extract_mesh", "canonical_order", "clean_mesh", "write_mesh", "rigid_pose_and_scale"]
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +150,33 @@ def extract_mesh(vbg: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float = 1
         mesh.vertex.colors = o3d.core.Tensor.zeros((0, 3), o3d.core.float32, device)
         mesh.triangle.indices = o3d.core.Tensor.zeros((0, 3), o3d.core.int32, device)
         return mesh
-    return vbg.extract_triangle_mesh(weight_threshold, -1)
+    return canonical_order(vbg.extract_triangle_mesh(weight_threshold, -1))
+
+
+def canonical_order(mesh: o3d.t.geometry.TriangleMesh) -> o3d.t.geometry.TriangleMesh:
+    """The same mesh with vertices sorted by (x, y, z) and faces by their vertex indices.
+
+    Open3D's voxel hash map hands blocks out in an order that depends on its threads, so marching cubes
+    numbers the same vertices differently from run to run; the values themselves do not change (each
+    voxel is fused by one thread, frame after frame). Sorted, the same map gives the same file. Each
+    face is rotated to start at its smallest index, which keeps its orientation.
+    """
+    if "indices" not in mesh.triangle or mesh.triangle.indices.shape[0] == 0:
+        return mesh
+    device = mesh.device
+    V = mesh.vertex.positions.cpu().numpy()
+    order = np.lexsort((V[:, 2], V[:, 1], V[:, 0]))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    F = rank[mesh.triangle.indices.cpu().numpy().astype(np.int64)]
+    F = np.take_along_axis(F, (np.argmin(F, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    F = F[np.lexsort((F[:, 2], F[:, 1], F[:, 0]))]
+    out = o3d.t.geometry.TriangleMesh(o3d.core.Device("CPU:0"))
+    for name in ("positions", "colors", "normals"):
+        if name in mesh.vertex:
+            setattr(out.vertex, name, o3d.core.Tensor(np.ascontiguousarray(getattr(mesh.vertex, name).cpu().numpy()[order])))
+    out.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(F.astype(np.int32)))
+    return out.to(device)
 
 
 def clean_mesh(

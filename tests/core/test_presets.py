@@ -54,8 +54,9 @@ def test_dataset_presets_resolve_their_calibration_beside_the_file():
 @pytest.mark.skipif(not TINY.is_file(), reason="../shared/fixtures/pow3r_reference is not present")
 @pytest.mark.parametrize("row", ["L1", "L4", "hybrid"])
 def test_an_ablation_preset_just_runs(tmp_path, row):
-    # With a checkpoint (here the tiny random-weight fixture: meaningless pointmaps, real wiring).
+    # With a checkpoint (here the tiny random-weight fixture: meaningless pointmaps, real wiring). Their TSDF can
+    # hold no surface, which `run` reports as an error (exit 2), so the mesh is skipped.
     out = tmp_path / "out"
     assert main(["-q", "run", str(BUNDLED_SAMPLE), "--config", str(CONFIGS / "ablation" / f"{row}.yaml"),
-                 "--checkpoint", str(TINY), "--out", str(out), "--max-frames", "3"]) == 0
+                 "--checkpoint", str(TINY), "--out", str(out), "--max-frames", "3", "--no-mesh"]) == 0
     assert json.loads((out / "summary.json").read_text())["frames"] == 3

@@ -19,7 +19,8 @@ TINY = SHARED_FIXTURES / "pow3r_reference" / "tiny_inject0_cls.pth"
 @pytest.mark.parametrize("via_env", [False, True])
 def test_tiny_checkpoint_runs_end_to_end(tmp_path, monkeypatch, via_env):
     out = tmp_path / "out"
-    args = ["-q", "run", str(BUNDLED_SAMPLE), "--model", "pow3r", "--out", str(out), "--max-frames", "3"]
+    # Random weights give meaningless pointmaps whose TSDF can hold no surface (an exit-2 error): no mesh here.
+    args = ["-q", "run", str(BUNDLED_SAMPLE), "--model", "pow3r", "--out", str(out), "--max-frames", "3", "--no-mesh"]
     if via_env:
         monkeypatch.setenv("POW3RMAP_CHECKPOINT", str(TINY))
     else:

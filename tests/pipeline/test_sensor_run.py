@@ -18,7 +18,8 @@ TUM = DATA / "tum_fr1_rpy_first30"
 ICL = DATA / "icl_nuim_livingroom1_clean_first100"
 needs_shared = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/data is not present (fresh clone)")
 
-OUTPUTS = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "map.npz", "summary.json", "config.yaml")
+OUTPUTS = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "mesh.ply", "surface.ply", "map.npz", "summary.json",
+           "config.yaml")
 
 
 def _run(tmp_path, *args):
@@ -223,7 +224,8 @@ def test_the_progress_bar_counts_map_points():
 
 def _without_timings(summary: dict) -> dict:
     """summary.json less what measures time (it differs run to run by nature)."""
-    timed = ("wall_s", "fps", "stage_ms", "keyframe_ms_median", "keyframe_ms_p95", "keyframe_ms_max", "solve_ms")
+    timed = ("wall_s", "fps", "stage_ms", "keyframe_ms_median", "keyframe_ms_p95", "keyframe_ms_max", "solve_ms",
+             "output_s")
     out = {k: v for k, v in summary.items() if k not in timed}
     if "backend" in out:
         out["backend"] = _without_timings(out["backend"])
