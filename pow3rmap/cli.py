@@ -150,6 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
     geo.add_argument("--align", choices=("sim3", "se3", "none"), default="sim3",
                      help="how the trajectories align the map: sim3 (the paper: rotation, translation, scale), "
                           "se3 (rigid: a metric map stays metric) or none (default sim3)")
+    geo.add_argument("--refine", action="store_true",
+                     help="after the trajectory alignment, refine it by rigid ICP of the map onto the reference "
+                          "(Tanks and Temples' protocol): scores the map apart from its trajectory's alignment error")
     geo.add_argument("--samples", type=int, default=200_000, metavar="N", help="points per cloud (200000)")
     geo.add_argument("--threshold", type=float, default=0.05, metavar="M", help="F-score threshold in m (0.05)")
     geo.add_argument("--seed", type=int, default=0, help="subsampling seed (0)")
@@ -325,6 +328,8 @@ def _cmd_eval_traj(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_geometry(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from .eval.geometry import (align_points, alignment_problem, evaluate_geometry, read_cloud, scale_uncertainty,
                                 write_cloud)
     from .eval.trajectory import ape
@@ -337,8 +342,14 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
     est, est_colours = read_cloud(args.est)
     ref, _ = read_cloud(args.ref)
     alignment = None
-    if args.est_traj is not None:
-        gt_traj, est_traj = read_trajectory(args.gt_traj), read_trajectory(args.est_traj)
+    traj_path = args.est_traj
+    if traj_path is not None and Path(traj_path).name == "keyframes.txt" and (Path(traj_path).parent / "trajectory.txt").is_file():
+        # A run's all-frame trajectory fixes the alignment far better than its few keyframes (on ICL, 111 poses
+        # against 4 moved the Sim(3) scale from 0.979 to 0.983), and its keyframe poses are among its lines.
+        traj_path = str(Path(traj_path).parent / "trajectory.txt")
+        log.info("aligning with %s, the run's all-frame trajectory beside %s", traj_path, args.est_traj)
+    if traj_path is not None:
+        gt_traj, est_traj = read_trajectory(args.gt_traj), read_trajectory(traj_path)
         alignment = ape(gt_traj, est_traj, align=args.align)
         problem = alignment_problem(gt_traj, est_traj, alignment) if args.align != "none" else ""
         if problem:  # asked for explicitly: computed, but not silently
@@ -347,6 +358,11 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
         if scale_problem:
             log.warning("%s", scale_problem)
         est = align_points(est, alignment)
+    refinement = None
+    if args.refine:
+        from .eval.geometry import refine_alignment
+
+        est, refinement = refine_alignment(est, ref)
     result = evaluate_geometry(est, ref, samples=args.samples, threshold=args.threshold, seed=args.seed,
                                est_path=args.est, ref_path=args.ref)
     if args.error_cloud:
@@ -364,6 +380,10 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
     if alignment is not None:
         d["alignment_scale"] = alignment.scale
         d["alignment"] = args.align
+        d["alignment_trajectory"] = traj_path
+    if refinement is not None:
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(refinement[:3, :3]) - 1) / 2, -1.0, 1.0))))
+        d["refine_rotation_deg"], d["refine_translation_m"] = angle, float(np.linalg.norm(refinement[:3, 3]))
     if args.json:
         print(json.dumps(d))
     else:
@@ -372,6 +392,9 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
             print(f"{key:>13s}  {d[key] * 100:.3f} cm")
         for key in ("precision", "recall", "fscore"):
             print(f"{key:>13s}  {d[key]:.4f}  (threshold {args.threshold * 100:.1f} cm)")
+        if refinement is not None:
+            print(f"ICP refinement moved the map by {d['refine_rotation_deg']:.2f} deg, "
+                  f"{d['refine_translation_m'] * 100:.2f} cm")
     return 0
 
 

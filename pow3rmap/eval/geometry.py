@@ -280,6 +280,33 @@ def build_reference(
     return np.concatenate(all_points), np.concatenate(all_colours)
 
 
+def refine_alignment(est: np.ndarray, ref: np.ndarray, voxel: float = 0.02,
+                     distances: tuple[float, ...] = (0.10, 0.03)) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid point-to-point ICP of ``est`` onto ``ref`` after the trajectory alignment (Tanks and Temples'
+    protocol: trajectory registration, then ICP refinement), so that the score measures the map rather than
+    how well its trajectory fixes the alignment.
+
+    Both clouds are voxel down-sampled (``voxel`` metres) for the ICP, which runs with Open3D's tensor
+    registration at each correspondence distance of ``distances`` in turn (coarse to fine).
+
+    Args:
+        est: (N, 3), ref: (M, 3) metres, already roughly aligned.
+
+    Returns:
+        ``est`` moved by the refinement (N, 3) float64 and the (4, 4) rigid transform applied.
+    """
+    import open3d as o3d
+
+    reg = o3d.t.pipelines.registration
+    cloud = lambda P: o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(P, np.float32))).voxel_down_sample(voxel)  # noqa: E731
+    src, dst = cloud(est), cloud(ref)
+    T = np.eye(4)
+    for d in distances:
+        T = reg.icp(src, dst, d, T, reg.TransformationEstimationPointToPoint()).transformation.numpy()
+    moved = np.asarray(est, np.float64) @ T[:3, :3].T + T[:3, 3]
+    return moved, T
+
+
 def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     """Read a point cloud file (PLY, PCD, ...) with ``o3d.t.io.read_point_cloud``.
 

@@ -126,3 +126,42 @@ def test_sim3_warns_when_the_trajectory_cannot_fix_the_scale(run_and_reference, 
                      str(est_traj), "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log")]) == 0
         err = capsys.readouterr().err
         assert ("fixes the map's scale only to about" in err and "--align se3" in err) == warned, err
+
+
+def test_refine_undoes_a_map_tilt_that_the_trajectory_alignment_keeps(run_and_reference, tmp_path, capsys):
+    # The map alone turned by 3° about its centroid (its trajectory left as it was: as when a trajectory's
+    # alignment is off by a few degrees, which the kitchen's is): the trajectory alignment keeps the tilt, and
+    # --refine's ICP finds it again (the reported rotation within 0.3° of 3°) and scores the map within 1 mm
+    # of the untilted one.
+    from scipy.spatial.transform import Rotation
+
+    from pow3rmap.eval.geometry import read_cloud, write_cloud
+
+    run, ref = run_and_reference
+    points, colours = read_cloud(run / "pointcloud.ply")
+    c = points.mean(axis=0)
+    R = Rotation.from_rotvec(np.deg2rad(3.0) * np.array([1.0, 0.0, 0.0])).as_matrix()
+    write_cloud(tmp_path / "tilted.ply", (points - c) @ R.T + c, colours)
+
+    def score(cloud, *extra):
+        capsys.readouterr()
+        assert main(["eval", "geometry", "--est", str(cloud), "--ref", str(ref), "--est-traj",
+                     str(run / "trajectory.txt"), "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log"), "--align", "se3",
+                     "--json", *extra]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    straight, tilted = score(run / "pointcloud.ply"), score(tmp_path / "tilted.ply")
+    refined, straight_refined = score(tmp_path / "tilted.ply", "--refine"), score(run / "pointcloud.ply", "--refine")
+    assert tilted["chamfer"] > straight["chamfer"] + 0.01
+    # Refined, the tilted map scores as the refined straight one (measured 0.35 cm both): ICP also takes out
+    # what the 5-pose trajectory alignment leaves (the straight map reads 1.06 cm without it).
+    assert abs(refined["chamfer"] - straight_refined["chamfer"]) < 0.001
+    assert refined["chamfer"] < straight["chamfer"]
+    assert refined["refine_rotation_deg"] == pytest.approx(3.0, abs=0.3)
+
+
+def test_a_runs_keyframes_txt_aligns_by_its_all_frame_trajectory(run_and_reference, capsys):
+    run, ref = run_and_reference
+    assert main(["eval", "geometry", "--est", str(run / "pointcloud.ply"), "--ref", str(ref), "--est-traj",
+                 str(run / "keyframes.txt"), "--gt-traj", str(BUNDLED_SAMPLE / "trajectory.log"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["alignment_trajectory"] == str(run / "trajectory.txt")
