@@ -27,45 +27,18 @@ import numpy as np
 
 from . import __version__
 from .config import Config
-from .errors import DatasetError, DepthError, ImageReadError, Pow3rmapError
+from .errors import DatasetError, DepthError, ImageReadError
+from .outputs import MESH_FILES, OUTPUT_FILES, OutputError, check_output_dir, existing_parent
 
 log = logging.getLogger(__name__)
 
-OUTPUT_FILES = ("trajectory.txt", "keyframes.txt", "pointcloud.ply", "map.npz", "summary.json", "config.yaml")
-MESH_FILES = ("mesh.ply", "surface.ply")
 MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
 NO_GT = "no ground truth"  # a frame the oracle passes over
-
-
-class OutputError(Pow3rmapError):
-    """The output folder cannot be used."""
 
 
 def bundled_sample() -> Path:
     """Path of the small sequence shipped with pow3rmap (ICL-NUIM livingroom1, 40 frames)."""
     return Path(str(resources.files("pow3rmap") / "data" / "sample_icl_livingroom1"))
-
-
-def check_output_dir(out: Path, overwrite: bool) -> None:
-    """Refuse an output path that is a file, not writable, or holds a previous run (unless overwrite)."""
-    if out.exists() and not out.is_dir():
-        raise OutputError("the output path exists and is not a folder", out)
-    if out.is_dir():
-        previous = [name for name in OUTPUT_FILES + MESH_FILES if (out / name).exists()]
-        if previous and not overwrite:
-            raise OutputError(f"holds a previous run ({', '.join(previous)}); pass --overwrite to replace it", out)
-    parent = out if out.is_dir() else _existing_parent(out)
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputError("the output folder is not writable", parent)
-
-
-def _existing_parent(path: Path) -> Path:
-    path = path.absolute()
-    while not path.exists():
-        path = path.parent
-    if not path.is_dir():
-        raise OutputError("a parent of the output path is a file", path)
-    return path
 
 
 def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool = False,
@@ -336,7 +309,7 @@ def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, 
     cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
     if mesh is not None:
         target = Path(mesh)
-        _existing_parent(target.parent)
+        existing_parent(target.parent)
         device = resolve_device(cfg.runtime.device)
         threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
         faces, _ = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
@@ -344,7 +317,7 @@ def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, 
         if pcd is None:
             return 0
     target = Path(pcd) if pcd is not None else run / "pointcloud.ply"
-    _existing_parent(target.parent)
+    existing_parent(target.parent)
     n = export_point_cloud(snapshot, target,
                            cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
                            cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max)

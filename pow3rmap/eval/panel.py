@@ -422,7 +422,7 @@ def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = F
     `jobs` (sharing `gpus`, CUDA device ids, one per running sequence); the rows and tables are the same
     either way. `align` overrides every sequence's Chamfer alignment (the panel's ``align`` keys).
     """
-    from ..runner import check_output_dir
+    from ..outputs import check_output_dir
 
     name, sequences = load_panel(panel, root=root, only=only, align_override=align)
     out = Path(out).resolve()
