@@ -47,8 +47,9 @@ from ..geometry.camera import pixel_rays
 from ..geometry.lie import Sim3
 from ..geometry.pose_agreement import disagreement_px
 from ..mapping.keyframes import Keyframe, KeyframeMap
-from ..models.base import Pointmap
+from ..types import Pointmap
 from ..timing import StageTimer
+from ..tracking.protocols import PairSource
 from .confidence_map import ConfidenceMap
 from .edges import MatchWeights, grid_pixels, match_direction
 from .graph import CONSECUTIVE, LOOP, RELOC, DirectedEdge, Edge, FactorGraph, component_roots, gauge_keyframes
@@ -56,9 +57,6 @@ from .solver import KeyframeData, median_pixel_error, solve_graph
 
 log = logging.getLogger(__name__)
 
-SENSOR_PIXEL_STRIDE = 4  # backend.pixel_stride when null, for the sensor front end (see BackendConfig)
-SENSOR_CORRESPONDENCES = 1024  # backend.max_correspondences when null (see BackendConfig)
-TWO_VIEW_CORRESPONDENCES = 8192
 POSE_CHECK_STRIDE = 16  # a relative pose is compared with the current poses on every 16th pixel (~770 points)
 
 
@@ -119,7 +117,7 @@ class _Candidate:
 class Backend:
     """Factor graph, retrieval database and the global solve, behind one small interface."""
 
-    def __init__(self, cfg: Config, frontend, keyframes: KeyframeMap, retrieval, device: torch.device):
+    def __init__(self, cfg: Config, frontend: PairSource, keyframes: KeyframeMap, retrieval, device: torch.device):
         self.cfg = cfg
         self.frontend = frontend
         self.map = keyframes
@@ -134,15 +132,15 @@ class Backend:
         self.weights = MatchWeights(phi, cfg.backend.q_min)
         policy = cfg.backend.solve
         if policy == "auto":
-            policy = "on_loop" if frontend.name == "icp" else "every_keyframe"
+            policy = frontend.solve_policy
         self._solve_every_keyframe = policy == "every_keyframe"
         scale = cfg.backend.scale
         self._fix_scale = frontend.metric_depth if scale == "auto" else scale == "fixed"
         stride = cfg.backend.pixel_stride
-        self._pixel_stride = stride if stride is not None else (SENSOR_PIXEL_STRIDE if frontend.name == "icp" else 1)
+        self._pixel_stride = stride if stride is not None else frontend.pixel_stride
         budget = cfg.backend.max_correspondences
         if budget is None:
-            budget = SENSOR_CORRESPONDENCES if frontend.name == "icp" else TWO_VIEW_CORRESPONDENCES
+            budget = frontend.correspondences
         self._budget = budget or None  # 0: every correspondence
         self._features: dict[int, object] = {}
         self._adjacent: dict[int, set[int]] = {}  # every edge's keyframes (solve windows, redundancy)

@@ -10,33 +10,16 @@ gate and both keyframes have a point there; the match fraction is the share of j
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import torch
 
 from ..config import MatchingConfig
+from ..types import PairPass
 from ..tracking.matching import match_projective
 from .confidence_map import ConfidenceMap
 from .graph import DirectedEdge
 
 Tensor = torch.Tensor
-
-
-@dataclass(frozen=True)
-class PairPass:
-    """What one pass over keyframes (i, j) says about the direction i ← j.
-
-    Attributes:
-        X_ii: (H, W, 3) keyframe i's pointmap in camera i; C_ii (H, W) its confidence.
-        X_ji: (H, W, 3) keyframe j's pointmap in camera i; C_ji (H, W) its confidence.
-    """
-
-    X_ii: Tensor
-    C_ii: Tensor
-    X_ji: Tensor
-    C_ji: Tensor
-    K: Tensor | None = None  # set when X_ii lies exactly on its pixel rays (sensor depth): see project_match
-    pixels: Tensor | None = None  # (M,) when X_ji and C_ji hold only these pixels of j (flat v·W + u): (M, 3), (M,)
 
 
 class MatchWeights:

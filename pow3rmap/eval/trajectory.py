@@ -28,6 +28,7 @@ from typing import Literal
 import numpy as np
 
 from pow3rmap.errors import TrajectoryError
+from pow3rmap.geometry.umeyama import umeyama
 from pow3rmap.io.trajectory import Trajectory
 
 AlignMode = Literal["sim3", "se3", "none"]
@@ -35,7 +36,6 @@ ALIGN_MODES: tuple[str, ...] = ("sim3", "se3", "none")
 
 # Relative threshold on the second singular value of the cross-covariance: below it the matched
 # positions lie on a line (or a point) and the rotation about that line is undetermined.
-_COLLINEAR_RTOL = 1e-12
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,49 +152,6 @@ def _describe(traj: Trajectory, path: str | Path | None) -> str:
     if len(traj) == 0:
         return f"{name}has no poses"
     return f"{name}spans [{traj.stamps.min():.6f}, {traj.stamps.max():.6f}] s ({len(traj)} poses)"
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """Least-squares similarity (Umeyama 1991) with ``dst ≈ s · R @ src + t``.
-
-    Args:
-        src, dst: (N, 3) corresponding points.
-        with_scale: estimate s; otherwise s = 1 (rigid alignment).
-
-    Returns:
-        R (3, 3) proper rotation (det +1; a best-fit reflection is turned into the closest
-        rotation by flipping the smallest singular direction, eq. 43), t (3,), s.
-
-    Raises:
-        TrajectoryError: fewer than 3 points, or the points are identical or collinear, so the
-        rotation is not determined.
-    """
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    if src.ndim != 2 or src.shape[1] != 3 or src.shape != dst.shape:
-        raise ValueError(f"src and dst must both have shape (N, 3), got {src.shape} and {dst.shape}")
-    n = src.shape[0]
-    if n < 3:
-        raise TrajectoryError(f"Umeyama alignment needs at least 3 matched poses, got {n}")
-    mean_src, mean_dst = src.mean(axis=0), dst.mean(axis=0)
-    src_c, dst_c = src - mean_src, dst - mean_dst
-    var_src = np.sum(src_c**2) / n
-    cov = dst_c.T @ src_c / n  # Σ_i (dst_i − μ_dst)(src_i − μ_src)ᵀ / n, eq. 38
-    U, d, Vt = np.linalg.svd(cov)
-    # evo refuses when fewer than 2 singular values exceed machine epsilon; we also refuse
-    # (relative test) when the points are collinear up to rounding, for any overall scale.
-    if np.count_nonzero(d > np.finfo(np.float64).eps) < 2 or d[1] <= _COLLINEAR_RTOL * d[0]:
-        raise TrajectoryError(
-            f"cannot align trajectories: the {n} matched positions are identical or collinear, "
-            "so the alignment rotation is undetermined"
-        )
-    S = np.ones(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2] = -1.0
-    R = (U * S) @ Vt
-    s = float(np.dot(d, S) / var_src) if with_scale else 1.0
-    t = mean_dst - s * (R @ mean_src)
-    return R, t, s
 
 
 def ape(

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import Frame
-from ..models.base import Pointmap
+from ..types import Pointmap
 
 
 @dataclass

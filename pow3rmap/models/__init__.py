@@ -6,7 +6,8 @@ import torch
 
 from ..config import Config
 from ..errors import ConfigError
-from .base import Pointmap, Predictor
+from ..types import Pointmap
+from .base import Predictor
 
 
 def make_predictor(cfg: Config, device: torch.device) -> Predictor:

@@ -19,14 +19,15 @@ from ..config import OracleConfig
 from ..errors import DatasetError
 from ..frames import Frame
 from ..geometry.camera import backproject_depth
-from .base import PairPrediction, Pointmap
+from ..types import PairPrediction, Pointmap
 
 
 class OraclePredictor:
     """Exact (optionally perturbed) pointmaps from sensor depth and ground-truth poses."""
 
     name = "oracle"
-    tracking = "sim3"
+    two_view = True  # runs two-view passes: Sim(3) tracking of matched pointmaps (paper Sec. III-C)
+    needs_ground_truth = True  # every pass is built from the GT poses
 
     def __init__(self, cfg: OracleConfig, device: torch.device):
         self.cfg = cfg

@@ -22,7 +22,7 @@ from ..config import ModelConfig
 from ..device import is_cuda
 from ..errors import ConfigError
 from ..frames import Frame
-from .base import PairPrediction, Pointmap
+from ..types import PairPrediction, Pointmap
 from .pow3r import Pow3R, make_priors
 
 CHECKPOINT_NAME = "Pow3R_ViTLarge_BaseDecoder_512_linear.pth"
@@ -47,10 +47,11 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
 
 
 class Pow3rPredictor:
-    """Pow3R two-view passes for the pipeline (``tracking == "sim3"``)."""
+    """Pow3R two-view passes for the pipeline (``two_view`` True)."""
 
     name = "pow3r"
-    tracking = "sim3"
+    two_view = True  # runs two-view passes: Sim(3) tracking of matched pointmaps (paper Sec. III-C)
+    needs_ground_truth = False
 
     def __init__(self, model: Pow3R, cfg: ModelConfig, device: torch.device):
         self.model = model.to(device).eval()

@@ -9,14 +9,15 @@ import torch
 
 from ..frames import Frame
 from ..geometry.camera import backproject_depth
-from .base import Pointmap
+from ..types import Pointmap
 
 
 class SensorPredictor:
     """Back-projects sensor depth; confidence is 1 where the depth is valid, 0 elsewhere."""
 
     name = "sensor"
-    tracking = "icp"
+    two_view = False  # sensor depth only: tracked by ICP
+    needs_ground_truth = False
 
     def __init__(self, device: torch.device, depth_max: float):
         self.device = device

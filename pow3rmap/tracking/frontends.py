@@ -9,24 +9,22 @@ Both expose the same small interface, so the pipeline does not know which it dri
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
-from typing import Any
-
 import numpy as np
 import torch
 
-from ..backend.edges import PairPass
 from ..config import Config
 from ..device import open3d_device
-from ..eval.trajectory import umeyama
+from ..geometry.umeyama import umeyama
 from ..errors import TrajectoryError
 from ..frames import Frame
+from ..types import PairPass, Pointmap, Track
 from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
 from ..mapping.keyframes import Keyframe
-from ..models.base import Pointmap, Predictor
+from ..models.base import Predictor
 from ..retrieval.relative_pose import relative_pose
 from .icp import ProjectiveIcp
 from .pointmap_tracker import PointmapTracker
+from .protocols import FrontEnd
 from .sensor_tracking import SensorFrame, SensorTracker
 
 
@@ -37,32 +35,17 @@ RELATIVE_POSE_POINTS = 20000
 PYRAMID_CACHE = 8
 
 
-@dataclass(frozen=True)
-class Track:
-    """Outcome of tracking a frame against its keyframe.
-
-    Attributes:
-        T_kf: (4, 4) float64 pose of the frame in the keyframe camera (Sim(3) as a matrix).
-        ok: False when the frame is lost.
-        reason: why it is lost.
-        score: the keyframe criterion's value (ICP inlier fraction, or ω_k), 0..1.
-        detail: front-end specific data needed to update the keyframe.
-    """
-
-    T_kf: np.ndarray
-    ok: bool
-    reason: str
-    score: float
-    detail: Any = None
-
-
 class IcpFrontEnd:
     """Sensor depth tracked by coarse-to-fine point-to-plane ICP against the keyframe's depth."""
 
-    name = "icp"
+    # Capabilities (see `pow3rmap.tracking.protocols`).
+    two_view = False
     learned_confidence = False  # C is a valid-depth indicator: the backend weights matches by q ≡ 1
     metric_depth = True  # sensor depth: the backend holds every keyframe's scale at 1 (backend.scale auto)
     needs_initial_pose = True  # keyframe pairs are matched from a relative pose (no two-view pass)
+    solve_policy = "on_loop"  # consecutive edges already hold the ICP estimates: a solve would only re-fit them
+    pixel_stride = 4  # CPU users would otherwise wait seconds per loop closure; 12k correspondences remain
+    correspondences = 1024  # per edge direction (7 DoF each)
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):
         self.cfg = cfg
@@ -181,10 +164,14 @@ class IcpFrontEnd:
 class PointmapFrontEnd:
     """Two-view passes, the scale site, projective matching and Sim(3) tracking (paper Sec. III-B–D)."""
 
-    name = "pointmap"
+    # Capabilities (see `pow3rmap.tracking.protocols`).
+    two_view = True
     learned_confidence = True  # the backend's Q = φ(√(C·C)) of Eq. 7
     metric_depth = False  # predictions up to a scale per pass: the backend optimises Sim(3) (the paper)
     needs_initial_pose = False  # a two-view pass relates any two keyframes by itself
+    solve_policy = "every_keyframe"  # the paper
+    pixel_stride = 1  # every pixel (the paper)
+    correspondences = 8192  # per edge direction: per-pixel network noise wants more averaging than sensor depth
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):
         self.cfg = cfg
@@ -242,7 +229,7 @@ class PointmapFrontEnd:
     def track(self, prediction, keyframe: Keyframe, T_kf_init: np.ndarray, T_kf_prev: np.ndarray) -> Track:
         """Sim(3) tracking from ``T_kf_init`` (the Gauss-Newton solve converges from far; ``T_kf_prev`` unused)."""
         r = self.tracker.track(prediction, keyframe, T_kf_init)
-        return Track(r.T_kf, r.ok, r.reason, r.omega, detail=r)
+        return Track(r.T_kf, r.ok, r.reason, r.omega, r.X_kk, r.C_kk)
 
     def is_new_keyframe(self, track: Track) -> bool:
         return track.score < self.cfg.keyframes.omega_threshold
@@ -250,7 +237,7 @@ class PointmapFrontEnd:
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """Eq. 2: per pixel, the keyframe keeps the most confident prediction it has received."""
         pm = keyframe.pointmap
-        X, C = fuse_most_confident(pm.X, pm.C, track.detail.X_kk, track.detail.C_kk)
+        X, C = fuse_most_confident(pm.X, pm.C, track.X_kk, track.C_kk)
         keyframe.pointmap = Pointmap(X=X, C=C, rgb=pm.rgb)
 
     def keyframe_features(self):
@@ -283,8 +270,8 @@ class PointmapFrontEnd:
         return torch.from_numpy(frame.rgb).to(device)
 
 
-def make_frontend(cfg: Config, device: torch.device, predictor: Predictor):
-    """The front end that pairs with the predictor's ``tracking`` kind."""
-    if predictor.tracking == "icp":
-        return IcpFrontEnd(cfg, device, predictor)
-    return PointmapFrontEnd(cfg, device, predictor)
+def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> FrontEnd:
+    """The front end for the predictor: two-view tracking when it runs two-view passes, else ICP."""
+    if predictor.two_view:
+        return PointmapFrontEnd(cfg, device, predictor)
+    return IcpFrontEnd(cfg, device, predictor)

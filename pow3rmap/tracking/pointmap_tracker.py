@@ -20,7 +20,7 @@ from ..device import is_cuda
 from ..geometry.camera import ray_constrain
 from ..geometry.lie import Sim3
 from ..mapping.keyframes import Keyframe
-from ..models.base import PairPrediction
+from ..types import PairPrediction
 from .matching import match_projective
 from .sim3_solver import solve_frame_to_keyframe
 

@@ -24,7 +24,7 @@ from pow3rmap.geometry.lie import Sim3
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import read_tum
 from pow3rmap.mapping.keyframes import Keyframe
-from pow3rmap.models.base import Pointmap
+from pow3rmap.types import Pointmap
 from pow3rmap.pipeline import LOST, RELOCALISED, Pipeline
 from pow3rmap.testing import REPO, SHARED_DATA
 

@@ -3,7 +3,8 @@
 import numpy as np
 import torch
 
-from pow3rmap.backend.edges import MatchWeights, PairPass, match_direction
+from pow3rmap.backend.edges import MatchWeights, match_direction
+from pow3rmap.types import PairPass
 from pow3rmap.config import MatchingConfig
 from pow3rmap.geometry.camera import backproject_depth
 from pow3rmap.io.datasets import open_sequence

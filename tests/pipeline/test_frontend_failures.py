@@ -11,7 +11,7 @@ import torch
 from pow3rmap.config import load_config
 from pow3rmap.frames import Frame
 from pow3rmap.io.datasets import open_sequence
-from pow3rmap.models.base import PairPrediction
+from pow3rmap.types import PairPrediction
 from pow3rmap.models.oracle import OraclePredictor
 from pow3rmap.pipeline import LOST, TRACKED, Pipeline
 from pow3rmap.testing import BUNDLED_SAMPLE
