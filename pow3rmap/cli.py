@@ -263,23 +263,37 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .runner import run_command
+    from .runner import run_sequence
 
     cfg = _resolve_config(args)
-    return run_command(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite,
-                       record=args.record)
+    report = run_sequence(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite,
+                          record=args.record)
+    s = report.summary
+    print(f"pow3rmap: {s['frames']} frames, {s['keyframes']} keyframes, {s['lost_frames']} lost, "
+          f"{s['fps']:.1f} FPS; outputs in {report.out_dir}")
+    if report.mesh_error is not None:
+        raise report.mesh_error  # one line, exit 2; every other output is in place
+    return 130 if report.interrupted else 0
 
 
 def _cmd_fit_codebook(args: argparse.Namespace) -> int:
-    from .retrieval.fit import fit_codebook_command
+    from .retrieval.fit import fit_codebook_file
 
-    return fit_codebook_command(args, _resolve_config(args))
+    codebook = fit_codebook_file(_resolve_config(args), args.seq, args.out, args.features, args.size,
+                                 args.max_features, args.pca_dim, args.seed)
+    p = codebook.provenance
+    print(f"pow3rmap: {codebook.kind} codebook of {codebook.size} words ({codebook.dim} -> {codebook.out_dim} "
+          f"dims) from {p['descriptors']} descriptors of {p['frames']} frames written to {args.out}")
+    return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .runner import export_command
+    from .runner import export_run
 
-    return export_command(args.run_dir, args.pcd, args.conf_threshold, args.voxel, args.mesh)
+    for e in export_run(args.run_dir, args.pcd, args.conf_threshold, args.voxel, args.mesh):
+        what = f"mesh of {e.count} faces" if e.kind == "mesh" else f"{e.count} points"
+        print(f"pow3rmap: {what} from {e.entries} map entries written to {e.path}")
+    return 0
 
 
 def _cmd_eval_panel(args: argparse.Namespace) -> int:

@@ -9,7 +9,9 @@
                on a lost frame: relocalisation against the keyframe database
 
 One process; the backend may run its solves on one background thread (``backend.mode: thread``).
-The pipeline holds no global state and is driven by `run` or by a caller feeding frames one at a time.
+The pipeline holds no global state. `Pipeline.run` is the loop (the runner, the evaluation panel's runs
+and library users all use it): it applies the skip policy (`Pipeline.process`) and calls `step` per
+frame; a caller may also feed frames to `step` one at a time.
 
 Every frame's pose is stored relative to a keyframe (`StepResult.reference`, ``T_ref``), so backend
 corrections and loop closures move all frames: `Pipeline.poses` recomposes them.
@@ -19,13 +21,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
+from typing import Callable, Protocol
 
 import numpy as np
 import torch
 
 from .backend.backend import Backend
 from .config import Config
+from .errors import DatasetError, DepthError, ImageReadError
 from .frames import Frame
 from .mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
 from .models import Predictor, make_predictor
@@ -41,6 +44,24 @@ INIT = "init"  # the first keyframe, at the origin
 TRACKED = "tracked"
 LOST = "lost"  # tracking failed; the pose is the motion prior's prediction
 RELOCALISED = "relocalised"  # lost, then placed against the map by retrieval; a new keyframe
+# A frame the skip policy passed over (not in `Pipeline.results`).
+SKIPPED = "skipped"  # unreadable, or too little valid depth
+NO_GT = "no ground truth"  # the predictor needs a ground-truth pose and the frame has none
+
+MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
+
+
+class FrameSource(Protocol):
+    """What `Pipeline.run` reads: a `pow3rmap.io.datasets.Sequence`, or a list of `Frame`.
+
+    Indexing reads frame ``position`` (it may raise `ImageReadError` or `DepthError`: the frame is skipped).
+    A source may have ``gt_poses`` ((N, 4, 4), NaN where there is none) so that frames without a pose are
+    passed over unread.
+    """
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, position: int) -> Frame: ...
 
 
 @dataclass(frozen=True)
@@ -85,6 +106,43 @@ class StepResult:
         return None
 
 
+@dataclass(frozen=True)
+class FrameOutcome:
+    """What `Pipeline.run` reports for each frame of its source, processed or passed over.
+
+    Attributes:
+        position: the frame's position in the source.
+        status: the step's status, or ``skipped`` / ``no ground truth`` for a frame not processed.
+        result: the `StepResult` (None when not processed).
+        frame: the frame as read (None when not processed).
+        new_keyframe: the keyframe this frame started, or None.
+    """
+
+    position: int
+    status: str
+    result: StepResult | None = None
+    frame: Frame | None = None
+    new_keyframe: Keyframe | None = None
+
+
+def check_ground_truth(frames, predictor: Predictor) -> int:
+    """How many frames a predictor that needs ground truth (the oracle) must pass over (one warning), or an
+    error before anything runs when the GT covers none of them; 0 for other predictors."""
+    if not predictor.needs_ground_truth:
+        return 0
+    gt = getattr(frames, "gt_poses", None)
+    missing = len(frames) if gt is None else int(
+        np.count_nonzero(~np.isfinite(gt.reshape(len(frames), -1)).all(axis=1)))
+    if missing == len(frames):
+        what = "has no ground truth" if gt is None else "has a ground-truth pose for none of its frames"
+        raise DatasetError(f"--model {predictor.name} needs ground-truth poses, and the sequence {what} "
+                           f"({len(frames)} frames)", getattr(frames, "gt_path", None) or getattr(frames, "path", None))
+    if missing:
+        log.warning("%d of %d frames have no ground-truth pose (outside its span, or in a gap); the %s "
+                    "skips them (summary.json: frames_without_gt)", missing, len(frames), predictor.name)
+    return missing
+
+
 class Pipeline:
     """Pow3R-SLAM's per-frame loop, for any predictor (the front end is chosen by its ``tracking``)."""
 
@@ -98,6 +156,8 @@ class Pipeline:
         self.timer = StageTimer()
         self.lost_frames = 0
         self.relocalisations = 0
+        self.skipped_frames = 0  # the skip policy's counts (`process`)
+        self.frames_without_gt = 0
         self.map_points = 0  # keyframe and map-only pixels above map.conf_threshold (before voxel down-sampling)
         self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
         self._consecutive_lost = 0
@@ -111,53 +171,62 @@ class Pipeline:
     # -- the paper's Fig. 2, one frame ---------------------------------------------------------
 
     def step(self, frame: Frame) -> StepResult:
-        """Process one frame and return its pose and status."""
-        if not self.map:
-            self._add_keyframe(frame, np.eye(4))
-            return self._record(StepResult(frame.index, frame.timestamp, np.eye(4), INIT, True))
-        keyframe = self.map.latest
-        reference = len(self.map) - 1
-        if self.hybrid is not None:
-            if self.hybrid.due(len(self.results)):
-                result = self._icp_frame(frame, keyframe, reference)
-                if result is not None:
-                    return result
-            self.hybrid_counts["network_frames"] += 1
-        with self.timer("predict"):
-            prediction = self.frontend.predict(frame, keyframe)
-        with self.timer("scale"):
-            prediction = self.frontend.scale(prediction, frame)
-        with self.timer("track"):
-            track = self._track(prediction, keyframe)
-        if not track.ok:
-            return self._record(self._lost(frame, keyframe, track.reason, track.score, prediction))
-        self._consecutive_lost = 0
-        T_WC = self._keyframe_pose(reference) @ track.T_kf
-        with self.timer("decide"):
-            new_keyframe = self.frontend.is_new_keyframe(track)
-        if new_keyframe:
-            self._add_keyframe(frame, T_WC, prediction)
-            return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, True, track.score,
-                                           reference=len(self.map) - 1, tracked_against=reference,
-                                           T_tracked=track.T_kf.copy()))
-        with self.timer("map"):
-            self.frontend.update_keyframe(keyframe, track)
-            self._T_kf_prev = track.T_kf
-            self._maybe_add_map_only(frame, prediction, track)
-        return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, False, track.score,
-                                       reference=reference, T_ref=track.T_kf.copy(), tracked_against=reference,
-                                       T_tracked=track.T_kf.copy()))
+        """Process one frame and return its pose and status (predict → … → map, then the backend)."""
+        result, added = self._front_end_step(frame)
+        if added is not None and self.backend is not None:
+            with self.timer("backend"):
+                self.backend.add_keyframe(*added)
+        self.results.append(result)
+        return result
 
-    def run(self, frames: Iterable[Frame], on_step: Callable[[StepResult], None] | None = None) -> list[StepResult]:
-        """Feed every frame to `step`; ``on_step`` sees each result (progress bars, viewers)."""
+    def run(self, frames: FrameSource, on_step: Callable[[FrameOutcome], None] | None = None) -> list[StepResult]:
+        """The loop: every frame of ``frames`` through the skip policy (`process`) and `step`, then `finish`.
+
+        ``frames`` is a `pow3rmap.io.datasets.Sequence` or any list of `Frame` (``len`` and indexing; a read
+        error raised by indexing skips that frame). ``on_step`` sees every frame's `FrameOutcome` (progress
+        bars, viewers). An exception, Ctrl-C included, stops the loop after `finish`: what was processed is
+        kept in `results`.
+        """
         try:
-            for frame in frames:
-                res = self.step(frame)
+            for position in range(len(frames)):
+                outcome = self.process(frames, position)
                 if on_step is not None:
-                    on_step(res)
+                    on_step(outcome)
         finally:
             self.finish()
         return self.results
+
+    def process(self, frames: FrameSource, position: int) -> FrameOutcome:
+        """Read frame ``position`` and `step` it, unless the skip policy passes over it.
+
+        One broken frame (unreadable image, depth that is invalid or nearly empty) does not end a run: it is
+        skipped with a warning and counted (``skipped_frames``). A predictor that needs ground truth (the
+        oracle) passes over frames without a GT pose (``frames_without_gt``; `check_ground_truth` warned
+        once).
+        """
+        if self.predictor.needs_ground_truth:
+            gt = getattr(frames, "gt_poses", None)
+            if gt is not None and not np.isfinite(gt[position]).all():
+                self.frames_without_gt += 1
+                return FrameOutcome(position, NO_GT)
+        try:
+            frame = frames[position]
+        except (ImageReadError, DepthError) as exc:
+            log.warning("skipping frame %d: %s", position, exc)
+            self.skipped_frames += 1
+            return FrameOutcome(position, SKIPPED)
+        if self.predictor.needs_ground_truth and frame.pose_gt is None:
+            self.frames_without_gt += 1
+            return FrameOutcome(position, NO_GT)
+        if np.count_nonzero(frame.depth) < MIN_VALID_DEPTH_PIXELS:
+            log.warning("skipping frame %d (%s): fewer than %d pixels with valid depth",
+                        frame.index, frame.name, MIN_VALID_DEPTH_PIXELS)
+            self.skipped_frames += 1
+            return FrameOutcome(position, SKIPPED)
+        keyframes_before = len(self.map)
+        result = self.step(frame)
+        new = self.map.keyframes[keyframes_before:]
+        return FrameOutcome(position, result.status, result, frame, new[-1] if new else None)
 
     def finish(self) -> None:
         """Let a background solve finish (poses are final afterwards). Safe to call more than once."""
@@ -178,10 +247,49 @@ class Pipeline:
             out["backend"] = self.backend.summary()
         return out
 
+    # -- the stages before the backend -----------------------------------------------------------
+
+    def _front_end_step(self, frame: Frame) -> tuple[StepResult, tuple | None]:
+        """predict → scale → track → decide → map for one frame: its result, and the arguments of
+        `Backend.add_keyframe` when it added a keyframe (else None)."""
+        if not self.map:
+            k = self._add_keyframe(frame, np.eye(4))
+            return StepResult(frame.index, frame.timestamp, np.eye(4), INIT, True), (k, None, True)
+        keyframe = self.map.latest
+        reference = len(self.map) - 1
+        if self.hybrid is not None:
+            if self.hybrid.due(len(self.results)):
+                result = self._icp_frame(frame, reference)
+                if result is not None:
+                    return result, None
+            self.hybrid_counts["network_frames"] += 1
+        with self.timer("predict"):
+            prediction = self.frontend.predict(frame, keyframe)
+        with self.timer("scale"):
+            prediction = self.frontend.scale(prediction, frame)
+        with self.timer("track"):
+            track = self._track(prediction, keyframe)
+        if not track.ok:
+            return self._lost(frame, track.reason, track.score, prediction)
+        self._consecutive_lost = 0
+        T_WC = self._keyframe_pose(reference) @ track.T_kf
+        with self.timer("decide"):
+            new_keyframe = self.frontend.is_new_keyframe(track)
+        if new_keyframe:
+            k = self._add_keyframe(frame, T_WC, prediction)
+            return (StepResult(frame.index, frame.timestamp, T_WC, TRACKED, True, track.score, reference=k,
+                               tracked_against=reference, T_tracked=track.T_kf.copy()), (k, None, True))
+        with self.timer("map"):
+            self.frontend.update_keyframe(keyframe, track)
+            self._T_kf_prev = track.T_kf
+            self._maybe_add_map_only(frame, prediction, track)
+        return self._tracked(frame, T_WC, track.score, reference, track.T_kf), None
+
     # -- helpers --------------------------------------------------------------------------------
 
-    def _icp_frame(self, frame: Frame, keyframe: Keyframe, reference: int) -> StepResult | None:
+    def _icp_frame(self, frame: Frame, reference: int) -> StepResult | None:
         """A hybrid ICP frame: tracked without the network, or None (fall back to a pass) when refused."""
+        keyframe = self.map.keyframes[reference]
         with self.timer("icp"):
             r = self.hybrid.track(frame, keyframe, self._initial_T_kf_f(keyframe))
         if not r.ok:
@@ -192,10 +300,14 @@ class Pipeline:
         self._consecutive_lost = 0
         self._T_kf_prev = r.T_target_source
         T_WC = self._keyframe_pose(reference) @ r.T_target_source
-        return self._record(StepResult(frame.index, frame.timestamp, T_WC, TRACKED, False, r.inlier_fraction,
-                                       reference=reference, T_ref=r.T_target_source.copy(),
-                                       tracked_against=reference, T_tracked=r.T_target_source.copy(),
-                                       by_icp=True))
+        return self._tracked(frame, T_WC, r.inlier_fraction, reference, r.T_target_source, by_icp=True)
+
+    @staticmethod
+    def _tracked(frame: Frame, T_WC: np.ndarray, score: float, reference: int, T_kf: np.ndarray,
+                 by_icp: bool = False) -> StepResult:
+        """The result of a frame tracked against keyframe ``reference`` that did not become a keyframe."""
+        return StepResult(frame.index, frame.timestamp, T_WC, TRACKED, False, score, reference=reference,
+                          T_ref=T_kf.copy(), tracked_against=reference, T_tracked=T_kf.copy(), by_icp=by_icp)
 
     def _track(self, prediction, keyframe: Keyframe):
         """Track from the motion prior; the front end may also try the last frame's pose (ICP converges only
@@ -236,18 +348,16 @@ class Pipeline:
             return np.linalg.inv(r1.T_tracked) @ predicted
         return self._T_kf_prev
 
-    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None, tracked: bool = True) -> None:
-        """Make ``frame`` the current keyframe (from its tracking pass, a fresh single-view pass, an accepted
-        relocalisation, or a guess after a loss: ``tracked`` False) and hand it to the backend."""
+    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> int:
+        """Make ``frame`` the current keyframe (from its tracking pass, a fresh single-view pass, or an
+        accepted relocalisation); returns its index, which the caller hands to the backend."""
         with self.timer("map"):
             pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
             k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame,
                                       self.frontend.keyframe_features()))
             self.map_points += self._confident_points(pointmap)
         self._T_kf_prev = np.eye(4)
-        if self.backend is not None:
-            with self.timer("backend"):
-                self.backend.add_keyframe(k, reloc, tracked)
+        return k
 
     def _maybe_add_map_only(self, frame: Frame, prediction, track) -> None:
         """Keep a map-only keyframe (paper III-F): it densifies the map and never touches the estimator."""
@@ -262,9 +372,10 @@ class Pipeline:
                                                      frame.timestamp, frame.K.copy(), pointmap))
             self.map_points += self._confident_points(pointmap)
 
-    def _lost(self, frame: Frame, keyframe: Keyframe, reason: str, score: float, prediction=None) -> StepResult:
+    def _lost(self, frame: Frame, reason: str, score: float, prediction=None) -> tuple[StepResult, tuple | None]:
         """A lost frame: relocalised (a new keyframe built from its ``prediction``: the sensor front end's
-        pyramid and SIFT are reused), re-anchored after too many in a row, or kept at the last tracked pose."""
+        pyramid and SIFT are reused), re-anchored after too many in a row (a keyframe at a guessed pose, which
+        the backend gets without a consecutive edge), or kept at the last tracked pose."""
         self.lost_frames += 1
         self._consecutive_lost += 1
         self.frontend.on_lost()
@@ -277,25 +388,19 @@ class Pipeline:
             with self.timer("reloc"):
                 reloc = self.backend.relocalise(frame, self.frontend.frame_features(prediction))
             if reloc is not None:
-                # Continue from the relocalised pose, not the stale pre-loss one (spec §14 item 4).
+                # Continue from the relocalised pose, not the stale pre-loss one (docs/backend.md).
                 self.relocalisations += 1
                 log.info("frame %d: relocalised against keyframe %d", frame.index, reloc.edges[0].i)
-                self._add_keyframe(frame, reloc.T_WC, prediction, reloc=reloc)
+                k = self._add_keyframe(frame, reloc.T_WC, prediction, reloc=reloc)
                 self._consecutive_lost = 0
-                return StepResult(frame.index, frame.timestamp, reloc.T_WC, RELOCALISED, True, score, reason,
-                                  reference=len(self.map) - 1)
-        reinit = self._consecutive_lost >= self.cfg.keyframes.reinit_after_lost
-        if reinit:
+                return (StepResult(frame.index, frame.timestamp, reloc.T_WC, RELOCALISED, True, score, reason,
+                                   reference=k), (k, reloc, True))
+        if self._consecutive_lost >= self.cfg.keyframes.reinit_after_lost:
             # Re-anchor tracking on this frame so that the run continues (drift is accepted).
             log.warning("frame %d: %d frames lost in a row, new keyframe at the last pose",
                         frame.index, self._consecutive_lost)
-            self._add_keyframe(frame, T_WC, tracked=False)
+            k = self._add_keyframe(frame, T_WC)
             self._consecutive_lost = 0
-            return StepResult(frame.index, frame.timestamp, T_WC, LOST, True, score, reason,
-                              reference=len(self.map) - 1)
-        return StepResult(frame.index, frame.timestamp, T_WC, LOST, False, score, reason,
-                          reference=reference, T_ref=T_ref)
-
-    def _record(self, res: StepResult) -> StepResult:
-        self.results.append(res)
-        return res
+            return StepResult(frame.index, frame.timestamp, T_WC, LOST, True, score, reason, reference=k), (k, None, False)
+        return (StepResult(frame.index, frame.timestamp, T_WC, LOST, False, score, reason, reference=reference,
+                           T_ref=T_ref), None)

@@ -20,6 +20,7 @@ import logging
 import os
 import shutil
 import time
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
@@ -27,23 +28,42 @@ import numpy as np
 
 from . import __version__
 from .config import Config
-from .errors import DatasetError, DepthError, ImageReadError
+from .errors import DatasetError
 from .outputs import MESH_FILES, OUTPUT_FILES, OutputError, check_output_dir, existing_parent
 
 log = logging.getLogger(__name__)
-
-MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
-NO_GT = "no ground truth"  # a frame the oracle passes over
-
 
 def bundled_sample() -> Path:
     """Path of the small sequence shipped with pow3rmap (ICL-NUIM livingroom1, 40 frames)."""
     return Path(str(resources.files("pow3rmap") / "data" / "sample_icl_livingroom1"))
 
 
-def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool = False,
-                record: str | None = None) -> int:
-    """Run SLAM on ``seq`` (default: the bundled sample) and write the outputs to ``out``."""
+@dataclass
+class RunReport:
+    """What `run_sequence` returns: the summary written to summary.json and how the run ended.
+
+    Attributes:
+        summary: summary.json's content.
+        out_dir: the output folder (every output is in place).
+        interrupted: the run was stopped (Ctrl-C) before the end of the sequence; the outputs hold the
+            frames processed so far.
+        mesh_error: the mesh could not be made or written (the other outputs are in place), or None.
+    """
+
+    summary: dict
+    out_dir: Path
+    interrupted: bool = False
+    mesh_error: OutputError | None = None
+
+
+def run_sequence(cfg: Config, seq: str | None, out: str | None, show_progress: bool = False,
+                 overwrite: bool = False, record: str | None = None) -> RunReport:
+    """Run SLAM on ``seq`` (default: the bundled sample) and write the outputs to ``out``.
+
+    Raises:
+        Pow3rmapError: bad input (before anything runs), or a sequence with no usable frame.
+        Exception: whatever stopped the run; the outputs of the frames before it are written first.
+    """
     from .device import deterministic_open3d
 
     with deterministic_open3d(cfg.runtime.deterministic):
@@ -51,12 +71,12 @@ def run_command(cfg: Config, seq: str | None, out: str | None, show_progress: bo
 
 
 def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool,
-         record: str | None) -> int:
+         record: str | None) -> RunReport:
     import torch
 
     from .device import resolve_device
     from .io.datasets import open_sequence
-    from .pipeline import Pipeline
+    from .pipeline import Pipeline, check_ground_truth
 
     seq_path = Path(seq) if seq is not None else bundled_sample()
     out_dir = Path(out) if out is not None else Path("runs") / seq_path.name
@@ -67,29 +87,27 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     d = cfg.data
     sequence = open_sequence(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
                              long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib)
-    if cfg.model.name == "oracle":
-        _frames_without_gt(sequence)  # one warning, or an error when the GT covers no frame
     pipeline = Pipeline(cfg, device)
+    check_ground_truth(sequence, pipeline.predictor)  # one warning, or an error when the GT covers no frame
     recording = None
     if record is not None:
         from .viewer.recording import RunRecording
 
         recording = RunRecording(record, cfg.map.conf_threshold)
-
-    skipped, no_gt, interrupted, crash = 0, 0, False, None
     progress = _progress(len(sequence), show_progress)
+
+    def on_step(outcome) -> None:
+        if recording is not None and outcome.result is not None:
+            recording.on_step(outcome)
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix(kf=len(pipeline.map), pts=_short(pipeline.map_points), lost=pipeline.lost_frames,
+                                 state=outcome.status)
+
+    interrupted, crash = False, None
     t0 = time.perf_counter()
     try:
-        for i in range(len(sequence)):
-            state = _step_one(sequence, i, pipeline, needs_gt=cfg.model.name == "oracle")
-            skipped += state == "skipped"
-            no_gt += state == NO_GT
-            if recording is not None and state not in ("skipped", NO_GT):
-                recording.on_step(pipeline, pipeline.results[-1])
-            if progress is not None:
-                progress.update(1)
-                progress.set_postfix(kf=len(pipeline.map), pts=_short(pipeline.map_points), lost=pipeline.lost_frames,
-                                     state=state)
+        pipeline.run(sequence, on_step)  # finishes a background solve whatever happens: the poses are final
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: writing the %d frames processed so far", len(pipeline.results))
@@ -100,7 +118,6 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     finally:
         if progress is not None:
             progress.close()
-        pipeline.finish()  # a background solve completes: the written poses are final
     wall_s = time.perf_counter() - t0
     if not pipeline.results:
         if crash is not None:
@@ -117,8 +134,8 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
         "keyframes": len(pipeline.map),
         "keyframe_edges": len(pipeline.map.edges),
         "lost_frames": pipeline.lost_frames,
-        "skipped_frames": skipped,
-        "frames_without_gt": no_gt,
+        "skipped_frames": pipeline.skipped_frames,
+        "frames_without_gt": pipeline.frames_without_gt,
         "interrupted": interrupted,
         "wall_s": wall_s,
         "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
@@ -129,15 +146,11 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     if crash is not None:
         summary["error"] = f"{type(crash).__name__}: {crash}"
     if recording is not None:
-        recording.finish(pipeline)
+        recording.finish(pipeline.map, pipeline.poses(), pipeline.results[-1].index)
     mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
     if crash is not None:
         raise crash  # the outputs of the frames before it are in place
-    print(f"pow3rmap: {summary['frames']} frames, {summary['keyframes']} keyframes, "
-          f"{summary['lost_frames']} lost, {summary['fps']:.1f} FPS; outputs in {out_dir}")
-    if mesh_error is not None:
-        raise mesh_error  # one line, exit 2; every other output is in place
-    return 130 if interrupted else 0
+    return RunReport(summary, out_dir, interrupted, mesh_error)
 
 
 def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> OutputError | None:
@@ -200,42 +213,6 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
     return mesh_error
 
 
-def _step_one(sequence, i: int, pipeline, needs_gt: bool = False) -> str:
-    """Read frame ``i`` and feed it to the pipeline; returns its status, ``skipped`` or ``NO_GT``.
-
-    One broken frame (unreadable image, depth that is invalid or nearly empty) does not end the run:
-    it is skipped with a warning and counted. With ``needs_gt`` (the oracle) a frame without a
-    ground-truth pose is passed over too (counted apart; `_frames_without_gt` warned once).
-    """
-    if needs_gt and not np.isfinite(sequence.gt_poses[i]).all():
-        return NO_GT
-    try:
-        frame = sequence[i]
-    except (ImageReadError, DepthError) as exc:
-        log.warning("skipping frame %d: %s", i, exc)
-        return "skipped"
-    if np.count_nonzero(frame.depth) < MIN_VALID_DEPTH_PIXELS:
-        log.warning("skipping frame %d (%s): fewer than %d pixels with valid depth",
-                    frame.index, frame.name, MIN_VALID_DEPTH_PIXELS)
-        return "skipped"
-    return pipeline.step(frame).status
-
-
-def _frames_without_gt(sequence) -> int:
-    """The oracle builds every pass from GT poses: how many frames it must pass over (one warning), or an
-    error before anything runs when the GT covers none of them."""
-    missing = len(sequence) if not sequence.has_gt else int(
-        np.count_nonzero(~np.isfinite(sequence.gt_poses.reshape(len(sequence), -1)).all(axis=1)))
-    if missing == len(sequence):
-        what = "has no ground truth" if not sequence.has_gt else "has a ground-truth pose for none of its frames"
-        raise DatasetError(f"--model oracle needs ground-truth poses, and the sequence {what} "
-                           f"({len(sequence)} frames)", sequence.gt_path or sequence.path)
-    if missing:
-        log.warning("%d of %d frames have no ground-truth pose (outside its span, or in a gap); the oracle "
-                    "skips them (summary.json: frames_without_gt)", missing, len(sequence))
-    return missing
-
-
 def rigid_part(T_WC) -> np.ndarray:
     """(N, 4, 4) Sim(3) matrices → their SE(3) part (scale dropped; the camera centre t is unchanged).
 
@@ -295,8 +272,19 @@ def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surfac
     return int(mesh.triangle.indices.shape[0]), points
 
 
-def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None,
-                   mesh: str | None = None) -> int:
+@dataclass(frozen=True)
+class Export:
+    """One product `export_run` wrote: ``kind`` (``mesh`` or ``point cloud``), its element count (faces or
+    points), the map entries it was built from, and the file."""
+
+    kind: str
+    count: int
+    entries: int
+    path: Path
+
+
+def export_run(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None,
+               mesh: str | None = None) -> list[Export]:
     """``pow3rmap export``: rebuild the point cloud (and optionally a TSDF mesh) of a finished run."""
     from .config import load_config
     from .device import resolve_device
@@ -307,22 +295,23 @@ def export_command(run_dir: str, pcd: str | None, conf_threshold: float | None, 
         raise OutputError("not a run folder", run)
     snapshot = MapSnapshot.load(run / "map.npz")
     cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
+    written = []
     if mesh is not None:
         target = Path(mesh)
         existing_parent(target.parent)
         device = resolve_device(cfg.runtime.device)
         threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
         faces, _ = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
-        print(f"pow3rmap: mesh of {faces} faces from {len(snapshot)} map entries written to {target}")
+        written.append(Export("mesh", faces, len(snapshot), target))
         if pcd is None:
-            return 0
+            return written
     target = Path(pcd) if pcd is not None else run / "pointcloud.ply"
     existing_parent(target.parent)
     n = export_point_cloud(snapshot, target,
                            cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
                            cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max)
-    print(f"pow3rmap: {n} points from {len(snapshot)} map entries written to {target}")
-    return 0
+    written.append(Export("point cloud", n, len(snapshot), target))
+    return written
 
 
 def _short(n: int) -> str:

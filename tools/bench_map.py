@@ -115,11 +115,12 @@ def bench_maps(name: str, seq_path: Path, tmp: Path) -> None:
     from pow3rmap.config import load_config
     from pow3rmap.eval.geometry import build_reference
     from pow3rmap.io.trajectory import Trajectory
-    from pow3rmap.runner import run_command
+    from pow3rmap.runner import run_sequence
 
     out = tmp / name
     t0 = time.perf_counter()
-    assert run_command(load_config(None), str(seq_path), str(out), show_progress=False) == 0
+    report = run_sequence(load_config(None), str(seq_path), str(out))
+    assert not report.interrupted and report.mesh_error is None
     total = time.perf_counter() - t0
     summary = json.loads((out / "summary.json").read_text())
     seq = open_sequence(seq_path)

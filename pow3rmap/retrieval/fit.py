@@ -10,7 +10,6 @@ exit 2, and nothing is written.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import logging
 from pathlib import Path
@@ -29,47 +28,44 @@ KMEANS_ITERATIONS = 20
 _WHITENING_REGULARISER = 1e-6  # relative to the largest eigenvalue: keeps null directions finite
 
 
-def fit_codebook_command(args: argparse.Namespace, cfg=None) -> int:
-    """The ``fit-codebook`` sub-command (``cfg``: the resolved `Config`; built from ``args`` when None)."""
-    from ..config import load_config
+def fit_codebook_file(cfg, seqs: list[str], out: str | Path, features: str = "sift", size: int | None = None,
+                      max_features: int | None = None, pca_dim: int | None = None, seed: int = 0) -> Codebook:
+    """The ``fit-codebook`` sub-command: fit on every frame of ``seqs`` and write the codebook to ``out``.
+
+    ``cfg`` is the resolved `Config` (its ``data`` section opens the sequences; ``model`` and ``runtime``
+    build the predictor for ``features='tokens'``). None for ``size``, ``max_features`` or ``pca_dim``:
+    the defaults (`DEFAULT_SIZE`, ``retrieval.max_features``, `DEFAULT_PCA_DIM`). Returns the codebook
+    written; any error is a `Pow3rmapError` and nothing is written.
+    """
     from ..device import resolve_device
     from ..errors import Pow3rmapError
     from ..io.datasets import open_sequence
 
-    if cfg is None:
-        flags = {"data.stride": args.stride, "data.max_frames": args.max_frames, "data.format": args.format,
-                 "data.calib": args.calib, "model.checkpoint": args.checkpoint,
-                 "runtime.device": getattr(args, "device", None)}
-        cfg = load_config(getattr(args, "config", None), getattr(args, "set", []) or [], flags)
-    features = args.features
-    size = DEFAULT_SIZE[features] if args.size is None else args.size
-    max_features = cfg.retrieval.max_features if getattr(args, "max_features", None) is None else args.max_features
-    pca_dim = DEFAULT_PCA_DIM if getattr(args, "pca_dim", None) is None else args.pca_dim
+    size = DEFAULT_SIZE[features] if size is None else size
+    max_features = cfg.retrieval.max_features if max_features is None else max_features
+    pca_dim = DEFAULT_PCA_DIM if pca_dim is None else pca_dim
     if size < 1 or max_features < 1:
         raise Pow3rmapError("--size and --max-features must be >= 1")
     if pca_dim < 32 or pca_dim % 32:
         raise Pow3rmapError(f"--pca-dim {pca_dim}: must be a positive multiple of 32 (binary residuals are packed "
                             "in 32-bit words)")
-    out = _checked_output(Path(args.out))
+    out = _checked_output(Path(out))
 
     d = cfg.data
     sequences = [open_sequence(path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
-                               long_side=d.long_side, multiple=d.multiple) for path in args.seq]
+                               long_side=d.long_side, multiple=d.multiple) for path in seqs]
     predictor = None
     if features == "tokens":
         from ..models.pow3r_predictor import Pow3rPredictor
 
         predictor = Pow3rPredictor.from_config(cfg.model, resolve_device(cfg.runtime.device))
     codebook = fit_codebook(sequences, features, size, max_features=max_features, pca_dim=pca_dim,
-                            seed=args.seed, predictor=predictor)
+                            seed=seed, predictor=predictor)
     codebook.provenance.update({"stride": str(d.stride), "max_frames": str(d.max_frames), "long_side": str(d.long_side)})
     if predictor is not None:
         codebook.provenance["checkpoint"] = Path(cfg.model.checkpoint).name
     codebook.save(out)
-    print(f"pow3rmap: {codebook.kind} codebook of {codebook.size} words ({codebook.dim} -> {codebook.out_dim} "
-          f"dims) from {codebook.provenance['descriptors']} descriptors of {codebook.provenance['frames']} frames "
-          f"written to {out}")
-    return 0
+    return codebook
 
 
 def fit_codebook(sequences, features: str, size: int, *, max_features: int, pca_dim: int = DEFAULT_PCA_DIM,

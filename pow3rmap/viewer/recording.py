@@ -49,31 +49,32 @@ class RunRecording:
         self._path: list[np.ndarray] = []
         self._keyframes_logged = 0
 
-    def on_step(self, pipeline, result) -> None:
+    def on_step(self, outcome) -> None:
+        """Log one processed frame (a `pow3rmap.pipeline.FrameOutcome` with a result): its camera, the path,
+        and the keyframe it started, if any."""
         rr, rec = self.rr, self.rec
+        result, frame = outcome.result, outcome.frame
         rec.set_time("frame", sequence=int(result.index))
         rigid, _ = rigid_pose_and_scale(result.T_WC)
         rec.log("world/camera", rr.Transform3D(translation=rigid[:3, 3], mat3x3=rigid[:3, :3]))
-        K = pipeline.map.keyframes[-1].K
-        H, W = pipeline.map.keyframes[-1].pointmap.C.shape
-        rec.log("world/camera/image", rr.Pinhole(image_from_camera=K, width=W, height=H))
+        H, W = frame.shape
+        rec.log("world/camera/image", rr.Pinhole(image_from_camera=frame.K, width=W, height=H))
         self._path.append(rigid[:3, 3])
         rec.log("world/path", rr.LineStrips3D([np.stack(self._path)], colors=[(255, 160, 0)]))
-        while self._keyframes_logged < len(pipeline.map):
-            k = self._keyframes_logged
-            kf = pipeline.map.keyframes[k]
+        kf = outcome.new_keyframe
+        if kf is not None:
             points, colours = _keyframe_points(kf.pointmap, kf.T_WC, self.conf_threshold)
             points, colours = _subsample(points, colours, POINTS_PER_KEYFRAME)
-            rec.log(f"world/keyframes/{k}", rr.Points3D(points, colors=colours))
+            rec.log(f"world/keyframes/{self._keyframes_logged}", rr.Points3D(points, colors=colours))
             self._keyframes_logged += 1
 
-    def finish(self, pipeline) -> None:
-        """The final map and trajectory (after the backend), then close the file."""
+    def finish(self, keyframes, poses: list[np.ndarray], last_index: int) -> None:
+        """The final map of ``keyframes`` (a `KeyframeMap`) and trajectory ``poses`` ((4, 4) T_WC each, after
+        the backend) at frame ``last_index``, then close the file."""
         from ..mapping.store import MapSnapshot
 
-        snapshot = MapSnapshot.from_keyframes(pipeline.map)
-        log_final(self.rr, self.rec, snapshot, np.stack(pipeline.poses()), self.conf_threshold,
-                  time=int(pipeline.results[-1].index) if pipeline.results else 0)
+        snapshot = MapSnapshot.from_keyframes(keyframes)
+        log_final(self.rr, self.rec, snapshot, np.stack(poses), self.conf_threshold, time=int(last_index))
         self.rec.flush()
 
 
