@@ -26,7 +26,7 @@ Panel file (YAML)::
 Every problem of the file (unknown keys, missing sequences, duplicate names) is reported together, before
 anything runs. Each sequence runs as its own ``pow3rmap run`` process, then is evaluated, in one unit of work
 (`run_sequence`) that both executors call: a local pool (``--jobs``) or a Ray cluster (``--ray ADDRESS``, one
-GPU per run, `panel_ray.py`). A sequence that fails is recorded with its error and the panel goes on.
+GPU per run, `ray.py`). A sequence that fails is recorded with its error and the panel goes on.
 Finished runs are reused unless ``--force``.
 
 Per sequence: keyframe and all-frame ATE (Sim3 and SE3, via `eval.trajectory.ape`), completion (all keyframe
@@ -57,8 +57,8 @@ from typing import Callable, Iterable
 import numpy as np
 import yaml
 
-from ..errors import Pow3rmapError, TrajectoryError
-from ..io.atomic import atomic_path
+from ...errors import Pow3rmapError, TrajectoryError
+from ...io.atomic import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -212,8 +212,8 @@ def load_panel(path: str | Path, root: str | Path | None = None, only: Iterable[
 
 def _config_problems(seq: PanelSequence) -> list[str]:
     """What `pow3rmap run` would refuse in the sequence's configuration (model, format, preset, --set)."""
-    from ..config import load_config
-    from ..errors import ConfigError
+    from ...config import load_config
+    from ...errors import ConfigError
 
     if seq.config is not None and not seq.config.is_file():
         return []  # already reported as a missing file
@@ -291,9 +291,9 @@ def _extent(positions: np.ndarray) -> float:
 
 
 def _evaluate(seq: PanelSequence, out: Path, references: Path) -> SequenceResult:
-    from ..eval.trajectory import ape
-    from ..io.datasets import open_sequence
-    from ..io.trajectory import Trajectory, read_trajectory, read_tum
+    from ..trajectory import ape
+    from ...io.datasets import open_sequence
+    from ...io.trajectory import Trajectory, read_trajectory, read_tum
 
     result = SequenceResult(seq.name, seq.dataset, "ok")
     summary = json.loads((out / "summary.json").read_text())
@@ -338,9 +338,9 @@ def _evaluate(seq: PanelSequence, out: Path, references: Path) -> SequenceResult
 def _chamfer(seq, out, gt, frames, alignment, sequence, references, result) -> None:
     """Chamfer of the run's map against the reference, after `alignment` (the all-frame trajectory's Sim(3)
     to the GT)."""
-    from ..eval.geometry import (align_points, alignment_problem, build_reference, evaluate_geometry, read_cloud,
+    from ..geometry import (align_points, alignment_problem, build_reference, evaluate_geometry, read_cloud,
                                  write_cloud)
-    from ..io.datasets import open_sequence
+    from ...io.datasets import open_sequence
 
     if seq.reference == GT_DEPTH_REFERENCE:
         ref_path = references / f"{seq.name}_every{seq.reference_every}.ply"
@@ -422,13 +422,13 @@ def run_panel(panel: str | Path, out: str | Path, jobs: int = 1, force: bool = F
     `jobs` (sharing `gpus`, CUDA device ids, one per running sequence); the rows and tables are the same
     either way. `align` overrides every sequence's Chamfer alignment (the panel's ``align`` keys).
     """
-    from ..outputs import check_output_dir
+    from ...outputs import check_output_dir
 
     name, sequences = load_panel(panel, root=root, only=only, align_override=align)
     out = Path(out).resolve()
     check_output_dir(out, overwrite=True)  # a file, or not writable: one line, before anything runs
     if ray_address is not None:
-        from .panel_ray import ray_cluster
+        from .ray import ray_cluster
 
         execute = ray_cluster(ray_address)  # connects first: a bad address fails before anything runs
     else:

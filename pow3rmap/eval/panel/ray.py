@@ -20,8 +20,8 @@ import logging
 import os
 from pathlib import Path
 
-from ..errors import Pow3rmapError
-from .panel import Executor, PanelSequence, SequenceResult, run_sequence
+from ...errors import Pow3rmapError
+from . import Executor, PanelSequence, SequenceResult, run_sequence
 
 log = logging.getLogger(__name__)
 
