@@ -1,7 +1,7 @@
 """Run a panel's sequences on a Ray cluster (``eval panel --ray ADDRESS``; optional extra ``ray``).
 
 Each sequence is one Ray task that holds one GPU (Ray sets ``CUDA_VISIBLE_DEVICES`` for the task, and the
-``pow3rmap run`` process it starts inherits it) and calls the same `panel.run_sequence` as the local pool, so
+``pow3rmap run`` process it starts inherits it) and calls the same `execute.run_sequence` as the local pool, so
 the rows it returns and the tables written from them are the same. Requirements on the cluster, checked
 where they can be:
 
@@ -12,6 +12,10 @@ where they can be:
 
 The driver's ``POW3RMAP_*`` variables (the checkpoint) are passed to every task; files they name must be
 visible on the nodes too.
+
+Nothing imports this module at load time: `run_panel` imports it only for ``--ray``, so Ray stays an
+optional extra. (``import ray`` below is Ray itself: imports are absolute, this module is
+``pow3rmap.eval.panel.ray``.)
 """
 
 from __future__ import annotations
@@ -21,7 +25,9 @@ import os
 from pathlib import Path
 
 from ...errors import Pow3rmapError
-from . import Executor, PanelSequence, SequenceResult, run_sequence
+from .execute import Executor, run_sequence
+from .score import SequenceResult
+from .spec import PanelSequence
 
 log = logging.getLogger(__name__)
 

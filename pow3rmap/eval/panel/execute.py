@@ -1,0 +1,113 @@
+"""Running panel sequences: one sequence as a ``pow3rmap run`` process, and the local pool of them.
+
+`run_sequence` is the unit of work both executors call (the local pool here, the Ray cluster in `ray.py`),
+so their rows are identical. Each run is its own process, started as ``python -m pow3rmap run``: the
+panel never imports the SLAM pipeline, and a run that crashes or is killed takes only its own row with it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+from typing import Callable
+
+from ...errors import Pow3rmapError
+from .score import SequenceResult, evaluate_run
+from .spec import PanelSequence
+
+# What `run_panel` hands the sequences to: (sequences, their run folders, force, done) -> their rows, in
+# order; `done` is called with each row as it finishes (progress, and the tables of a Ctrl-C).
+Executor = Callable[[list[PanelSequence], list[Path], bool, Callable[[SequenceResult], None]], list[SequenceResult]]
+
+
+def run_sequence(seq: PanelSequence, run_dir: Path, force: bool = False, gpu: str | None = None) -> SequenceResult:
+    """Run `seq` into `run_dir` (unless a finished run is there) and evaluate it; never raises for the sequence.
+
+    `gpu`: the CUDA device the run gets (its ``CUDA_VISIBLE_DEVICES``); None leaves the environment as it is
+    (on Ray, the task's own GPU).
+
+    The reference cloud of a ``gt-depth`` sequence is cached beside the run (``run_dir.parent.parent /
+    references``), so a forced re-run does not rebuild it.
+    """
+    if not seq.path.is_dir():  # on a Ray worker: the data must be on a filesystem every node mounts
+        return SequenceResult(seq.name, seq.dataset, "failed",
+                              error=f"sequence folder {seq.path} is not visible on {platform.node()}")
+    env = None if gpu is None else {**os.environ, "CUDA_VISIBLE_DEVICES": gpu}
+    error = _run(seq, run_dir, force, env)
+    if error:
+        result = SequenceResult(seq.name, seq.dataset, "failed", error=error)
+    else:
+        try:
+            result = evaluate_run(seq, run_dir, run_dir.parent.parent / "references")
+        except (Pow3rmapError, OSError, ValueError) as exc:  # recorded: one sequence never stops the panel
+            result = SequenceResult(seq.name, seq.dataset, "failed", error=f"evaluation: {exc}")
+    # Where it ran (a Ray task gets one GPU through CUDA_VISIBLE_DEVICES, which the run process inherits).
+    result.extra.update(node=platform.node(), cuda_visible_devices=(env or os.environ).get("CUDA_VISIBLE_DEVICES"))
+    return result
+
+
+def _run(seq: PanelSequence, out: Path, force: bool, env: dict | None = None) -> str:
+    """Run the sequence (unless a finished run is there); '' or the error's last line."""
+    if not force and _finished(out):
+        return ""
+    cmd = [sys.executable, "-m", "pow3rmap", "-q", "run", str(seq.path), "--out", str(out), "--overwrite"]
+    for flag, value in (("--model", seq.model), ("--config", seq.config), ("--stride", seq.stride),
+                        ("--format", seq.format), ("--calib", seq.calib)):
+        if value is not None:
+            cmd += [flag, str(value)]
+    for s in seq.set:
+        cmd += ["--set", s]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        # The run's CLI ends a failure with one `pow3rmap: error: ...` line: that line is the row's error.
+        lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+        return lines[-1] if lines else f"exit code {proc.returncode}"
+    return ""
+
+
+def _finished(run_dir: Path) -> bool:
+    """A run to reuse: it wrote its summary and was not interrupted (an interrupted one runs again)."""
+    try:
+        return not json.loads((run_dir / "summary.json").read_text()).get("interrupted", False)
+    except (OSError, ValueError):
+        return False
+
+
+def local_pool(jobs: int, gpus: list[str] | None = None) -> Executor:
+    """Threads that each drive one `pow3rmap run` process (the work happens in those processes).
+
+    With `gpus` (CUDA device ids), each running sequence holds one of them for its process, so `jobs`
+    runs share len(gpus) GPUs (a GPU gets several runs at once when jobs > len(gpus)).
+    """
+    import queue
+
+    free: queue.Queue[str] | None = None
+    if gpus:
+        free = queue.Queue()
+        for k in range(max(1, jobs)):
+            free.put(gpus[k % len(gpus)])
+
+    def one(seq, run_dir, force):
+        if free is None:
+            return run_sequence(seq, run_dir, force)
+        gpu = free.get()
+        try:
+            return run_sequence(seq, run_dir, force, gpu)
+        finally:
+            free.put(gpu)
+
+    def execute(sequences, run_dirs, force, done):
+        results: list[SequenceResult | None] = [None] * len(sequences)
+        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+            futures = {pool.submit(one, s, d, force): i for i, (s, d) in enumerate(zip(sequences, run_dirs))}
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                done(results[futures[future]])
+        return results
+
+    return execute
