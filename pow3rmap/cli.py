@@ -120,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run every sequence of PANEL.yaml (skipping finished ones unless --force), evaluate "
         "keyframe and all-frame ATE, completion, Chamfer, FPS, and write results.csv, results.json and results.md.",
     )
-    panel.add_argument("panel", metavar="PANEL.yaml", help="panel file (format in pow3rmap/eval/panel.py)")
+    panel.add_argument("panel", metavar="PANEL.yaml", help="panel file (format in pow3rmap/eval/panel/spec.py)")
     panel.add_argument("--out", required=True, metavar="DIR", help="results and runs go here")
     panel.add_argument("--jobs", type=int, metavar="N",
                        help="sequences run at once (local pool; default 1, or one per --gpus id)")
