@@ -60,7 +60,6 @@ Calibration precedence
 from __future__ import annotations
 
 import logging
-import math
 import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -83,7 +82,14 @@ from pow3rmap.errors import (
 from pow3rmap.frames import Frame
 from pow3rmap.io.preprocess import Calibration, Resampler, load_calibration_yaml
 from pow3rmap.io.registration import ColourCalibration, load_colour_calibration, register_colour
-from pow3rmap.io.trajectory import interpolate_poses, read_open3d_log_matrices, read_tum
+from pow3rmap.io.textlines import COMMENTS_WHOLE_LINE, parse_number, token_lines
+from pow3rmap.io.trajectory import (
+    interpolate_poses,
+    read_matrix_file,
+    read_matrix_per_line,
+    read_open3d_log_matrices,
+    read_tum,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -159,33 +165,14 @@ class _Layout:
 
 
 # --------------------------------------------------------------------------------------------------
-# Small text parsers (private; GT parsing is kept behind `GtLoader` so it can be swapped for
-# `pow3rmap.io.trajectory` later)
+# Small text parsers: lines are split by `pow3rmap.io.textlines`, the parser of every text format in io/;
+# pose files are read by `pow3rmap.io.trajectory`
 # --------------------------------------------------------------------------------------------------
 
 
 def _content_lines(path: Path, error: type) -> Iterator[tuple[int, list[str]]]:
-    """(1-based line number, whitespace-split fields) of non-empty, non-``#`` lines."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise error("file does not exist", path=path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error(f"cannot read text file ({exc})", path=path) from None
-    for line_number, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped and not stripped.startswith("#"):
-            yield line_number, stripped.split()
-
-
-def _parse_float(token: str, path: Path, line_number: int, what: str, error: type) -> float:
-    try:
-        value = float(token)
-    except ValueError:
-        raise error(f"line {line_number}: cannot parse {what} {token!r} as a number", path=path) from None
-    if not math.isfinite(value):
-        raise error(f"line {line_number}: {what} must be finite, got {token!r}", path=path)
-    return value
+    """(1-based line number, whitespace-split fields) of non-empty, non-``#`` lines (file names may hold ``#``)."""
+    return token_lines(path, error=error, noun="file", comments=COMMENTS_WHOLE_LINE)
 
 
 def _parse_stamped_list(path: Path) -> list[tuple[float, str]]:
@@ -196,14 +183,8 @@ def _parse_stamped_list(path: Path) -> list[tuple[float, str]]:
             raise TimestampError(
                 f"line {line_number}: expected 'timestamp filename', got {' '.join(fields)!r}", path=path
             )
-        entries.append((_parse_float(fields[0], path, line_number, "timestamp", TimestampError), fields[1]))
+        entries.append((parse_number(fields[0], path, line_number, "timestamp", TimestampError), fields[1]))
     return entries
-
-
-def _check_homogeneous(matrix: np.ndarray, path: Path, where: str) -> np.ndarray:
-    if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
-        raise TrajectoryError(f"{where}: last row of a 4x4 pose must be 0 0 0 1, got {matrix[3]}", path=path)
-    return matrix
 
 
 def _parse_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -219,30 +200,9 @@ def _parse_open3d_log(path: Path) -> dict[int, np.ndarray]:
     return {int(i): T for i, T in zip(indices, poses)}
 
 
-def _parse_matrix_per_line(path: Path) -> np.ndarray:
-    """NICE-SLAM ``traj.txt``: 16 numbers (row-major 4×4 c2w) per line → (M, 4, 4)."""
-    poses = []
-    for line_number, fields in _content_lines(path, TrajectoryError):
-        if len(fields) != 16:
-            raise TrajectoryError(
-                f"line {line_number}: expected 16 numbers (a row-major 4x4), got {len(fields)}", path=path
-            )
-        values = [_parse_float(f, path, line_number, "value", TrajectoryError) for f in fields]
-        poses.append(_check_homogeneous(np.array(values).reshape(4, 4), path, f"line {line_number}"))
-    if not poses:
-        raise TrajectoryError("trajectory file has no poses", path=path)
-    return np.stack(poses)
-
-
 def _parse_matrix_file(path: Path) -> np.ndarray:
-    """7-Scenes ``frame-XXXXXX.pose.txt``: 4 rows of 4 numbers → (4, 4)."""
-    rows = list(_content_lines(path, TrajectoryError))
-    if len(rows) != 4 or any(len(fields) != 4 for _, fields in rows):
-        raise TrajectoryError("expected a 4x4 matrix: 4 lines of 4 numbers", path=path)
-    matrix = np.array(
-        [[_parse_float(f, path, n, "value", TrajectoryError) for f in fields] for n, fields in rows]
-    )
-    return _rigid(_check_homogeneous(matrix, path, "pose"), path)
+    """7-Scenes ``frame-XXXXXX.pose.txt``: 4 rows of 4 numbers → (4, 4), projected onto a rigid motion."""
+    return _rigid(read_matrix_file(path), path)
 
 
 def _rigid(matrix: np.ndarray, path: Path) -> np.ndarray:
@@ -508,7 +468,7 @@ def _list_replica(root: Path) -> _Layout:
     frames = _stampless_frames(keys, colour, depth)
     gt_path = root / "traj.txt"
     if gt_path.is_file():
-        return _Layout(frames, gt_path, _sequential_gt_loader(gt_path, _parse_matrix_per_line))
+        return _Layout(frames, gt_path, _sequential_gt_loader(gt_path, read_matrix_per_line))
     return _Layout(frames)
 
 
@@ -568,7 +528,7 @@ def _read_eth3d_calibration(path: Path) -> Calibration:
     if len(lines) != 1 or len(lines[0][1]) != 4:
         raise CalibrationError("expected one line 'fx fy cx cy'", path=path)
     line_number, fields = lines[0]
-    fx, fy, cx, cy = (_parse_float(f, path, line_number, "intrinsic", CalibrationError) for f in fields)
+    fx, fy, cx, cy = (parse_number(f, path, line_number, "intrinsic", CalibrationError) for f in fields)
     try:
         return Calibration(fx, fy, cx, cy, _ETH3D_DEPTH_SCALE)
     except CalibrationError as error:
@@ -580,7 +540,7 @@ def _read_3dmatch_intrinsics(path: Path) -> Calibration:
     rows = list(_content_lines(path, CalibrationError))
     if len(rows) != 3 or any(len(fields) != 3 for _, fields in rows):
         raise CalibrationError("expected a 3x3 intrinsic matrix: 3 lines of 3 numbers", path=path)
-    K = np.array([[_parse_float(f, path, n, "intrinsic", CalibrationError) for f in fields] for n, fields in rows])
+    K = np.array([[parse_number(f, path, n, "intrinsic", CalibrationError) for f in fields] for n, fields in rows])
     if not (np.allclose(K[2], [0.0, 0.0, 1.0]) and K[0, 1] == 0.0 and K[1, 0] == 0.0):
         raise CalibrationError("expected an intrinsic matrix 'fx 0 cx / 0 fy cy / 0 0 1' (no skew, last row 0 0 1)",
                                path=path)

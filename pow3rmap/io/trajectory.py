@@ -8,6 +8,11 @@ stored x, y, z, w; see `pow3rmap.geometry`). Supported files:
   the camera-to-world matrix (`read_open3d_log`, `read_open3d_log_matrices`).
 - Index-stamped TUM, as in ICL-NUIM's ``*.gt.freiburg``: ``index tx ty tz qx qy qz qw``
   (`read_index_trajectory`).
+- Bare 4x4 camera-to-world matrices: one row-major matrix (16 numbers) per line, as NICE-SLAM's
+  Replica ``traj.txt`` (`read_matrix_per_line`), or one matrix as 4 lines of 4 numbers, as 7-Scenes'
+  ``frame-XXXXXX.pose.txt`` (`read_matrix_file`).
+
+All of them are split into lines and tokens by `pow3rmap.io.textlines` (the dataset lists too).
 
 Every problem caused by a file's content is raised as `TrajectoryError` naming the file, the
 line and the rule; a `ValueError` means the calling code passed inconsistent arrays.
@@ -26,6 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from pow3rmap.errors import TrajectoryError
 from pow3rmap.io.atomic import atomic_path
+from pow3rmap.io.textlines import token_lines
 
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
 _POSE_COLUMNS = 8
@@ -214,7 +220,7 @@ def _read_pose_rows(path: str | Path, layout: str) -> tuple[np.ndarray, np.ndarr
     """Parse an 8-column pose file into (line numbers (N,) int, values (N, 8) float64)."""
     line_numbers: list[int] = []
     rows: list[list[float]] = []
-    for number, tokens in _numbered_token_lines(path, separators=","):
+    for number, tokens in token_lines(path, separators=","):
         if len(tokens) != _POSE_COLUMNS:
             raise TrajectoryError(
                 f"line {number}: expected {_POSE_COLUMNS} columns '{layout}', got {len(tokens)}", path
@@ -250,7 +256,7 @@ def read_open3d_log_matrices(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Blank lines are ignored. The rotation block must be orthonormal (1e-4) with det +1 and the
     bottom row ``0 0 0 1``.
     """
-    entries = list(_numbered_token_lines(path, separators=None, comments=False))
+    entries = list(token_lines(path, comments=None))
     if not entries:
         raise TrajectoryError("no poses found: the file is empty (expected blocks of 'i j k' + 4 matrix rows)", path)
     indices: list[int] = []
@@ -307,39 +313,53 @@ def _parse_log_matrix(path: str | Path, block: list[tuple[int, list[str]]]) -> n
 
 
 # --------------------------------------------------------------------------------------------
-# shared helpers
+# Bare 4x4 matrices (NICE-SLAM traj.txt, 7-Scenes pose files)
+
+# Bottom rows must be [0, 0, 0, 1] to this tolerance (np.allclose); the rotation block is left to the
+# caller, whose dataset decides how far from orthonormal a pose may be (KinectFusion's drift by 2.4e-4).
+_MATRIX_BOTTOM_ATOL = 1e-6
 
 
-def _numbered_token_lines(path: str | Path, separators: str | None, comments: bool = True):
-    """Yield (1-based line number, tokens) for each non-empty line of a text file.
+def read_matrix_per_line(path: str | Path) -> np.ndarray:
+    """Read one row-major 4x4 ``T_WC`` per line, 16 numbers (NICE-SLAM's Replica ``traj.txt``).
 
-    `separators` are extra characters treated like whitespace; with `comments`, ``#`` starts a
-    comment that runs to the end of the line.
+    Returns (M, 4, 4) float64 in file order (pose ``i`` belongs to frame ``i``). Only the bottom row is
+    checked (``0 0 0 1``); whether the rotation block is orthonormal is the caller's rule.
     """
-    text = _read_text(path)
-    table = str.maketrans({c: " " for c in separators}) if separators else None
-    for number, line in enumerate(text.splitlines(), 1):
-        if comments:
-            line = line.split("#", 1)[0]
-        if table is not None:
-            line = line.translate(table)
-        tokens = line.split()
-        if tokens:
-            yield number, tokens
+    poses = []
+    for number, tokens in token_lines(path, separators=","):
+        if len(tokens) != 16:
+            raise TrajectoryError(f"line {number}: expected 16 numbers (a row-major 4x4), got {len(tokens)}", path)
+        values = [_parse_float(path, number, column, token) for column, token in enumerate(tokens, 1)]
+        poses.append(_checked_bottom_row(np.array(values).reshape(4, 4), path, f"line {number}"))
+    if not poses:
+        raise TrajectoryError("trajectory file has no poses", path)
+    return np.stack(poses)
 
 
-def _read_text(path: str | Path) -> str:
-    """Read a whole text file (UTF-8, optional BOM), mapping OS errors to `TrajectoryError`."""
-    try:
-        return Path(path).read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise TrajectoryError("trajectory file does not exist", path) from None
-    except IsADirectoryError:
-        raise TrajectoryError("is a directory, expected a trajectory file", path) from None
-    except UnicodeDecodeError as exc:
-        raise TrajectoryError(f"not a UTF-8 text file (byte {exc.start})", path) from None
-    except OSError as exc:
-        raise TrajectoryError(f"cannot read trajectory file: {exc.strerror or exc}", path) from exc
+def read_matrix_file(path: str | Path) -> np.ndarray:
+    """Read one 4x4 matrix written as 4 lines of 4 numbers (7-Scenes' ``frame-XXXXXX.pose.txt``, ``T_WC``).
+
+    Returns (4, 4) float64. Only the bottom row is checked (``0 0 0 1``), as in `read_matrix_per_line`.
+    """
+    rows = list(token_lines(path, separators=","))
+    if len(rows) != 4 or any(len(tokens) != 4 for _, tokens in rows):
+        raise TrajectoryError("expected a 4x4 matrix: 4 lines of 4 numbers", path)
+    matrix = np.array(
+        [[_parse_float(path, number, column, token) for column, token in enumerate(tokens, 1)]
+         for number, tokens in rows]
+    )
+    return _checked_bottom_row(matrix, path, "pose")
+
+
+def _checked_bottom_row(matrix: np.ndarray, path: str | Path, where: str) -> np.ndarray:
+    if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=_MATRIX_BOTTOM_ATOL):
+        raise TrajectoryError(f"{where}: last row of a 4x4 pose must be 0 0 0 1, got {matrix[3]}", path)
+    return matrix
+
+
+# --------------------------------------------------------------------------------------------
+# shared helpers
 
 
 def _parse_float(path: str | Path, number: int, column: int, token: str) -> float:

@@ -1,4 +1,4 @@
-"""Tests for pow3rmap.io.trajectory: the Trajectory container, TUM and Open3D .log files."""
+"""Tests for pow3rmap.io.trajectory: the Trajectory container, TUM, Open3D .log and 4x4 matrix files."""
 
 from __future__ import annotations
 
@@ -14,9 +14,12 @@ from pow3rmap.io.trajectory import (
     read_index_trajectory,
     read_open3d_log,
     read_open3d_log_matrices,
+    read_matrix_file,
+    read_matrix_per_line,
     read_tum,
     write_tum,
 )
+from pow3rmap.io.textlines import COMMENTS_TRAILING, COMMENTS_WHOLE_LINE, split_token_lines
 from pow3rmap.testing import SHARED_DATA
 
 DATA = SHARED_DATA
@@ -264,3 +267,43 @@ def test_read_open3d_log_empty_and_blank_lines(tmp_path):
     path = _write(tmp_path, _GOOD_BLOCK.format(i=3, j=4) + "\n" + _GOOD_BLOCK.format(i=7, j=8), name="ok.log")
     traj = read_open3d_log(path, fps=10.0)
     np.testing.assert_array_equal(traj.stamps, [0.3, 0.7])
+
+
+def test_line_parser_comment_modes():
+    text = "# header\n1.0 rgb/a#b.png # note\n\n  # indented comment\n2,3\n"
+    assert list(split_token_lines(text, comments=COMMENTS_WHOLE_LINE)) == [
+        (2, ["1.0", "rgb/a#b.png", "#", "note"]), (5, ["2,3"])]
+    assert list(split_token_lines(text, separators=",", comments=COMMENTS_TRAILING)) == [
+        (2, ["1.0", "rgb/a"]), (5, ["2", "3"])]
+    assert [n for n, _ in split_token_lines(text, comments=None)] == [1, 2, 4, 5]
+
+
+def test_read_matrix_per_line_and_matrix_file(tmp_path):
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[:, :3, 3] = np.arange(9.0).reshape(3, 3) / 7  # not exactly representable in decimal
+    np.savetxt(tmp_path / "traj.txt", poses.reshape(3, 16), fmt="%.17g")
+    np.testing.assert_array_equal(read_matrix_per_line(tmp_path / "traj.txt"), poses)
+    np.savetxt(tmp_path / "pose.txt", poses[1], fmt="%.17g")
+    np.testing.assert_array_equal(read_matrix_file(tmp_path / "pose.txt"), poses[1])
+
+
+@pytest.mark.parametrize(("content", "rule"), [
+    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0\n", "line 1: expected 16 numbers"),
+    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 2\n", "line 1: last row of a 4x4 pose must be 0 0 0 1"),
+    ("1 0 0 0 0 1 0 0 0 0 1 x 0 0 0 1\n", "line 1: column 12 'x' is not a number"),
+    ("# nothing\n", "has no poses"),
+])
+def test_read_matrix_per_line_malformed(tmp_path, content, rule):
+    with pytest.raises(TrajectoryError, match=rule) as info:
+        read_matrix_per_line(_write(tmp_path, content))
+    assert "traj.txt" in str(info.value)
+
+
+@pytest.mark.parametrize(("content", "rule"), [
+    ("1 0 0 0\n0 1 0 0\n0 0 1 0\n", "4 lines of 4 numbers"),
+    ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 1 1\n", "pose: last row"),
+    ("1 0 0 0\n0 1 0 y\n0 0 1 0\n0 0 0 1\n", "line 2: column 4 'y' is not a number"),
+])
+def test_read_matrix_file_malformed(tmp_path, content, rule):
+    with pytest.raises(TrajectoryError, match=rule):
+        read_matrix_file(_write(tmp_path, content, "pose.txt"))
