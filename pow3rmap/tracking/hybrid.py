@@ -1,7 +1,7 @@
 """The hybrid variant's ICP frames (paper Sec. III-G): sensor depth against the keyframe's canonical pointmap.
 
 Every ``hybrid.every``-th processed frame skips the network: its back-projected sensor depth is aligned
-by coarse-to-fine point-to-plane ICP (Open3D's tensor kernel, CUDA when present) to the depth of the
+by coarse-to-fine point-to-plane ICP (the torch kernel by default, see below) to the depth of the
 current keyframe's canonical pointmap, the network's metric prediction. The pose is SE(3) in the
 keyframe's camera, so the frame inherits the keyframe's Sim(3) scale. A result that is not finite,
 whose finest-level cost rises, or with too few inliers is refused and the frame takes a network pass

@@ -1,6 +1,6 @@
 """Point-to-plane ICP on projective association, coarse to fine (Open3D tensor odometry kernels).
 
-Used by the sensor front end for every frame and, later, by the hybrid mode for alternate frames.
+Used by the sensor front end for every frame, and by the hybrid mode with ``hybrid.kernel: open3d``.
 We drive Open3D's single-iteration kernel ``compute_odometry_result_point_to_plane`` ourselves instead
 of calling ``rgbd_odometry_multi_scale`` because that lets us (a) build the keyframe's vertex/normal
 pyramid once per keyframe instead of once per frame, and (b) see the cost of every iteration, so a
