@@ -221,7 +221,7 @@ class SitesConfig:
 
 @dataclass(frozen=True)
 class MatchingConfig:
-    """Projective matching of pointmaps in ray space (paper Sec. III-C, spec §5)."""
+    """Projective matching of pointmaps in ray space (paper Sec. III-C; docs/tracking.md §Projective matching)."""
 
     max_iter: int = _doc("Levenberg-Marquardt iterations per pixel.", default=10)
     lambda_init: float = _doc("Initial LM damping (dimensionless).", default=1e-8)
@@ -233,7 +233,7 @@ class MatchingConfig:
 @dataclass(frozen=True)
 class TrackingConfig:
     """Frame-to-keyframe tracking: the starting pose, and the Sim(3) solve from matched pointmaps
-    (paper Eq. 3-4, spec §6)."""
+    (paper Sec. III-D, Eq. 3-4)."""
 
     init: Literal["previous", "constant_velocity"] = _doc(
         "Starting pose of each frame (both front ends): the previous frame's pose relative to the keyframe, "
@@ -339,7 +339,7 @@ class OracleConfig:
 
 @dataclass(frozen=True)
 class BackendConfig:
-    """The global Sim(3) optimisation over keyframes (paper Sec. III-E, Eq. 5-7, spec §7)."""
+    """The global Sim(3) optimisation over keyframes (paper Sec. III-E, Eq. 5-7)."""
 
     enabled: bool = _doc("Run the backend after every new keyframe (false = front end only).", default=True)
     mode: Literal["single", "thread"] = _doc(
@@ -441,7 +441,7 @@ class BackendConfig:
 
 @dataclass(frozen=True)
 class RetrievalConfig:
-    """Image retrieval for loop closure and relocalisation (ASMK over local features, spec §8)."""
+    """Image retrieval for loop closure and relocalisation (ASMK; paper Sec. III-E; docs/backend.md §Retrieval)."""
 
     enabled: bool = _doc("Query the keyframe database for loop candidates on every new keyframe.", default=True)
     features: Literal["auto", "tokens", "sift"] = _doc(

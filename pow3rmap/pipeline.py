@@ -277,7 +277,7 @@ class Pipeline:
             with self.timer("reloc"):
                 reloc = self.backend.relocalise(frame, self.frontend.frame_features(prediction))
             if reloc is not None:
-                # Continue from the relocalised pose, not the stale pre-loss one (spec §14 item 4).
+                # Continue from the relocalised pose, not the stale pre-loss one (docs/design.md §Known upstream bugs).
                 self.relocalisations += 1
                 log.info("frame %d: relocalised against keyframe %d", frame.index, reloc.edges[0].i)
                 self._add_keyframe(frame, reloc.T_WC, prediction, reloc=reloc)

@@ -11,7 +11,7 @@ printed too; on a CPU activations are not measured.
 
 From the per-keyframe averages (keyframe, its share of edges and of map-only keyframes) it prints the number
 of keyframes that fit beside the weights in 8 GiB, and compares with a fixed 512-keyframe buffer of 8.7 MB
-each (4.4 GB whether or not it is used; MASt3R-SLAM's design, tracking_backend_spec §4.4).
+each (4.4 GB whether or not it is used; MASt3R-SLAM's design, docs/design.md §Known upstream bugs).
 
     python tools/bench_memory.py ../shared/data/tum_fr1_rpy_first30 [--model oracle|sensor] [--stride 1]
 """

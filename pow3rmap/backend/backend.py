@@ -1,6 +1,6 @@
 """The backend of Fig. 2 (4, 5): edges for every new keyframe, loop closure, relocalisation, the solve.
 
-On every new keyframe k (spec §7.1, paper Sec. III-E):
+On every new keyframe k (paper Sec. III-E; docs/backend.md §On every new keyframe):
 
 1. the edge to the previous keyframe, always kept (``consecutive``);
 2. retrieval: the keyframe's features query the database (top k above the score floor, keyframes

@@ -1,4 +1,4 @@
-"""Global Sim(3) Gauss-Newton over keyframe poses (paper Sec. III-E, Eq. 5-6; spec §7.3-7.5).
+"""Global Sim(3) Gauss-Newton over keyframe poses (paper Sec. III-E, Eq. 5-6; docs/backend.md §Linear system).
 
 Unknowns: the world poses T_WC of all keyframes, LEFT updates ``T ← Exp(δ)·T``; the gauge keyframes
 (`graph.gauge_keyframes`: keyframe 0, and the first of any component cut off from it) are fixed.
@@ -12,9 +12,9 @@ whitened by √w/σ_px on the pixel rows and √w/σ_z^g on the log-depth row, w
 behind the camera or more than `PROJECTION_MARGIN_PX` outside the image, z below ``min_depth``.
 
 Linearisation: per directed edge the 7×7 ``M = Σ J_hᵀΩJ_h`` and ``v = Σ J_hᵀΩr`` in the relative
-tangent space (J_h = ∂(u, v, log z)/∂ξ of the prediction, spec §2.3), batched over chunks of edges
+tangent space (J_h = ∂(u, v, log z)/∂ξ, docs/design.md §Geometry formulas), batched over chunks of edges
 padded to a common length (sorted by length, so little padding). Chained to world poses with
-A = Adj(T_i⁻¹): H_jj = H_ii = AᵀMA, H_ij = H_ji = −AᵀMA, g_j = Aᵀv, g_i = −g_j (spec §7.5).
+A = Adj(T_i⁻¹): H_jj = H_ii = AᵀMA, H_ij = H_ji = −AᵀMA, g_j = Aᵀv, g_i = −g_j (docs/backend.md §Linear system).
 
 Streaming: each chunk's padded planes are built from the edges' compact correspondences when the
 linearisation reaches the chunk. Its fixed planes (28 B per padded correspondence) are kept for the next
@@ -76,7 +76,7 @@ _GPU_CHUNK_BUDGET = 1 << 21
 
 @dataclass(frozen=True)
 class KeyframeData:
-    """What the solve reads of the keyframes, fixed during one solve (the anchored copy, spec §7.2).
+    """What the solve reads of the keyframes, fixed during one solve (the anchored copy, paper Sec. III-E).
 
     Attributes:
         depth: (N, P) float32 anchored depths z along each pixel's ray (0 = no point).

@@ -2,7 +2,7 @@
 
 Conventions (OpenCV axes, integer pixel centres with u = column and v = row, K at the resolution of
 the image it is used with) are defined in :mod:`pow3rmap.geometry`; formulas follow
-``tracking_backend_spec.md`` §2.3.
+docs/design.md §Geometry formulas.
 
 Intrinsics ``K`` are (3, 3) or batched (..., 3, 3). Like ``SE3.act``, K's batch dims align with the
 LEADING dims of the point/pixel tensor and the remaining dims are broadcast over: K (B, 3, 3) works
@@ -165,7 +165,7 @@ def ray_constrain(X: Tensor, K: Tensor) -> Tensor:
 def in_image(uv: Tensor, H: int, W: int, border: int = 0) -> Tensor:
     """Mask of pixels strictly inside the image: border < u < W-1-border, border < v < H-1-border.
 
-    Strict as in spec §2.3 so that bilinear sampling has all four neighbours. uv (..., 2) -> (...) bool.
+    Strict, so bilinear sampling has all four neighbours (docs/design.md §Geometry formulas). uv (..., 2) -> (...) bool.
     """
     _check_trailing("in_image", uv, (2,), "uv")
     u, v = uv[..., 0], uv[..., 1]
@@ -192,8 +192,8 @@ def project_jacobian(P: Tensor, K: Tensor) -> Tensor:
 
 
 def _measurement_jacobian_left(P: Tensor, K: Tensor, with_scale: bool, name: str) -> Tensor:
-    """∂(u, v, log z)/∂P · [I | -[P]× | P] written out row by row (spec §2.3), so that the hot path
-    needs no batched 3x3 @ 3x7 product. P (..., 3) -> (..., 3, 7) or (..., 3, 6) without σ."""
+    """∂(u, v, log z)/∂P · [I | -[P]× | P] written out row by row (docs/design.md §Geometry formulas),
+    so that the hot path needs no batched 3x3 @ 3x7 product. P (..., 3) -> (..., 3, 7) or (..., 3, 6) without σ."""
     _check_trailing(name, P, (3,), "P")
     _check_K(name, K)
     fx, fy, _, _ = _intrinsics(K, P.dim() - 1)
@@ -215,7 +215,7 @@ def _measurement_jacobian_left(P: Tensor, K: Tensor, with_scale: bool, name: str
 def project_log_depth_jacobian_left_sim3(P: Tensor, K: Tensor) -> Tensor:
     """Jacobian of (u, v, log z) of Exp(ξ)·P w.r.t. a LEFT Sim3 perturbation ξ = [τ, ω, σ] at ξ = 0.
 
-    With x̄ = x/z, ȳ = y/z the rows are (spec §2.3)
+    With x̄ = x/z, ȳ = y/z the rows are (docs/design.md §Geometry formulas)
     u: [fx/z, 0, -fx·x̄/z, -fx·x̄ȳ, fx(1+x̄²), -fx·ȳ, 0],
     v: [0, fy/z, -fy·ȳ/z, -fy(1+ȳ²), fy·x̄ȳ, fy·x̄, 0],
     log z: [0, 0, 1/z, ȳ, -x̄, 0, 1].

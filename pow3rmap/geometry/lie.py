@@ -1,8 +1,8 @@
 """Lie groups SO(3), SE(3) and Sim(3) on batched torch tensors.
 
 Conventions (storage layouts, tangent ordering, LEFT updates, T_AB naming, Open3D's extrinsic) are
-defined once in :mod:`pow3rmap.geometry`; the Sim(3) formulas follow
-``tracking_backend_spec.md`` §2.1 and were implemented from the math.
+defined once in :mod:`pow3rmap.geometry`; the Sim(3) formulas are summarised in
+docs/design.md §Geometry formulas and were implemented from the math.
 
 Every function is pure torch, works for float32 and float64 on any device and broadcasts over any
 number of leading ("batch") dimensions without Python loops.
@@ -195,7 +195,7 @@ def so3_exp(omega: Tensor) -> Tensor:
     half = 0.5 * theta
     imag_exact = torch.sin(half) / theta
     real_exact = torch.cos(half)
-    # Taylor series of sin(θ/2)/θ and cos(θ/2) (spec §2.1), exact to eps below the threshold
+    # Taylor series of sin(θ/2)/θ and cos(θ/2) (docs/design.md §Geometry formulas), exact to eps below the threshold
     imag_series = 0.5 - theta2 / 48.0 + theta2 * theta2 / 3840.0
     real_series = 1.0 - theta2 / 8.0 + theta2 * theta2 / 384.0
     imag = torch.where(small, imag_series, imag_exact)
@@ -229,13 +229,13 @@ def so3_log(q_xyzw: Tensor) -> Tensor:
 
 
 def sim3_W_coefficients(sigma: Tensor, theta2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Coefficients (A, B, C) of W(σ, φ) = C·I + A·[φ]× + B·[φ]×² (spec §2.1). (...), (...) -> 3 x (...).
+    """Coefficients (A, B, C) of W(σ, φ) = C·I + A·[φ]× + B·[φ]×² (docs/design.md §Geometry formulas).
 
     ``theta2`` is |φ|² (squared so that no sqrt is needed at 0). W = ∫₀¹ e^{σu}·exp(u[φ]×) du maps
     the tangent translation τ to the group translation t = W·τ. Four regions:
     θ≈0 and σ≈0: Taylor series in both; θ≈0: closed forms in σ; σ≈0: the general A, B (regular at
     σ = 0 when θ > 0) with C's Taylor series; general: closed forms. ``1 - s·cosθ`` is evaluated as
-    ``2·sin²(θ/2) - expm1(σ)·cosθ`` to avoid cancellation near the origin.
+    ``2·sin²(θ/2) - expm1(σ)·cosθ`` to avoid cancellation near the origin. (...), (...) -> 3 x (...).
     """
     eps = _branch_eps(sigma.dtype)
     one = torch.ones_like(sigma)
@@ -543,7 +543,7 @@ class Sim3(_SimilarityBase):
         return torch.cat([tau, omega, sigma[..., None]], dim=-1)
 
     def adjoint(self) -> Tensor:
-        """Adjoint (..., 7, 7) = [[sR, [t]×R, -t], [0, R, 0], [0, 0, 1]] (spec §2.1).
+        """Adjoint (..., 7, 7) = [[sR, [t]×R, -t], [0, R, 0], [0, 0, 1]] (docs/design.md §Geometry formulas).
 
         Exp(Adj(T)·ξ) = T·Exp(ξ)·T⁻¹ with ξ ordered [τ, ω, σ].
         """

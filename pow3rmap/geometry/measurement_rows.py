@@ -1,8 +1,8 @@
 """Robustly weighted Jacobian rows of the calibrated measurement (u, v, log z), stored compactly.
 
 The tracker (frame → keyframe) and the backend (keyframe ↔ keyframe) solve for Sim(3) poses from
-the same measurement; both write only the structurally non-zero entries of each row (spec §2.3) into
-a float64 buffer E whose Gram matrix EᵀE, mapped by `entry_selection_matrix`, gives [H, g].
+the same measurement; both write only the structurally non-zero entries of each row (docs/design.md §Geometry formulas)
+into a float64 buffer E whose Gram matrix EᵀE, mapped by `entry_selection_matrix`, gives [H, g].
 Every function is elementwise over trailing dimensions: E may be (3, 6, n) or (3, 6, edges, n).
 """
 
@@ -35,7 +35,7 @@ def entry_selection_matrix(device: torch.device) -> Tensor:
 def write_weighted_jacobian(E: Tensor, geometry: Tensor, s: Tensor) -> None:
     """Write s'·∂(u, v, log z)/∂ξ for a LEFT Sim3 perturbation ξ = [τ, ω, σ] into E (3, 6, n) float64.
 
-    Rows of spec §2.3 (= project_log_depth_jacobian_left_sim3) with x̄ = x/z, ȳ = y/z:
+    Rows of docs/design.md §Geometry formulas (= project_log_depth_jacobian_left_sim3) with x̄ = x/z, ȳ = y/z:
     u: [fx/z, 0, −fx·x̄/z, −fx·x̄ȳ, fx(1+x̄²), −fx·ȳ, 0], v: [0, fy/z, −fy·ȳ/z, −fy(1+ȳ²), fy·x̄ȳ, fy·x̄, 0],
     log z: [0, 0, 1/z, ȳ, −x̄, 0, 1]. Each weighted by its row's robust sqrt-information. Only the
     non-zero entries are stored, in the order of `XI_OF_ENTRY`.

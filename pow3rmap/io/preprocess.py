@@ -10,7 +10,7 @@ they stay pixel-aligned:
 Pixel convention (see `pow3rmap.geometry`): pixel centres sit at integer coordinates. A resize by a
 factor ``s`` therefore maps ``u' = (u + 0.5)·s − 0.5``, so ``fx' = s·fx`` and
 ``cx' = s·(cx + 0.5) − 0.5``; a crop subtracts its offset from ``cx, cy``. (The reference
-implementation dropped the half-pixel term; see tracking_backend_spec §14.9.)
+implementation dropped the half-pixel term; see docs/design.md §Known upstream bugs.)
 """
 
 from __future__ import annotations
@@ -283,7 +283,7 @@ class Resampler:
         # alpha=0: zoom in until every output pixel maps inside the raw image, so no black border
         # reaches the network (it would read as content) and depth gets no fake invalid frame; the
         # price is a few per cent of field of view at the edges. centerPrincipalPoint=False keeps the
-        # principal point where the lens has it instead of re-warping to the centre (spec §14.10).
+        # principal point where the lens has it, not re-warped to the centre (docs/design.md §Known upstream bugs).
         K_new, _ = cv2.getOptimalNewCameraMatrix(
             K, distortion, (width, height), 0.0, (width, height), centerPrincipalPoint=False
         )

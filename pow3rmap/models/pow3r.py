@@ -1,5 +1,5 @@
-"""The Pow3R two-view network (Jin et al., CVPR 2025), implemented from pow3rmap's spec
-(``docs/pow3r_network_spec.md``); it loads the official checkpoints unchanged.
+"""The Pow3R two-view network (Jang et al., CVPR 2025), implemented from the paper and our own notes
+(``docs/network.md``); it loads the official checkpoints unchanged.
 
 A ViT encoder embeds each image (with optional ray and depth priors injected in some blocks), two
 cross-attending decoders exchange information between the views (with an optional relative-pose

@@ -1,7 +1,7 @@
 """Building blocks of the Pow3R network: attention with RoPE2D (and the CLS rule), MLPs, encoder and
 decoder blocks, patch embedders and the linear heads.
 
-Module and attribute names follow the official state_dict keys (spec §7), so checkpoints load
+Module and attribute names follow the official state_dict keys (docs/network.md §State dict), so checkpoints load
 without remapping. Token tensors are token-major: (B, L, C) for features and (B, L, heads, Dh) for
 head vectors, where L = N (+1 with a CLS token) and N = h·w patch tokens.
 """
@@ -39,7 +39,7 @@ def rope_attention(
     rope_k: tuple[torch.Tensor, torch.Tensor],
     has_cls: bool,
 ) -> torch.Tensor:
-    """softmax(q·kᵀ/√Dh)·v with RoPE2D on q and k, following the CLS rule of spec §3.5.
+    """softmax(q·kᵀ/√Dh)·v with RoPE2D on q and k and the CLS rule of docs/network.md §Attention with a CLS token.
 
     Args:
         q: (B, Lq, H, Dh); k, v: (B, Lk, H, Dh). With ``has_cls`` token 0 of q and of k is a CLS

@@ -40,7 +40,7 @@ def read_checkpoint(path: str | Path) -> tuple[str, dict[str, torch.Tensor]]:
     if isinstance(ckpt, Mapping) and "definition" in ckpt and "weights" in ckpt:
         definition, weights = ckpt["definition"], ckpt["weights"]
     elif isinstance(ckpt, Mapping) and "model" in ckpt and isinstance(getattr(ckpt.get("args"), "model", None), str):
-        # Training-era layout: same edits upstream's _load_model makes (see spec §1).
+        # Training-era layout: same edits upstream's _load_model makes (see docs/network.md §Checkpoint).
         definition = ckpt["args"].model.replace("convManyAR", "convP")
         weights = _as_mapping(ckpt["model"], path)
         weights = {k.replace("_downstream_head", "downstream_head"): v for k, v in weights.items()}

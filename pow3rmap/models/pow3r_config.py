@@ -28,7 +28,7 @@ class NetworkInputError(Pow3rmapError):
     """Inputs of the Pow3R network that break its rules (image size, view shapes, prior shapes)."""
 
 
-# The presumed definition string of Pow3R_ViTLarge_BaseDecoder_512_linear.pth (spec §1: inferred,
+# The presumed definition string of Pow3R_ViTLarge_BaseDecoder_512_linear.pth (docs/network.md §Checkpoint: inferred,
 # the file itself could not be read). Used for benchmarks and structure tests, never for loading.
 RELEASE_DEFINITION = (
     "Pow3R(mode='inject[0]_cls', patch_embed_cls='ManyAR_PatchEmbed', img_size=(512, 512), "
@@ -149,7 +149,7 @@ _ARG_RULES = {
     "patch_size": (_is_int, "an int"),
     "mlp_ratio": (_is_number, "a number"),
     "norm_im2_in_dec": (lambda v: isinstance(v, bool), "True or False"),
-    "landscape_only": (lambda v: isinstance(v, bool), "True or False"),  # informational (spec §6)
+    "landscape_only": (lambda v: isinstance(v, bool), "True or False"),  # informational (docs/network.md §Orientation)
     "freeze": (lambda v: isinstance(v, str), "a string"),  # training only
     "mask_ratio": (_is_number, "a number"),  # pretraining only
 }

@@ -1,4 +1,4 @@
-"""Building Pow3R's optional prior inputs from raw sensor data (spec §4).
+"""Building Pow3R's optional prior inputs from raw sensor data (paper Sec. III-B; docs/network.md §Priors).
 
 * intrinsics K -> ``known_rays`` (B, 3, H, W): K⁻¹·[x, y, 1]ᵀ at integer pixel indices (no +0.5);
 * depth (metres, 0/NaN/inf/negative = hole) -> ``known_depth`` (B, 2, H, W):

@@ -1,6 +1,6 @@
 """2D rotary position embedding (RoPE2D) for patch tokens on an h×w grid.
 
-Convention (spec §3.3): a head vector of size Dh is split into two halves of d = Dh/2; the first
+Convention (docs/network.md §RoPE2D): a head vector of size Dh is split into two halves of d = Dh/2; the first
 half is rotated by the token's row index, the second by its column index. Within a half
 u = [u_a, u_b] (two blocks of d/2) the rotation is "rotate-half", not interleaved pairs:
 

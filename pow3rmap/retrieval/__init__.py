@@ -1,4 +1,4 @@
-"""Image retrieval for loop closure and relocalisation: ASMK over local features (spec §8, paper III-E).
+"""Retrieval for loop closure and relocalisation, ASMK over local features (paper III-E; docs/backend.md §Retrieval).
 
 `make_retrieval` builds the `Retrieval` object of a run from ``cfg.retrieval`` at start-up: it picks the
 features (``auto``: Pow3R encoder tokens for the pow3r model when a token codebook is configured, as in

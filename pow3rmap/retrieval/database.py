@@ -1,4 +1,4 @@
-"""The keyframe retrieval database: ASMK with binary residuals over a fixed codebook (spec §8.2).
+"""The keyframe retrieval database: ASMK with binary residuals over a fixed codebook (docs/backend.md §Retrieval).
 
 Built on the ``asmk`` package's machinery: `asmk.codebook.Codebook` (nearest visual words through a
 faiss ``IndexFlatL2``), `asmk.kernel.ASMKKernel` (residual aggregation per visual word, binarised

@@ -1,4 +1,4 @@
-"""Local features that the retrieval database indexes: RootSIFT, or Pow3R encoder tokens (spec §8.1).
+"""Local features that the retrieval database indexes: RootSIFT, or Pow3R encoder tokens (paper Sec. III-E).
 
 - `extract_sift`: OpenCV SIFT on the grey image, RootSIFT-normalised (L1-normalise, square root, so the
   Euclidean distance compares Hellinger kernels; Arandjelović & Zisserman, CVPR 2012). The descriptors

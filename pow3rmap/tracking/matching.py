@@ -1,4 +1,4 @@
-"""Projective pointmap matching in ray space (paper Sec. III-C, ``tracking_backend_spec.md`` §5).
+"""Projective pointmap matching in ray space (paper Sec. III-C; docs/tracking.md §Projective matching).
 
 For every pixel n of image 2 we look for the continuous position p in image 1 whose ray
 ψ(X11(p)) = X11(p)/‖X11(p)‖ best matches the target ray ψ(X21[n]):
@@ -9,7 +9,7 @@ solved by a per-pixel 2-DoF Levenberg–Marquardt on a bilinearly sampled 9-chan
 and its ∂/∂u, ∂/∂v), all pixels in parallel and with a fixed iteration count, so the whole call is
 a handful of batched kernels with no device-to-host synchronisation.
 
-Deliberate departures from the reference implementation (spec §14 item 8):
+Deliberate departures from the reference implementation (docs/design.md §Known upstream bugs):
 
 - The integer pixel is the ROUNDED continuous position (pixel centres sit at integers), not the
   truncated one.
@@ -49,7 +49,7 @@ Tensor = torch.Tensor
 
 __all__ = ["Matches", "ray_gradient_image", "match_projective"]
 
-# Scharr-like derivative kernel (spec §2.4): x-kernel rows [-3 0 3], [-10 0 10], [-3 0 3], times 1/32;
+# Scharr-like derivative kernel (docs/tracking.md §Projective matching): x rows [-3 0 3], [-10 0 10], [-3 0 3], /32;
 # separable as smoothing (3, 10, 3) ⊗ central difference (-1, 0, 1). Exactly the unit derivative on a
 # linear ramp: (3 + 10 + 3)·2/32 = 1. The outer taps are equal, which `_scharr` uses.
 _SMOOTH_OUTER, _SMOOTH_CENTRE = 3.0, 10.0
@@ -60,7 +60,7 @@ _SCHARR_NORM = 1.0 / 32.0
 # thread within noise; 16k and below lose to the per-kernel overhead).
 _CPU_CHUNK_PIXELS_PER_THREAD = 32768
 
-# LM damping schedule (spec §5.2).
+# LM damping schedule (docs/tracking.md §Projective matching).
 _LAMBDA_ON_ACCEPT = 0.1
 _LAMBDA_ON_REJECT = 10.0
 
@@ -128,7 +128,7 @@ def _pad_linear(x: Tensor) -> Tensor:
     """Pad (B, H, W, C) by one pixel on H and W with linear extrapolation: x[-1] = 2·x[0] − x[1].
 
     Equals 2·replicate − reflect (also at the corners: 2·x[0, 0] − x[1, 1]). Reflect padding
-    (spec §2.4) makes the derivative normal to the border exactly zero on the border row/column, so
+    (upstream's choice) makes the derivative normal to the border exactly zero on the border row/column, so
     a pixel that starts there (identity start on column 0) can never leave it and one converging
     onto it gets half the true Jacobian. Linear extrapolation keeps the kernel unbiased on a ramp up
     to and including the border; interior pixels are unaffected. Written on slices of the channels-
@@ -184,7 +184,7 @@ def _ray_gradients_into(image: Tensor) -> Tensor:
 
 
 def _ray_gradients(rays_chw: Tensor) -> Tensor:
-    """(B, 3, H, W) unit rays -> (B, 9, H, W) = [ray, ∂ray/∂u, ∂ray/∂v] (spec §2.4 kernels)."""
+    """(B, 3, H, W) unit rays -> (B, 9, H, W) = [ray, ∂ray/∂u, ∂ray/∂v] (kernels: see ray_gradient_image)."""
     B, _, H, W = rays_chw.shape
     image = rays_chw.new_empty(B, H, W, 9)
     image[..., 0:3] = rays_chw.permute(0, 2, 3, 1)
@@ -195,9 +195,9 @@ def ray_gradient_image(X: Tensor) -> Tensor:
     """Unit rays of a pointmap and their image derivatives.
 
     X (B, H, W, 3) -> (B, 9, H, W): channels 0-2 the unit ray X/‖X‖, 3-5 its ∂/∂u (along columns),
-    6-8 its ∂/∂v (along rows), by the 1/32-normalised Scharr-like kernels of spec §2.4. The one-pixel
-    padding extrapolates linearly instead of reflecting (see `_pad_linear`: reflection zeroes the
-    border derivative); interior pixels are exactly the spec's. Non-finite or zero-norm points are
+    6-8 its ∂/∂v (along rows), by the 1/32-normalised Scharr-like kernels (docs/tracking.md §Projective matching).
+    The one-pixel padding extrapolates linearly instead of reflecting (see `_pad_linear`: reflection zeroes the
+    border derivative); interior pixels are exactly those kernels'. Non-finite or zero-norm points are
     given a zero ray before differentiation.
     """
     _check_pointmap("ray_gradient_image", X)
@@ -316,8 +316,8 @@ def _normal_equation_terms(sample: Tensor, targets: Tensor, out: Tensor, ws: _Wo
     overwritten by the error), targets (N, 3, Q) unit rays -> out (N, 7, Q) = [JᵀJ_uv, JᵀJ_vv,
     JᵀJ_uu, cost, Jᵀe_u, Jᵀe_v, Jᵀe_u] (rows `_B` …) with e = r̂ − t, r̂ the re-normalised sampled
     ray, cost = ‖e‖² and J = [∂ray/∂u ∂ray/∂v] (3×2; the derivative of the re-normalisation is
-    ignored, spec §5.2). A zero sampled ray (all four neighbours invalid) stays zero, so its cost is
-    ~1 and it never converges.
+    ignored, docs/tracking.md §Projective matching). A zero sampled ray (all four neighbours invalid) stays zero,
+    so its cost is ~1 and it never converges.
 
     With e written over the ray channels, the sample is the 3-vector block [e, ∂ray/∂u, ∂ray/∂v], so
     e·[e, gu, gv] and gv·[gu, gv] are one broadcast product and one channel sum each, landing
@@ -380,7 +380,7 @@ def _inverse_where_positive(det: Tensor, out: Tensor) -> Tensor:
 def _levenberg_marquardt(
     image: Tensor, targets: Tensor, uv: Tensor, cfg: MatchingConfig
 ) -> tuple[Tensor, Tensor]:
-    """Per-pixel LM over a fixed number of iterations (spec §5.2).
+    """Per-pixel LM over a fixed number of iterations (docs/tracking.md §Projective matching).
 
     image (N, 9, H, W), targets (N, 3, Q), uv (N, 2, Q) start (updated in place) -> (uv, cost (N, Q));
     cost is the squared ray error at the returned position. The N rows are images or blocks of one

@@ -1,4 +1,4 @@
-"""Sim(3) frame-to-keyframe pose from matched, ray-constrained pointmaps (paper Sec. III-D, spec §6.3).
+"""Sim(3) frame-to-keyframe pose from matched pointmaps on their rays (paper III-D; docs/tracking.md §Sim(3) solve).
 
 Unknown: ``T_kf`` (maps frame-camera points into the keyframe camera). For every keyframe pixel n with
 a match, the frame's point ``X_f[n]`` is moved into the keyframe, ``P_n = T_kf · X_f[n]``, and compared
@@ -9,8 +9,8 @@ with the keyframe's own point ``X_k[n]`` in the calibrated measurement space (u,
 whitened by 1/σ_px on u, v and 1/σ_z on log z (match confidence q ≡ 1), with an IRLS Huber weight per
 whitened component. Gauss-Newton on the LEFT perturbation ``T ← Exp(δ)·T`` (conventions in
 :mod:`pow3rmap.geometry`), with the rows of
-:func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` (spec §2.3) evaluated in a
-structure-of-arrays layout (see ``_Problem``). Pixels are invalid where either point is non-finite
+:func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` (docs/design.md §Geometry formulas)
+evaluated in a structure-of-arrays layout (see ``_Problem``). Pixels are invalid where either point is non-finite
 or has z <= ``cfg.min_depth``, or the prediction lands more than ``PROJECTION_MARGIN_PX`` outside
 the image. Lost (ok=False, never an exception): fewer than ``cfg.min_match_fraction`` usable pixels
 before solving or at the result, normal equations that do not factorise (or are singular to working
@@ -246,7 +246,7 @@ class _Problem:
     elementwise op runs over contiguous (P,) vectors. The (P, 3, 7) layout of
     :func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` would cost a strided
     21-way stack per iteration (the whole solve measured about 2x slower on CPU with it); the rows
-    below are that function's rows (spec §2.3), checked against it in the tests.
+    below are that function's rows (docs/design.md §Geometry formulas), checked against it in the tests.
 
     On the CPU the pixels are processed in chunks of `_CPU_CHUNK_PIXELS` whose partial sums (float64)
     are added up: the same per-pixel arithmetic, up to ~1.25x faster for the cache (1 thread; less
@@ -368,7 +368,7 @@ def _solve_normal_equations(H: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
 def _gauss_newton(problem: _Problem, T_data: Tensor, cfg: TrackingConfig) -> tuple[Tensor, Tensor, Tensor]:
     """Iterate T ← Exp(δ)·T with device-side stopping (see the module docstring).
 
-    Stopping rule (spec §6.3), evaluated after every applied step: |c_prev − c|/c_prev < rel_cost_tol
+    Stopping rule (docs/tracking.md §Sim(3) solve), after every applied step: |c_prev − c|/c_prev < rel_cost_tol
     (c = cost at this step's linearisation point, c_prev the previous one; never true on the first
     step) or ‖δ‖ < step_tol. A failed factorisation stops with the pose before that step.
 

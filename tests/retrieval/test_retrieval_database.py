@@ -1,5 +1,5 @@
-"""ASMK database: the spec's score formula on a hand-made case, incremental == batch == the asmk package,
-caller ids, exclusion, k and min_score."""
+"""ASMK database: the score formula of docs/backend.md §Retrieval on a hand-made case,
+incremental == batch == the asmk package, caller ids, exclusion, k and min_score."""
 
 import math
 
@@ -100,7 +100,7 @@ def test_incremental_equals_batch_equals_asmk_package():
     batch.add_batch([(i, feats[i]) for i in ids])
     assert len(incremental) == len(batch) == len(ids) and incremental.ids == tuple(ids)
 
-    # The asmk package's own batch pipeline with the spec's parameters (consecutive image ids 0..n-1).
+    # The asmk package's own batch pipeline with our parameters (docs/backend.md §Retrieval; consecutive image ids 0..n-1).
     params = {
         "index": {"gpu_id": None},
         "build_ivf": {"kernel": {"binary": True}, "ivf": {"use_idf": False},
