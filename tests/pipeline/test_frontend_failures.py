@@ -11,10 +11,10 @@ import torch
 from pow3rmap.config import load_config
 from pow3rmap.frames import Frame
 from pow3rmap.io.datasets import open_sequence
-from pow3rmap.types import PairPrediction
 from pow3rmap.models.oracle import OraclePredictor
 from pow3rmap.pipeline import LOST, TRACKED, Pipeline
 from pow3rmap.testing import BUNDLED_SAMPLE
+from pow3rmap.types import PairPrediction
 
 CPU = torch.device("cpu")
 
@@ -72,14 +72,14 @@ def test_an_empty_match_set_is_a_lost_frame(frames):
     assert results[3].status == TRACKED
 
 
-def test_a_single_plane_is_tracked_or_reported_not_raised(frames):
+def test_a_single_plane_is_tracked_close_to_gt(frames):
     # A fronto-parallel wall at 1.5 m seen by every frame (with the GT motion): reprojection plus
-    # log-depth residuals still constrain the pose, so tracking must hold and stay close to GT.
+    # log-depth residuals still constrain the pose, so tracking must hold on every frame and stay close
+    # to GT (1 cm, 0.5°: the exact oracle leaves only the plane's weak in-plane constraint).
     wall = [Frame(f.index, f.timestamp, f.rgb, np.full_like(f.depth, 1.5), f.K, f.pose_gt, f.name) for f in frames]
     pipeline, results = _run(wall, OraclePredictor(load_config().oracle, CPU))
-    assert all(r.status in (TRACKED, LOST) for r in results[1:])
-    tracked = [i for i, r in enumerate(results) if r.status == TRACKED]
-    assert tracked, "a textured-geometry-free plane should still be trackable from its depth"
-    for i in tracked:
+    assert [r.status for r in results[1:]] == [TRACKED] * (len(wall) - 1)
+    assert pipeline.lost_frames == 0
+    for i in range(1, len(wall)):
         err = np.linalg.inv(wall[i].pose_gt) @ wall[0].pose_gt @ results[i].T_WC
         assert np.linalg.norm(err[:3, 3]) < 0.01 and _rotation_deg(err[:3, :3]) < 0.5
