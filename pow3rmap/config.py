@@ -396,7 +396,7 @@ class BackendConfig:
     q_min: float = _doc("Correspondences are kept when their calibrated confidence Q exceeds this (Eq. 7).",
                         default=1.5)
     confidence_map: str | None = _doc(
-        "File with the 1024-knot quantile map φ of Eq. 7 (tools/fit_confidence_map.py); null = the shipped default.",
+        "File with the 1024-knot quantile map φ of Eq. 7 (pow3rmap/tools/fit_confidence_map.py); null = the shipped default.",
         default=None,
     )
     min_match_fraction: float = _doc(

@@ -8,7 +8,7 @@ and discards it unless Q_mn > 1.5, MASt3R-SLAM's matching-confidence gate. Pow3R
 so φ turns Pow3R's confidences (≥ 1, from 1 + exp(x)) into numbers distributed like MASt3R-SLAM's
 matching confidence; the gate then keeps its meaning without re-tuning. φ is a monotone
 piecewise-linear map with 1024 knots, fitted once by quantile matching (`ConfidenceMap.fit`,
-``tools/fit_confidence_map.py``) and shipped as a text file (`ConfidenceMap.default`).
+``pow3rmap/tools/fit_confidence_map.py``) and shipped as a text file (`ConfidenceMap.default`).
 
 File format (``# pow3rmap confidence map v1``): the header line, further ``#`` comment lines, then one
 line ``knot_in knot_out`` per knot, floats written with ``repr`` so that a save/load round trip is

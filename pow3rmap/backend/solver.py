@@ -28,7 +28,7 @@ than ``cost_tol`` of its value, when the update is below ``step_tol``, or when a
 (that step is undone: the last iterate is returned).
 
 Solve: the block-sparse system goes to CHOLMOD through ``cholespy`` in float64 (measured faster than
-a dense Cholesky from 50 keyframes up, and than SciPy's SuperLU: ``tools/bench_backend.py``). A
+a dense Cholesky from 50 keyframes up, and than SciPy's SuperLU: ``pow3rmap/tools/bench_backend.py``). A
 system that does not factorise is the status ``singular`` (poses left at the last good iterate)
 and a warning, never an exception.
 

@@ -1,4 +1,4 @@
-"""Synthetic keyframe graphs with known poses, for the backend's tests and `tools/bench_backend.py`.
+"""Synthetic keyframe graphs with known poses, for the backend's tests and `pow3rmap/tools/bench_backend.py`.
 
 A camera moves inside a box room (walls at known distances, so every depth is exact); each keyframe's
 depth is the ray-cast distance to the box. Correspondences of a directed edge i ← j are what an ideal

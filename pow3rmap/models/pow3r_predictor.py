@@ -39,7 +39,7 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     """The reduced-precision dtype for the network on ``device``, or None for float32.
 
     ``auto``: bfloat16 on CUDA (range of fp32, so no overflow in attention), float32 on the CPU
-    (where bf16 pays off only on CPUs with AMX; measure with tools/bench_network.py and opt in).
+    (where bf16 pays off only on CPUs with AMX; measure with python -m pow3rmap.tools.bench_network and opt in).
     """
     if precision == "auto":
         return torch.bfloat16 if is_cuda(device) else None

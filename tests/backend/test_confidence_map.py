@@ -1,7 +1,6 @@
 """The confidence-calibration map φ (paper Eq. 7): evaluation, quantile fitting, the file format, the
-shipped default and ``tools/fit_confidence_map.py``."""
+shipped default and ``pow3rmap/tools/fit_confidence_map.py``."""
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +13,6 @@ from scipy import stats
 from pow3rmap.backend.confidence_map import ConfidenceMap, ConfidenceMapError, _pad_knots
 
 REPO = Path(__file__).resolve().parents[2]
-TOOL = REPO / "tools" / "fit_confidence_map.py"
 N = 200_000
 PROBS = np.array([0.05, 0.25, 0.50, 0.75, 0.95])
 GAMMA_K = 2.0  # target: Gamma(2, 1), P(Q > 1.5) = 2.5 e^-1.5 = 0.558, so the gate splits it near the middle
@@ -37,10 +35,9 @@ def fitted():
 
 
 def _tool_main():
-    spec = importlib.util.spec_from_file_location("fit_confidence_map", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.main
+    from pow3rmap.tools.fit_confidence_map import main
+
+    return main
 
 
 # -- evaluation -------------------------------------------------------------------------------------
@@ -320,8 +317,9 @@ def test_tool_as_a_process_exits_2_without_traceback(tmp_path):
     (tmp_path / "src.txt").write_text("1\n2\n3\n")
     (tmp_path / "tgt.txt").write_text("# header\n1.0 x\n")
     out = tmp_path / "phi.txt"
-    proc = subprocess.run([sys.executable, str(TOOL), str(tmp_path / "src.txt"), str(tmp_path / "tgt.txt"),
-                           "--out", str(out)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-m", "pow3rmap.tools.fit_confidence_map", str(tmp_path / "src.txt"),
+                           str(tmp_path / "tgt.txt"), "--out", str(out)], capture_output=True, text=True, timeout=120,
+                          cwd=REPO)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [
         f"fit_confidence_map: error: {tmp_path / 'tgt.txt'}: target sample line 2: not a number: 'x'"]

@@ -1,16 +1,12 @@
-"""tools/bench_memory.py: its ledger counts what the map holds, each storage once."""
-
-import sys
+"""pow3rmap/tools/bench_memory.py: its ledger counts what the map holds, each storage once."""
 
 import torch
 
 from pow3rmap.config import load_config
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO
-
-sys.path.insert(0, str(REPO / "tools"))
-from bench_memory import Ledger, account  # noqa: E402
+from pow3rmap.testing import BUNDLED_SAMPLE
+from pow3rmap.tools.bench_memory import Ledger, account
 
 
 def test_the_ledger_counts_each_storage_once():

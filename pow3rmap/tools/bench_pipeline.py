@@ -9,7 +9,7 @@ passes from the sequence's GT, which times the estimator without the network). P
 ms/frame, FPS (frames over total time, backend included), keyframes, ICP frames, ATE (all frames, Sim3
 and SE3, final poses), and the FPS ratio against Open3D.
 
-    python tools/bench_pipeline.py ../shared/data/tum_fr1_rpy_first30 --stride 2 [--model pow3r --checkpoint PTH]
+    python -m pow3rmap.tools.bench_pipeline ../shared/data/tum_fr1_rpy_first30 --stride 2 [--model pow3r --checkpoint PTH]
 """
 
 from __future__ import annotations
@@ -20,15 +20,11 @@ import statistics
 import sys
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
-sys.path.insert(0, str(HERE))
+from pow3rmap.config import load_config
+from pow3rmap.device import resolve_device
 
-from bench_sensor import (add_sequence_arguments, ate, load_frames, run_open3d_slam,  # noqa: E402
+from .bench_sensor import (add_sequence_arguments, ate, load_frames, run_open3d_slam,
                           run_pow3rmap, sequence_flags)
-
-from pow3rmap.config import load_config  # noqa: E402
-from pow3rmap.device import resolve_device  # noqa: E402
 
 
 def main() -> int:

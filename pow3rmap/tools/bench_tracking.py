@@ -15,7 +15,7 @@ Per run: frames, FPS and its ratio to Open3D's, lost frames, relocalisations, lo
 what the feature check did (checks, ICP restarts from the feature pose, frames rejected, not enough support),
 and ATE (keyframes Sim3, all frames SE3, final poses). Markdown table on stdout, ``--json`` for every number.
 
-    python tools/bench_tracking.py ../shared/data/7scenes_redkitchen_first500 --strides 1 2 8 16
+    python -m pow3rmap.tools.bench_tracking ../shared/data/7scenes_redkitchen_first500 --strides 1 2 8 16
 """
 
 from __future__ import annotations
@@ -27,15 +27,11 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
-sys.path.insert(0, str(HERE))
+from pow3rmap.config import load_config
+from pow3rmap.device import resolve_device
 
-from bench_long import ate, cm, kf_ate, run, warm_up_solver  # noqa: E402
-from bench_sensor import load_frames, run_open3d_slam  # noqa: E402
-
-from pow3rmap.config import load_config  # noqa: E402
-from pow3rmap.device import resolve_device  # noqa: E402
+from .bench_long import ate, cm, kf_ate, run, warm_up_solver
+from .bench_sensor import load_frames, run_open3d_slam
 
 
 def row(stride: int, name: str, r: dict, gt, o3d_fps: float) -> dict:

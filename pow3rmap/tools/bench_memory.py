@@ -13,7 +13,7 @@ From the per-keyframe averages (keyframe, its share of edges and of map-only key
 of keyframes that fit beside the weights in 8 GiB, and compares with a fixed 512-keyframe buffer of 8.7 MB
 each (4.4 GB whether or not it is used; MASt3R-SLAM's design, docs/design.md §Known upstream bugs).
 
-    python tools/bench_memory.py ../shared/data/tum_fr1_rpy_first30 [--model oracle|sensor] [--stride 1]
+    python -m pow3rmap.tools.bench_memory ../shared/data/tum_fr1_rpy_first30 [--model oracle|sensor] [--stride 1]
 """
 
 from __future__ import annotations
@@ -27,16 +27,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
-sys.path.insert(0, str(HERE))
+from pow3rmap.config import load_config
+from pow3rmap.device import resolve_device
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.pipeline import Pipeline
 
-from bench_sensor import add_sequence_arguments, sequence_flags  # noqa: E402
-
-from pow3rmap.config import load_config  # noqa: E402
-from pow3rmap.device import resolve_device  # noqa: E402
-from pow3rmap.io.datasets import open_sequence  # noqa: E402
-from pow3rmap.pipeline import Pipeline  # noqa: E402
+from .bench_sensor import add_sequence_arguments, sequence_flags
 
 GIB = 2**30
 BUDGET = 8 * GIB

@@ -7,8 +7,8 @@ comparable sequences). Sample files are ``.npy`` (any shape, flattened) or ``.tx
 separated by whitespace or commas, any number per line; lines starting with ``#`` are ignored).
 Prints the sample sizes and how the gate Q > 1.5 splits the mapped source against the target.
 
-    python tools/fit_confidence_map.py pow3r_conf.npy mast3r_q.npy --out phi.txt [--knots 1024]
-    python tools/fit_confidence_map.py SOURCE TARGET --out pow3rmap/data/confidence_map/default.txt
+    python -m pow3rmap.tools.fit_confidence_map pow3r_conf.npy mast3r_q.npy --out phi.txt [--knots 1024]
+    python -m pow3rmap.tools.fit_confidence_map SOURCE TARGET --out pow3rmap/data/confidence_map/default.txt
 
 Bad input: one line ``fit_confidence_map: error: <file>: <rule>`` on stderr, exit code 2, and no output
 file is written.
@@ -24,9 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from pow3rmap.backend.confidence_map import (  # noqa: E402
+from pow3rmap.backend.confidence_map import (
     DEFAULT_KNOTS, ConfidenceMap, ConfidenceMapError, check_sample)
 
 PROG = "fit_confidence_map"

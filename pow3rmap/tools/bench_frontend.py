@@ -7,7 +7,7 @@ the Sim(3) solve and fusion (Eq. 2). Prints the median milliseconds of each stag
 the sequence, their sum, the peak memory, and the ratio of the total to the 60 ms/frame goal.
 Runs on CPU and, when present, CUDA (each device timed in the same process).
 
-    python tools/bench_frontend.py [SEQ] [--frames 20] [--device cpu|cuda|all]
+    python -m pow3rmap.tools.bench_frontend [SEQ] [--frames 20] [--device cpu|cuda|all]
 """
 
 from __future__ import annotations
@@ -21,16 +21,15 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from pow3rmap.config import load_config  # noqa: E402
-from pow3rmap.geometry.camera import ray_constrain  # noqa: E402
-from pow3rmap.geometry.lie import Sim3  # noqa: E402
-from pow3rmap.geometry.pointmap import depth_scale_factor, fuse_most_confident  # noqa: E402
-from pow3rmap.io.datasets import open_sequence  # noqa: E402
-from pow3rmap.models.oracle import OraclePredictor  # noqa: E402
-from pow3rmap.tracking.matching import match_projective  # noqa: E402
-from pow3rmap.tracking.sim3_solver import solve_frame_to_keyframe  # noqa: E402
+from pow3rmap.config import load_config
+from pow3rmap.geometry.camera import ray_constrain
+from pow3rmap.geometry.lie import Sim3
+from pow3rmap.geometry.pointmap import depth_scale_factor, fuse_most_confident
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.models.oracle import OraclePredictor
+from pow3rmap.tracking.matching import match_projective
+from pow3rmap.tracking.sim3_solver import solve_frame_to_keyframe
 
 GOAL_MS = 60.0
 
@@ -78,7 +77,7 @@ def bench(frames, device: torch.device, cfg) -> dict[str, list[float]]:
 
 
 def main() -> int:
-    default_seq = Path(__file__).resolve().parents[1] / "pow3rmap" / "data" / "sample_icl_livingroom1"
+    default_seq = Path(__file__).resolve().parents[1] / "data" / "sample_icl_livingroom1"
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("seq", nargs="?", default=str(default_seq), help="a sequence with GT (default: bundled sample)")
     p.add_argument("--frames", type=int, default=5, help="frames tracked against the first (default 5)")

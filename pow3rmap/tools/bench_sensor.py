@@ -7,7 +7,7 @@ a raycast of its TSDF, plus TSDF integration), with the settings of Open3D's den
 Prints per-frame median milliseconds, FPS, the FPS ratio, peak resident memory and, when the
 sequence has ground truth, both systems' all-frame ATE (Sim3 and SE3 alignment).
 
-    python tools/bench_sensor.py ../shared/data/tum_fr1_rpy_first30 --stride 2
+    python -m pow3rmap.tools.bench_sensor ../shared/data/tum_fr1_rpy_first30 --stride 2
 """
 
 from __future__ import annotations
@@ -22,15 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from pow3rmap.config import load_config  # noqa: E402
-from pow3rmap.device import open3d_device, resolve_device  # noqa: E402
-from pow3rmap.eval.trajectory import ape  # noqa: E402
-from pow3rmap.io.datasets import open_sequence  # noqa: E402
-from pow3rmap.runner import rigid_part  # noqa: E402
-from pow3rmap.io.trajectory import Trajectory, read_trajectory  # noqa: E402
-from pow3rmap.pipeline import Pipeline  # noqa: E402
+from pow3rmap.config import load_config
+from pow3rmap.device import open3d_device, resolve_device
+from pow3rmap.eval.trajectory import ape
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.runner import rigid_part
+from pow3rmap.io.trajectory import Trajectory, read_trajectory
+from pow3rmap.pipeline import Pipeline
 
 
 def timed_run(frames, cfg, device) -> tuple[Pipeline, list[float]]:

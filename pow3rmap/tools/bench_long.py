@@ -19,7 +19,7 @@ flat cost does not grow with the map); solves (local/global), iterations, edges,
 (keyframes Sim3, all frames SE3, final poses). Also the process's peak RSS, and a PNG of backend
 milliseconds against keyframe index (``--png``).
 
-    python tools/bench_long.py ../shared/data/7scenes_redkitchen_first500 --stride 1 --png cost.png
+    python -m pow3rmap.tools.bench_long ../shared/data/7scenes_redkitchen_first500 --stride 1 --png cost.png
 """
 
 from __future__ import annotations
@@ -34,17 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # run from a checkout without installing
-sys.path.insert(0, str(HERE))
+from pow3rmap.config import load_config
+from pow3rmap.device import resolve_device
+from pow3rmap.eval.trajectory import ape
+from pow3rmap.io.trajectory import Trajectory
+from pow3rmap.runner import rigid_part
 
-from bench_sensor import add_sequence_arguments, load_frames, run_open3d_slam, sequence_flags, timed_run  # noqa: E402
-
-from pow3rmap.config import load_config  # noqa: E402
-from pow3rmap.device import resolve_device  # noqa: E402
-from pow3rmap.eval.trajectory import ape  # noqa: E402
-from pow3rmap.io.trajectory import Trajectory  # noqa: E402
-from pow3rmap.runner import rigid_part  # noqa: E402
+from .bench_sensor import add_sequence_arguments, load_frames, run_open3d_slam, sequence_flags, timed_run
 
 # The paper's backend (configs/backend_paper.yaml): a global solve over every edge after every keyframe, an edge
 # for every verified candidate, every correspondence of the stride grid.

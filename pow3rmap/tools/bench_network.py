@@ -10,8 +10,8 @@ reduced-precision mode against fp32 (max |Δ| / max |fp32| per output, worst out
 upstream's CPU time from the fixture, and a GEMM probe (GFLOP/s of a fixed fp32 matmul measured
 between passes) that tells how loaded the machine was.
 
-    python tools/bench_network.py                    # CPU, 2 threads, fp32 + bf16 + bf16w
-    python tools/bench_network.py --device cuda --compile
+    python -m pow3rmap.tools.bench_network                    # CPU, 2 threads, fp32 + bf16 + bf16w
+    python -m pow3rmap.tools.bench_network --device cuda --compile
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import argparse
 import json
 import resource
 import statistics
-import sys
 import threading
 import time
 from pathlib import Path
@@ -28,11 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without installing
+REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
 
-from pow3rmap.models.pow3r import RELEASE_DEFINITION, Pow3R, make_priors  # noqa: E402
-from pow3rmap.testing import SHARED_FIXTURES  # noqa: E402
+from pow3rmap.models.pow3r import RELEASE_DEFINITION, Pow3R, make_priors
+from pow3rmap.testing import SHARED_FIXTURES
 
 UPSTREAM_TIMING = SHARED_FIXTURES / "pow3r_reference" / "timing_cpu_real_config.json"
 H, W = 384, 512

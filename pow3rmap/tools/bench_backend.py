@@ -16,8 +16,8 @@ process's peak RSS during one solve (the high-water mark is reset first through 
 on CUDA, torch's peak allocation). It is set by ``--chunk`` (``backend.chunk_correspondences``), not by
 the graph: ``--memory-only`` measures just that, for several chunk sizes, at ``--stride 1``.
 
-    python tools/bench_backend.py [--sizes 50 200 500] [--stride 8] [--repeats 3] [--device cpu]
-    python tools/bench_backend.py --sizes 500 --stride 1 --memory-only --chunks 65536 1048576 --max-iter 2
+    python -m pow3rmap.tools.bench_backend [--sizes 50 200 500] [--stride 8] [--repeats 3] [--device cpu]
+    python -m pow3rmap.tools.bench_backend --sizes 500 --stride 1 --memory-only --chunks 65536 1048576 --max-iter 2
 """
 
 from __future__ import annotations
@@ -34,14 +34,13 @@ import numpy as np
 import scipy.sparse.linalg as spla
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without installing
+REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
 
-from pow3rmap.backend.solver import _assemble, _Problem, _sparse_cholesky_solve, solve_graph  # noqa: E402
-from pow3rmap.backend.synthetic import make_graph, perturb  # noqa: E402
-from pow3rmap.config import BackendConfig  # noqa: E402
-from pow3rmap.device import is_cuda  # noqa: E402
-from pow3rmap.geometry.lie import Sim3  # noqa: E402
+from pow3rmap.backend.solver import _assemble, _Problem, _sparse_cholesky_solve, solve_graph
+from pow3rmap.backend.synthetic import make_graph, perturb
+from pow3rmap.config import BackendConfig
+from pow3rmap.device import is_cuda
+from pow3rmap.geometry.lie import Sim3
 
 
 def peak_rss_mb() -> float:

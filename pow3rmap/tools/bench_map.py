@@ -17,7 +17,7 @@ reference) and the shared 7-Scenes kitchen (500 frames, KinectFusion poses).
 Part 2, kernels: TSDF integration per frame against Open3D's tutorial loop, and geometry evaluation of
 200k × 200k points against SciPy's cKDTree.
 
-    python tools/bench_map.py [--only icl,kitchen] [--no-kernels] [--repeats 3]
+    python -m pow3rmap.tools.bench_map [--only icl,kitchen] [--no-kernels] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -34,17 +34,16 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # run from a checkout without installing
+REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
 
-from pow3rmap.eval.geometry import evaluate_geometry  # noqa: E402
-from pow3rmap.geometry.lie import open3d_extrinsic  # noqa: E402
-from pow3rmap.io.datasets import open_sequence  # noqa: E402
-from pow3rmap.io.trajectory import read_open3d_log_matrices  # noqa: E402
-from pow3rmap.mapping.store import KEYFRAME, MapSnapshot  # noqa: E402
-from pow3rmap.mapping.tsdf import integrate_tsdf  # noqa: E402
+from pow3rmap.eval.geometry import evaluate_geometry
+from pow3rmap.geometry.lie import open3d_extrinsic
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.io.trajectory import read_open3d_log_matrices
+from pow3rmap.mapping.store import KEYFRAME, MapSnapshot
+from pow3rmap.mapping.tsdf import integrate_tsdf
 
-SAMPLE = REPO / "pow3rmap" / "data" / "sample_icl_livingroom1"
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample_icl_livingroom1"
 SHARED = REPO.parent / "shared" / "data"
 ICL = SHARED / "icl_nuim_livingroom1_clean_first100"
 KITCHEN = SHARED / "7scenes_redkitchen_first500"
