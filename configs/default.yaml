@@ -89,18 +89,21 @@ hybrid:
   every: 2
   kernel: torch
   normal_angle_deg: 30.0
-  iterations:
-  - 6
-  - 4
-  - 3
-  huber: 0.02
-  gate: 0.1
-  depth_max: 6.0
-  normal_filter: 5
-  normal_sigma: 0.05
-  max_cost_rise: 0.05
-  cost_floor: 0.0001
-  min_inlier_fraction: 0.3
+  icp:
+    iterations:
+    - 6
+    - 4
+    - 3
+    huber: 0.02
+    gate: 0.1
+    depth_max: 6.0
+    normal_filter: 5
+    normal_sigma: 0.05
+    max_cost_rise: 0.05
+    cost_floor: 0.0001
+    min_inlier_fraction: 0.3
+    target: keyframe
+    model_keyframes: 3
 backend:
   enabled: true
   mode: single

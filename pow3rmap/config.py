@@ -84,7 +84,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class IcpConfig:
-    """Point-to-plane ICP on projective association (sensor front end; hybrid frames later)."""
+    """Point-to-plane ICP on projective association (the sensor front end; ``hybrid.icp`` for hybrid frames)."""
 
     iterations: tuple[int, ...] = _doc(
         "Gauss-Newton iterations per pyramid level, coarse to fine; its length is the number of levels.",
@@ -176,29 +176,22 @@ class HybridConfig:
     )
     normal_angle_deg: float = _doc("Correspondences whose normals differ by more than this are rejected (degrees; "
                                    "torch kernel only).", default=30.0)
-    iterations: tuple[int, ...] = _doc("Gauss-Newton iterations per pyramid level, coarse to fine.", default=(6, 4, 3))
-    huber: float = _doc("Huber threshold on the point-to-plane distance (metres).", default=0.02)
-    gate: float = _doc("Associations whose depth differs by more than this are rejected (metres).", default=0.10)
-    depth_max: float = _doc("Sensor depth beyond this is ignored (metres).", default=6.0)
-    normal_filter: int = _doc("Bilateral kernel for the depth normals are computed from (pixels).", default=5)
-    normal_sigma: float = _doc("Range sigma of that bilateral filter (metres).", default=0.05)
-    max_cost_rise: float = _doc("Fall back to the network when the finest-level RMSE rises by more than this.",
-                                default=0.05)
-    cost_floor: float = _doc("Cost rises below this RMSE (metres) are rounding, not divergence.", default=1e-4)
-    min_inlier_fraction: float = _doc("Fall back to the network below this fraction of inlier pixels.", default=0.30)
+    icp: IcpConfig = _doc(
+        "The ICP of ICP frames, as the sensor front end's icp section (target and model_keyframes do not apply); "
+        "max_cost_rise and min_inlier_fraction decide when a frame falls back to a network pass. Defaults are the "
+        "paper's ICP settings.",
+        default_factory=lambda: HYBRID_ICP,
+    )
 
     def __post_init__(self) -> None:
         if self.every < 2:
             raise ConfigError(f"hybrid.every must be >= 2 (every-th frame by ICP), got {self.every}")
-        if not self.iterations or min(self.iterations) < 1:
-            raise ConfigError(f"hybrid.iterations must be a non-empty list of positive integers, got {self.iterations}")
 
-    def icp(self) -> IcpConfig:
-        """These settings as the ICP tracker's configuration."""
-        return IcpConfig(iterations=self.iterations, huber=self.huber, gate=self.gate, depth_max=self.depth_max,
-                         normal_filter=self.normal_filter, normal_sigma=self.normal_sigma,
-                         max_cost_rise=self.max_cost_rise, cost_floor=self.cost_floor,
-                         min_inlier_fraction=self.min_inlier_fraction)
+
+# The paper's ICP settings for hybrid frames (Sec. III-G): fewer iterations and a tighter Huber threshold than
+# the sensor front end's, whose frames have no network pass to fall back on.
+HYBRID_ICP = IcpConfig(iterations=(6, 4, 3), huber=0.02, gate=0.10, depth_max=6.0, normal_filter=5, normal_sigma=0.05,
+                       max_cost_rise=0.05, cost_floor=1e-4, min_inlier_fraction=0.30)
 
 
 @dataclass(frozen=True)
@@ -565,14 +558,25 @@ def load_config(
             value = yaml.safe_load(raw) if raw.strip() else None
         except yaml.YAMLError as exc:
             raise ConfigError(f"--set {key}: value {raw!r} is not valid YAML ({exc.problem})") from None
-        set_tree.setdefault(section, {})[name] = value
+        _set_nested(set_tree.setdefault(section, {}), name, value)
     _build(set_tree, "--set")
     flag_tree: dict[str, Any] = {}
     for key, value in (flags or {}).items():
         if value is not None:
             section, _, name = key.partition(".")
-            flag_tree.setdefault(section, {})[name] = value
+            _set_nested(flag_tree.setdefault(section, {}), name, value)
     return _build(_deep_merge(_deep_merge(tree, set_tree), flag_tree), "command line")
+
+
+def _set_nested(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    """``tree["icp"]["huber"] = value`` for ``dotted`` = ``icp.huber`` (a key of a nested section)."""
+    *parents, leaf = dotted.split(".")
+    for name in parents:
+        child = tree.get(name)
+        if not isinstance(child, dict):
+            child = tree[name] = {}
+        tree = child
+    tree[leaf] = value
 
 
 # Keys naming files: a relative path inside a configuration file is relative to that file (as base:
@@ -637,18 +641,39 @@ def _build(tree: dict[str, Any], source: str) -> Config:
     return Config(**sections)
 
 
-def _build_section(cls: type, section: str, values: dict[str, Any], source: str) -> Any:
+def _build_section(cls: type, section: str, values: dict[str, Any], source: str, base: Any = None) -> Any:
+    """The section ``cls`` from ``values``; keys it does not name keep ``base``'s values (a nested section's
+    defaults) or the class defaults."""
     hints = typing.get_type_hints(cls)
     valid = [f.name for f in dataclasses.fields(cls)]
     kwargs = {}
     for key, value in values.items():
         if key not in hints:
-            raise ConfigError(f"{source}: unknown key '{section}.{key}'; valid keys of '{section}': {', '.join(valid)}")
-        kwargs[key] = _coerce(value, hints[key], f"{section}.{key}", source)
+            raise ConfigError(f"{source}: unknown key '{section}.{key}'; {_moved(cls, section, key)}valid keys of "
+                              f"'{section}': {', '.join(valid)}")
+        tp = hints[key]
+        if dataclasses.is_dataclass(tp):  # a nested section, e.g. hybrid.icp
+            if value is None:
+                value = {}
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}: '{section}.{key}' must be a mapping of keys")
+            default = next(f for f in dataclasses.fields(cls) if f.name == key).default_factory()  # type: ignore[misc]
+            kwargs[key] = _build_section(tp, f"{section}.{key}", value, source, base=default)
+        else:
+            kwargs[key] = _coerce(value, tp, f"{section}.{key}", source)
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ConfigError as exc:  # a range check in __post_init__: say where the value came from
         raise ConfigError(f"{source}: {exc}") from None
+
+
+def _moved(cls: type, section: str, key: str) -> str:
+    """'it is now section.sub.key; ' when ``key`` belongs to a nested section of ``cls`` (old flat names)."""
+    for f in dataclasses.fields(cls):
+        tp = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp) and key in {g.name for g in dataclasses.fields(tp)}:
+            return f"it is now '{section}.{f.name}.{key}'; "
+    return ""
 
 
 def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
@@ -701,9 +726,20 @@ def describe() -> str:
     """Every section and key with its default and documentation (for ``pow3rmap config --list``)."""
     lines = []
     for sec in dataclasses.fields(Config):
-        cls = typing.get_type_hints(Config)[sec.name]
         lines.append(f"{sec.name}:")
-        for f in dataclasses.fields(cls):
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-            lines.append(f"  {f.name}: {default!r}  # {f.metadata.get('doc', '')}")
+        _describe_fields(typing.get_type_hints(Config)[sec.name], "", lines)
     return "\n".join(lines)
+
+
+def _describe_fields(cls: type, prefix: str, lines: list[str], defaults: Any = None) -> None:
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if defaults is not None:
+            default = getattr(defaults, f.name)
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        if dataclasses.is_dataclass(hints[f.name]):
+            lines.append(f"  {prefix}{f.name}:  # {f.metadata.get('doc', '')}")
+            _describe_fields(hints[f.name], f"{prefix}{f.name}.", lines, default)
+        else:
+            lines.append(f"  {prefix}{f.name}: {default!r}  # {f.metadata.get('doc', '')}")

@@ -33,7 +33,7 @@ class HybridIcp:
     def __init__(self, cfg: HybridConfig, device: torch.device):
         self.cfg = cfg
         self.device = device
-        self.icp = ProjectiveIcp(cfg.icp(), open3d_device(device)) if cfg.kernel == "open3d" else None
+        self.icp = ProjectiveIcp(cfg.icp, open3d_device(device)) if cfg.kernel == "open3d" else None
         self._target = None
         self._target_of = None  # the Pointmap object the cached pyramid was built from
 
@@ -52,17 +52,17 @@ class HybridIcp:
         source = self._pyramid(torch.from_numpy(frame.depth), frame.K)
         if self.icp is not None:
             return self.icp.align(source, self._target, T_init)
-        c = self.cfg
-        return icp_point_to_plane(source, self._target, T_init, c.iterations, c.huber, c.gate, c.normal_angle_deg,
-                                  c.max_cost_rise, c.cost_floor, c.min_inlier_fraction)
+        c = self.cfg.icp
+        return icp_point_to_plane(source, self._target, T_init, c.iterations, c.huber, c.gate,
+                                  self.cfg.normal_angle_deg, c.max_cost_rise, c.cost_floor, c.min_inlier_fraction)
 
     def _pyramid(self, depth: torch.Tensor, K: np.ndarray):
         if self.icp is not None:
             return self.icp.pyramid(depth.cpu().numpy(), K)
         smooth = None
-        if self.cfg.normal_filter > 0:  # normals from bilateral-smoothed depth, as the sensor front end
+        if self.cfg.icp.normal_filter > 0:  # normals from bilateral-smoothed depth, as the sensor front end
             d = depth.float().cpu().numpy()
-            smooth = torch.from_numpy(cv2.bilateralFilter(d, self.cfg.normal_filter, self.cfg.normal_sigma,
-                                                          self.cfg.normal_filter / 2.0 + 0.5)).to(self.device)
-        return vertex_pyramid(depth.to(self.device), torch.as_tensor(K, device=self.device), len(self.cfg.iterations),
-                              self.cfg.depth_max, normal_depth=smooth)
+            smooth = torch.from_numpy(cv2.bilateralFilter(d, self.cfg.icp.normal_filter, self.cfg.icp.normal_sigma,
+                                                          self.cfg.icp.normal_filter / 2.0 + 0.5)).to(self.device)
+        return vertex_pyramid(depth.to(self.device), torch.as_tensor(K, device=self.device), len(self.cfg.icp.iterations),
+                              self.cfg.icp.depth_max, normal_depth=smooth)

@@ -75,3 +75,25 @@ def test_resolved_config_round_trips_through_yaml(tmp_path):
     path.write_text(cfg.to_yaml())
     assert load_config(path) == cfg
     assert yaml.safe_load(path.read_text())["data"]["stride"] == 3
+
+
+def test_a_nested_section_keeps_its_own_defaults_under_partial_overrides(tmp_path):
+    # hybrid.icp is an IcpConfig whose defaults are the paper's hybrid ICP, not the sensor front end's: a file
+    # or --set naming one of its keys must leave the others at the hybrid values.
+    (tmp_path / "h.yaml").write_text("hybrid: {icp: {gate: 0.2}}\n")
+    cfg = load_config(tmp_path / "h.yaml", ["hybrid.icp.huber=0.03"])
+    assert cfg.hybrid.icp.gate == 0.2 and cfg.hybrid.icp.huber == 0.03
+    assert cfg.hybrid.icp.iterations == (6, 4, 3) and cfg.icp.iterations == (10, 6, 4)
+    assert load_config(tmp_path / "h.yaml").hybrid.icp.huber == 0.02
+    path = tmp_path / "resolved.yaml"
+    path.write_text(cfg.to_yaml())
+    assert load_config(path) == cfg
+
+
+def test_a_key_that_moved_into_a_nested_section_says_where_it_went():
+    with pytest.raises(ConfigError, match="unknown key 'hybrid.huber'; it is now 'hybrid.icp.huber'"):
+        load_config(overrides=["hybrid.huber=0.03"])
+    with pytest.raises(ConfigError, match="hybrid.icp.huber must be a number"):
+        load_config(overrides=["hybrid.icp.huber=abc"])
+    with pytest.raises(ConfigError, match="'hybrid.icp' must be a mapping"):
+        load_config(overrides=["hybrid.icp=3"])

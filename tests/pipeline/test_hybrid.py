@@ -60,7 +60,7 @@ def test_alternate_frames_are_tracked_by_icp_and_never_become_keyframes():
 def test_refused_icp_frames_fall_back_to_the_network_and_change_nothing():
     # An inlier floor above 100 % refuses every ICP result: each due frame takes its network pass, and
     # the run is then the default mode's, pose for pose.
-    hybrid = _run("hybrid.enabled=true", "hybrid.min_inlier_fraction=1.01", "hybrid.kernel=open3d")  # faster
+    hybrid = _run("hybrid.enabled=true", "hybrid.icp.min_inlier_fraction=1.01", "hybrid.kernel=open3d")  # faster
     assert hybrid.summary()["hybrid"] == {"icp_frames": 0, "icp_fallbacks": 14, "network_frames": 29}
     default = _run()
     assert np.array_equal(np.stack(hybrid.poses()), np.stack(default.poses()))
