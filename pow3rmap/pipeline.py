@@ -144,7 +144,7 @@ def check_ground_truth(frames, predictor: Predictor) -> int:
 
 
 class Pipeline:
-    """Pow3R-SLAM's per-frame loop, for any predictor (the front end is chosen by its ``tracking``)."""
+    """Pow3R-SLAM's per-frame loop, for any predictor (`make_frontend` picks the front end by its ``two_view``)."""
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor | None = None):
         self.cfg = cfg
@@ -163,7 +163,8 @@ class Pipeline:
         self._consecutive_lost = 0
         needs_retrieval = cfg.retrieval.enabled and (cfg.backend.enabled or cfg.reloc.enabled)
         self.retrieval = make_retrieval(cfg.retrieval, self.predictor, device) if needs_retrieval else None
-        self.backend = (Backend(cfg, self.frontend, self.map, self.retrieval, device)
+        self.backend = (Backend(cfg.backend, self.frontend, self.map, self.retrieval, device, matching=cfg.matching,
+                                reloc=cfg.reloc, min_gap=cfg.retrieval.min_gap, anchor=cfg.sites.anchor)
                         if cfg.backend.enabled else None)
         self.hybrid = HybridIcp(cfg.hybrid, device) if cfg.hybrid.enabled else None
         self.hybrid_counts = {"icp_frames": 0, "icp_fallbacks": 0, "network_frames": 0}
@@ -236,6 +237,11 @@ class Pipeline:
     def poses(self) -> list[np.ndarray]:
         """(4, 4) float64 T_WC of every processed frame, recomposed from the keyframes' current poses."""
         return [self._keyframe_pose(r.reference) @ r.T_ref for r in self.results]
+
+    @property
+    def keyframe_edges(self) -> int:
+        """Edges between keyframes (the backend's factor graph owns them; 0 without a backend)."""
+        return len(self.backend.graph) if self.backend is not None else 0
 
     def summary(self) -> dict:
         """Backend and relocalisation counters for summary.json."""

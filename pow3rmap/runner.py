@@ -132,7 +132,7 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
         "device": str(device),
         "frames": len(pipeline.results),
         "keyframes": len(pipeline.map),
-        "keyframe_edges": len(pipeline.map.edges),
+        "keyframe_edges": pipeline.keyframe_edges,
         "lost_frames": pipeline.lost_frames,
         "skipped_frames": pipeline.skipped_frames,
         "frames_without_gt": pipeline.frames_without_gt,

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import Config
+from ..config import BackendConfig, MatchingConfig, RelocConfig
 from ..frames import Frame
 from ..geometry.camera import pixel_rays
 from ..geometry.lie import Sim3
@@ -117,8 +117,13 @@ class _Candidate:
 class Backend:
     """Factor graph, retrieval database and the global solve, behind one small interface."""
 
-    def __init__(self, cfg: Config, frontend: PairSource, keyframes: KeyframeMap, retrieval, device: torch.device):
+    def __init__(self, cfg: BackendConfig, frontend: PairSource, keyframes: KeyframeMap, retrieval, device: torch.device,
+                 *, matching: MatchingConfig, reloc: RelocConfig, min_gap: int, anchor: bool):
+        """``cfg`` is the ``backend`` section; edges are matched with ``matching``, lost frames relocalised by
+        ``reloc``; loop candidates are at least ``min_gap`` keyframes old (``retrieval.min_gap``); ``anchor``
+        is the depth-anchoring site (``sites.anchor``)."""
         self.cfg = cfg
+        self.matching, self.reloc, self.min_gap, self.anchor = matching, reloc, min_gap, anchor
         self.frontend = frontend
         self.map = keyframes
         self.retrieval = retrieval
@@ -127,18 +132,18 @@ class Backend:
         self.stats = BackendStats()
         phi = None
         if frontend.learned_confidence:
-            path = cfg.backend.confidence_map
+            path = cfg.confidence_map
             phi = ConfidenceMap.load(path) if path else ConfidenceMap.default()
-        self.weights = MatchWeights(phi, cfg.backend.q_min)
-        policy = cfg.backend.solve
+        self.weights = MatchWeights(phi, cfg.q_min)
+        policy = cfg.solve
         if policy == "auto":
             policy = frontend.solve_policy
         self._solve_every_keyframe = policy == "every_keyframe"
-        scale = cfg.backend.scale
+        scale = cfg.scale
         self._fix_scale = frontend.metric_depth if scale == "auto" else scale == "fixed"
-        stride = cfg.backend.pixel_stride
+        stride = cfg.pixel_stride
         self._pixel_stride = stride if stride is not None else frontend.pixel_stride
-        budget = cfg.backend.max_correspondences
+        budget = cfg.max_correspondences
         if budget is None:
             budget = frontend.correspondences
         self._budget = budget or None  # 0: every correspondence
@@ -156,7 +161,7 @@ class Backend:
         self._wake = threading.Condition(self._lock)
         self._stop = False
         self._error: BaseException | None = None
-        if cfg.backend.mode == "thread":
+        if cfg.mode == "thread":
             self._thread = threading.Thread(target=self._worker, name="pow3rmap-backend", daemon=True)
             self._thread.start()
 
@@ -189,7 +194,7 @@ class Backend:
     def relocalise(self, frame: Frame, features=None) -> Relocalisation | None:
         """Try to place a lost frame against the map; None when retrieval or the matches say no.
         ``features``: the frame's SIFT when tracking computed it already."""
-        if self.retrieval is None or not self.cfg.reloc.enabled or not self.map:
+        if self.retrieval is None or not self.reloc.enabled or not self.map:
             return None
         self.wait()
         self.stats.reloc_attempts += 1
@@ -209,10 +214,10 @@ class Backend:
         for c, _score in hits:
             known = T_first_new if c == hits[0][0] else None  # the first candidate's pose is already known
             cand = self._candidate(c, n, RELOC, extra={n: probe}, features_j=features, T_ck=known)
-            ok = cand.edge is not None and cand.fraction >= self.cfg.reloc.min_match_fraction
+            ok = cand.edge is not None and cand.fraction >= self.reloc.min_match_fraction
             if ok:
                 edges.append(cand.edge)
-            elif self.cfg.reloc.strict:
+            elif self.reloc.strict:
                 log.info("frame %d: relocalisation against keyframe %d refused (match fraction %.2f)",
                          frame.index, c, cand.fraction)
                 return None
@@ -248,7 +253,7 @@ class Backend:
     def summary(self) -> dict:
         s = self.stats.as_dict()
         s.update(edges=len(self.graph), consecutive_edges=self.graph.count(CONSECUTIVE),
-                 reloc_edges=self.graph.count(RELOC), mode=self.cfg.backend.mode,
+                 reloc_edges=self.graph.count(RELOC), mode=self.cfg.mode,
                  correspondences=sum(len(d) for d in self.graph.directed()))
         with self._lock:
             ms = np.array(list(self.keyframe_ms.values()), dtype=np.float64)
@@ -263,7 +268,6 @@ class Backend:
 
     def _accept(self, edge: Edge) -> None:
         self.graph.add(edge)
-        self.map.edges.append((edge.i, edge.j))
         self._link(edge.i, edge.j)
         if edge.kind == LOOP:
             self.stats.loop_edges += 1
@@ -288,8 +292,8 @@ class Backend:
         kf = self.map.keyframes[k]
         with self.timer("describe"):
             features = self.retrieval.describe(kf.frame, known=kf.features)
-        too_recent = set(range(max(0, k - self.cfg.retrieval.min_gap), k + 1))
-        hops = self.cfg.backend.redundant_hops
+        too_recent = set(range(max(0, k - self.min_gap), k + 1))
+        hops = self.cfg.redundant_hops
         near = self._within({k}, hops) if hops and self.frontend.needs_initial_pose else set()
         with self.timer("query"):
             hits = self.retrieval.query(features, exclude=too_recent)
@@ -305,7 +309,7 @@ class Backend:
                 continue
             if cand.edge is None:
                 self.stats.loop_no_pose += 1
-            elif cand.fraction < self.cfg.backend.min_match_fraction:
+            elif cand.fraction < self.cfg.min_match_fraction:
                 self.stats.loop_low_fraction += 1
             else:
                 self._accept(cand.edge)
@@ -333,7 +337,7 @@ class Backend:
             directions = []
             for a, b, T, kf_a, kf_b in ((i, j, T_ij, kf_i, kf_j), (j, i, np.linalg.inv(T_ij), kf_j, kf_i)):
                 directions.append(match_direction(a, b, self.frontend.pair_pass(kf_a, kf_b, T, grid), kf_a.pointmap.C,
-                                                  kf_b.pointmap.C, self.weights, self.cfg.matching, stride,
+                                                  kf_b.pointmap.C, self.weights, self.matching, stride,
                                                   self._budget))
             (fwd, f_fwd), (bwd, f_bwd) = directions
             return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd), T_ij=T_ij if measured else None)
@@ -349,7 +353,7 @@ class Backend:
                 T_ck = self._relative_pose(kf_c, kf_k, c, features_j)
             if T_ck is None:
                 return _Candidate(None, 0.0)
-            if redundant_if_explained and self._pose_error_px(kf_c, kf_k, T_ck) <= self.cfg.backend.redundant_px:
+            if redundant_if_explained and self._pose_error_px(kf_c, kf_k, T_ck) <= self.cfg.redundant_px:
                 return _Candidate(None, 0.0, redundant=True)
             # Matching starts from T_ck: pose k (a copy) as if it were there, c unchanged.
             moved = Keyframe(kf_k.frame_index, kf_k.timestamp, kf_c.T_WC @ T_ck, kf_k.K, kf_k.pointmap, kf_k.frame)
@@ -378,14 +382,14 @@ class Backend:
 
     def _solve_window(self, k: int, new: list[Edge], constraints: list[Edge]) -> set[int] | None:
         """The keyframes the solve for keyframe k frees: None (all) for a global solve."""
-        if self.cfg.backend.scope == "global":
+        if self.cfg.scope == "global":
             return None
         if constraints:
             with self.timer("check"):
                 if self._unexplained(constraints):
                     return None
         touched = {k} | {e.i for e in new} | {e.j for e in new}
-        return self._within(touched, self.cfg.backend.local_hops)
+        return self._within(touched, self.cfg.local_hops)
 
     def _unexplained(self, edges: list[Edge]) -> bool:
         """Does any of these edges disagree with the current poses by more than ``global_px``? An edge matched
@@ -393,7 +397,7 @@ class Backend:
         for e in edges:
             if e.T_ij is not None:
                 px = self._pose_error_px(self.map.keyframes[e.i], self._keyframe(e.j), e.T_ij)
-                if px > self.cfg.backend.global_px:
+                if px > self.cfg.global_px:
                     log.info("backend: edge %d-%d is %.1f px from the current poses: global solve", e.i, e.j, px)
                     return True
         directed = [d for e in edges if e.T_ij is None for d in (e.forward, e.backward) if len(d) > 0]
@@ -401,8 +405,8 @@ class Backend:
             return False
         ids = sorted({d.i for d in directed} | {d.j for d in directed})
         poses, data, local = self._snapshot(ids)
-        worst = max(median_pixel_error(_reindexed([d], local), poses, data, self.cfg.backend) for d in directed)
-        if worst > self.cfg.backend.global_px:
+        worst = max(median_pixel_error(_reindexed([d], local), poses, data, self.cfg) for d in directed)
+        if worst > self.cfg.global_px:
             log.info("backend: a new edge is %.1f px from the current poses: global solve", worst)
             return True
         return False
@@ -447,7 +451,7 @@ class Backend:
         if self._rays is None:  # every keyframe shares K: the pixel rays are computed once
             H, W = chosen[0].pointmap.C.shape
             self._rays = pixel_rays(H, W, torch.as_tensor(chosen[0].K, dtype=torch.float64)).float().to(self.device)
-        data = keyframe_data(chosen, anchor=self.cfg.sites.anchor, device=self.device, rows=rows, rays=self._rays)
+        data = keyframe_data(chosen, anchor=self.anchor, device=self.device, rows=rows, rays=self._rays)
         return poses, data, {k: r for r, k in enumerate(ids)}
 
     def _anchored_rows(self, k: int, kf: Keyframe) -> tuple[torch.Tensor, torch.Tensor]:
@@ -456,7 +460,7 @@ class Backend:
         pointmap = kf.pointmap
         cached = self._anchored.get(k)
         if cached is None or cached[0] is not pointmap:
-            z, C = anchored_rows(kf, self.cfg.sites.anchor, self.device)
+            z, C = anchored_rows(kf, self.anchor, self.device)
             cached = (pointmap, z, C)
             self._anchored[k] = cached
         return cached[1], cached[2]
@@ -480,7 +484,7 @@ class Backend:
         poses, data, local = self._snapshot(ids)
         fixed = [local[k] for k in ids if k not in free]
         fixed += [local[k] for k in _unanchored_components(ids, directed, set(ids) - free)]
-        solution = solve_graph(poses, data, _reindexed(directed, local), fixed, self.cfg.backend,
+        solution = solve_graph(poses, data, _reindexed(directed, local), fixed, self.cfg,
                               fix_scale=self._fix_scale)
         new = Sim3(solution.poses).matrix().cpu().numpy()
         with self._lock:

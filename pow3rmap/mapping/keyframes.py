@@ -67,11 +67,10 @@ class KeyframeMap:
 
     def __init__(self) -> None:
         self.keyframes: list[Keyframe] = []
-        self.edges: list[tuple[int, int]] = []  # (i, j) keyframe pairs joined by the backend (both directions)
         self.map_only: list[MapOnlyKeyframe] = []
 
     def add(self, keyframe: Keyframe) -> int:
-        """Append a keyframe and return its index (the backend adds its edges)."""
+        """Append a keyframe and return its index (its edges are the backend's factor graph)."""
         self.keyframes.append(keyframe)
         return len(self.keyframes) - 1
 

@@ -102,9 +102,9 @@ def make_retrieval(cfg: RetrievalConfig, predictor, device=None) -> Retrieval | 
         return None
     features = cfg.features
     if features == "auto":
-        pow3r = getattr(predictor, "name", None) == "pow3r"
-        features = "tokens" if pow3r and cfg.codebook is not None else "sift"
-        if pow3r and features == "sift":
+        has_tokens = hasattr(predictor, "retrieval_tokens")  # a network predictor (Pow3R's encoder)
+        features = "tokens" if has_tokens and cfg.codebook is not None else "sift"
+        if has_tokens and features == "sift":
             log.warning("retrieval uses SIFT features: no token codebook is configured (the paper retrieves on "
                         "Pow3R encoder tokens; fit one with `pow3rmap fit-codebook --features tokens` and set "
                         "retrieval.codebook)")

@@ -12,7 +12,8 @@ from collections import deque
 import numpy as np
 import torch
 
-from ..config import Config
+from ..config import (Config, FeaturePoseConfig, IcpConfig, KeyframeConfig, MatchingConfig, SitesConfig,
+                      TrackingConfig)
 from ..device import open3d_device
 from ..geometry.umeyama import umeyama
 from ..errors import TrajectoryError
@@ -47,13 +48,14 @@ class IcpFrontEnd:
     pixel_stride = 4  # CPU users would otherwise wait seconds per loop closure; 12k correspondences remain
     correspondences = 1024  # per edge direction (7 DoF each)
 
-    def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):
-        self.cfg = cfg
+    def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframes: KeyframeConfig,
+                 device: torch.device, predictor: Predictor):
+        self.icp_cfg, self.feature_pose, self.keyframes = icp, feature_pose, keyframes
         self.predictor = predictor
-        self.icp = ProjectiveIcp(cfg.icp, open3d_device(device))
-        self.tracker = SensorTracker(self.icp, cfg.feature_pose, cfg.keyframes.min_overlap)
+        self.icp = ProjectiveIcp(icp, open3d_device(device))
+        self.tracker = SensorTracker(self.icp, feature_pose, keyframes.min_overlap)
         self._keyframe: SensorFrame | None = None
-        self._recent: deque[Keyframe] = deque(maxlen=cfg.icp.model_keyframes)  # the local model's keyframes
+        self._recent: deque[Keyframe] = deque(maxlen=icp.model_keyframes)  # the local model's keyframes
         self._pyramids: dict[int, object] = {}  # a few keyframes' pyramids (loop candidates recur), by id(frame)
 
     def fresh_pointmap(self, frame: Frame) -> Pointmap:
@@ -68,9 +70,9 @@ class IcpFrontEnd:
         """SIFT of the current keyframe for the feature pose (computed now if tracking has not yet needed it;
         retrieval indexes the strongest of them, so a keyframe is described once), or None when the feature
         pose is off."""
-        if self.cfg.feature_pose.when == "never":
+        if self.feature_pose.when == "never":
             return None
-        return self._keyframe.sift(self.cfg.feature_pose.max_features)
+        return self._keyframe.sift(self.feature_pose.max_features)
 
     def summary(self) -> dict:
         """summary.json ``tracking``: what the feature check did."""
@@ -105,7 +107,7 @@ class IcpFrontEnd:
         features_k = kf_k.features if kf_k.features is not None else features_k
         if features_c is None or features_k is None:
             return None
-        guess = relative_pose(features_c, kf_c.frame, features_k, kf_k.frame, min_inliers=self.cfg.feature_pose.min_inliers)
+        guess = relative_pose(features_c, kf_c.frame, features_k, kf_k.frame, min_inliers=self.feature_pose.min_inliers)
         if guess is None:
             return None
         r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess.T_ab)
@@ -136,7 +138,7 @@ class IcpFrontEnd:
         """ICP from the motion prior (and from the last frame's pose ``T_kf_prev``), checked by the feature
         pose (`SensorTracker`)."""
         model = None
-        if self.cfg.icp.target == "local_model":
+        if self.icp_cfg.target == "local_model":
             if not self._recent or self._recent[-1] is not keyframe:
                 self._recent.append(keyframe)
             model = (list(self._recent), keyframe)
@@ -144,7 +146,7 @@ class IcpFrontEnd:
         return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction)
 
     def is_new_keyframe(self, track: Track) -> bool:
-        return track.score < self.cfg.keyframes.min_overlap
+        return track.score < self.keyframes.min_overlap
 
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """ICP-tracked frames add nothing to the keyframe."""
@@ -155,7 +157,7 @@ class IcpFrontEnd:
     def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
         """The frame's back-projected sensor depth when its ICP overlap says it sees what its keyframe does
         not (``keyframes.min_overlap`` <= overlap < ``keyframes.map_only_overlap``)."""
-        kf = self.cfg.keyframes
+        kf = self.keyframes
         if not kf.map_only or not (kf.min_overlap <= track.score < kf.map_only_overlap):
             return None
         return self.fresh_pointmap(frame)
@@ -173,16 +175,17 @@ class PointmapFrontEnd:
     pixel_stride = 1  # every pixel (the paper)
     correspondences = 8192  # per edge direction: per-pixel network noise wants more averaging than sensor depth
 
-    def __init__(self, cfg: Config, device: torch.device, predictor: Predictor):
-        self.cfg = cfg
+    def __init__(self, sites: SitesConfig, keyframes: KeyframeConfig, tracking: TrackingConfig,
+                 matching: MatchingConfig, predictor: Predictor):
+        self.sites, self.keyframes = sites, keyframes
         self.predictor = predictor
-        self.tracker = PointmapTracker(cfg)
+        self.tracker = PointmapTracker(tracking, matching)
 
     def fresh_pointmap(self, frame: Frame) -> Pointmap:
         """The predictor's single-view pass, scaled by the scale site."""
         pm = self.predictor.keyframe_pointmap(frame)
-        if self.cfg.sites.scale:
-            pm = Pointmap(X=pm.X * depth_scale_factor(pm.X, self._depth(frame, pm.X), self.cfg.sites.scale_min_pixels),
+        if self.sites.scale:
+            pm = Pointmap(X=pm.X * depth_scale_factor(pm.X, self._depth(frame, pm.X), self.sites.scale_min_pixels),
                           C=pm.C, rgb=pm.rgb)
         return pm
 
@@ -221,9 +224,9 @@ class PointmapFrontEnd:
         return self.predictor.predict_pair(frame, keyframe.frame)
 
     def scale(self, prediction, frame: Frame):
-        if not self.cfg.sites.scale:
+        if not self.sites.scale:
             return prediction
-        s = depth_scale_factor(prediction.X_ii, self._depth(frame, prediction.X_ii), self.cfg.sites.scale_min_pixels)
+        s = depth_scale_factor(prediction.X_ii, self._depth(frame, prediction.X_ii), self.sites.scale_min_pixels)
         return prediction.scaled(s)
 
     def track(self, prediction, keyframe: Keyframe, T_kf_init: np.ndarray, T_kf_prev: np.ndarray) -> Track:
@@ -232,7 +235,7 @@ class PointmapFrontEnd:
         return Track(r.T_kf, r.ok, r.reason, r.omega, r.X_kk, r.C_kk)
 
     def is_new_keyframe(self, track: Track) -> bool:
-        return track.score < self.cfg.keyframes.omega_threshold
+        return track.score < self.keyframes.omega_threshold
 
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """Eq. 2: per pixel, the keyframe keeps the most confident prediction it has received."""
@@ -256,7 +259,7 @@ class PointmapFrontEnd:
 
     def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
         """The frame's (scaled) self-view pointmap when ω_k says it overlaps its keyframe only partly."""
-        kf = self.cfg.keyframes
+        kf = self.keyframes
         if not kf.map_only or not (kf.omega_threshold <= track.score < kf.map_only_omega):
             return None
         return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
@@ -271,7 +274,8 @@ class PointmapFrontEnd:
 
 
 def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> FrontEnd:
-    """The front end for the predictor: two-view tracking when it runs two-view passes, else ICP."""
+    """The front end for the predictor, built from the sections it reads: two-view tracking when the predictor
+    runs two-view passes, else ICP."""
     if predictor.two_view:
-        return PointmapFrontEnd(cfg, device, predictor)
-    return IcpFrontEnd(cfg, device, predictor)
+        return PointmapFrontEnd(cfg.sites, cfg.keyframes, cfg.tracking, cfg.matching, predictor)
+    return IcpFrontEnd(cfg.icp, cfg.feature_pose, cfg.keyframes, device, predictor)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..config import Config
+from ..config import MatchingConfig, TrackingConfig
 from ..device import is_cuda
 from ..geometry.camera import ray_constrain
 from ..geometry.lie import Sim3
@@ -49,16 +49,16 @@ class PointmapTrack:
 class PointmapTracker:
     """Stateful only in the matching warm start (the previous frame's matches against this keyframe)."""
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
+    def __init__(self, tracking: TrackingConfig, matching: MatchingConfig):
+        self.tracking, self.matching = tracking, matching
         self._warm_idx: torch.Tensor | None = None
 
     def _solver_cfg(self, device: torch.device):
         # Convergence tests cost a host sync on CUDA only; on the CPU they are free, so test every
         # iteration there and never run past convergence.
         if is_cuda(device):
-            return self.cfg.tracking
-        return dataclasses.replace(self.cfg.tracking, check_every=1)
+            return self.tracking
+        return dataclasses.replace(self.tracking, check_every=1)
 
     def reset(self) -> None:
         """Forget the warm start (a new keyframe: matching starts from the identity mapping)."""
@@ -70,7 +70,7 @@ class PointmapTracker:
         P = H * W
         device = pred.X_ii.device
         # Matching uses the raw network pointmaps (rays of X^f_f against rays of X^k_f).
-        matches = match_projective(pred.X_ii[None], pred.X_ji[None], self.cfg.matching, init_idx=self._warm_idx)
+        matches = match_projective(pred.X_ii[None], pred.X_ji[None], self.matching, init_idx=self._warm_idx)
         self._warm_idx = matches.idx
         idx, matched = matches.idx[0], matches.valid[0]
         C_kf_canon = keyframe.pointmap.C.reshape(P)
