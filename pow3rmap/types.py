@@ -2,7 +2,7 @@
 
 Predictors produce `Pointmap` and `PairPrediction`; the backend consumes a `PairPass` per edge direction;
 a front end reports a `Track` per frame. They live here, not with their producers, so tracking, mapping
-and the backend can share them without importing each other (see docs/design.md, "Layers").
+and the backend can share them without importing each other (see docs/design.md, "Layering").
 
 Conventions (written once): points in metres in a camera frame with OpenCV axes (x right, y down,
 z forward); confidences are float32 and 0 marks a pixel without a prediction; ``X_ab`` is view a's

@@ -1,4 +1,4 @@
-"""The package imports only downward (docs/design.md, "Layers"), and no module imports itself back.
+"""The package imports only downward (docs/design.md, "Layering"), and no module imports itself back.
 
 Every import counts, including those inside functions (a lazy import is still a dependency: it only
 moves the failure to run time). The graph is read from the source with `ast`, so nothing is imported.
