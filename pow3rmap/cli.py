@@ -396,8 +396,10 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
         d["alignment"] = args.align
         d["alignment_trajectory"] = traj_path
     if refinement is not None:
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(refinement[:3, :3]) - 1) / 2, -1.0, 1.0))))
-        d["refine_rotation_deg"], d["refine_translation_m"] = angle, float(np.linalg.norm(refinement[:3, 3]))
+        from .geometry.umeyama import rotation_angle_deg
+
+        d["refine_rotation_deg"] = rotation_angle_deg(refinement)
+        d["refine_translation_m"] = float(np.linalg.norm(refinement[:3, 3]))
     if args.json:
         print(json.dumps(d))
     else:

@@ -1,4 +1,4 @@
-"""Least-squares similarity between matched point sets (Umeyama 1991).
+"""Least-squares similarity between matched point sets (Umeyama 1991), and the size of a rotation.
 
 Used by trajectory evaluation (aligning an estimate onto ground truth) and by the two-view front end
 (a relative pose from one pass's two views of the same points), so it lives with the geometry.
@@ -55,3 +55,8 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool) -> tuple[np.ndar
     s = float(np.dot(d, S) / var_src) if with_scale else 1.0
     t = mean_dst - s * (R @ mean_src)
     return R, t, s
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """The angle (degrees, 0..180) of the rotation R (3, 3): arccos((tr R − 1) / 2), clipped against rounding."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(R)[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))

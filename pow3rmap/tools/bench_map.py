@@ -38,6 +38,7 @@ REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
 
 from pow3rmap.eval.geometry import evaluate_geometry
 from pow3rmap.geometry.lie import open3d_extrinsic
+from pow3rmap.geometry.umeyama import rotation_angle_deg
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import read_open3d_log_matrices
 from pow3rmap.mapping.store import KEYFRAME, MapSnapshot
@@ -103,7 +104,7 @@ def score(cloud: Path, traj: Path, gt, ref) -> dict:
     aligned = align_points(points, a)
     refined, T = refine_alignment(aligned, ref)
     out = {"points": len(points), "ate_cm": a.rmse * 100,
-           "refine_deg": float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))}
+           "refine_deg": rotation_angle_deg(T)}
     for name, P in (("se3", aligned), ("refined", refined)):
         r = evaluate_geometry(P, ref)
         out[name] = {"accuracy": r.accuracy * 100, "completion": r.completion * 100, "chamfer": r.chamfer * 100}
