@@ -145,4 +145,9 @@ runtime:
   device: auto
   threads: null
   deterministic: true
+source:
+  prefetch: 4
+  realtime: false
+  color_topic: null
+  depth_topic: null
 

@@ -16,7 +16,7 @@ import sys
 from typing import Sequence
 
 from . import __version__
-from .errors import Pow3rmapError
+from .errors import Pow3rmapError, Terminated
 
 log = logging.getLogger("pow3rmap")
 
@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
     run.add_argument("--no-mesh", action="store_true",
                      help="skip mesh.ply and surface.ply (the TSDF fusion of the map; tsdf.mesh_at_end)")
+    run.add_argument("--realtime", action="store_true",
+                     help="keep up with the source's frame rate: drop read-ahead frames when tracking falls behind "
+                     "(counted as dropped_frames); recordings play at their time stamps' pace (source.realtime)")
     run.add_argument("--record", metavar="FILE.rrd",
                      help="write a rerun recording of the run (open with `rerun FILE.rrd`; extra: viewer)")
     run.add_argument("--colour-calib", metavar="YAML",
@@ -251,6 +254,7 @@ def _resolve_config(args: argparse.Namespace):
         "runtime.device": getattr(args, "device", None),
         "hybrid.enabled": None if getattr(args, "mode", None) is None else args.mode == "hybrid",
         "tsdf.mesh_at_end": False if getattr(args, "no_mesh", False) else None,
+        "source.realtime": True if getattr(args, "realtime", False) else None,
     }
     return load_config(args.config, args.set, flags)
 
@@ -273,7 +277,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"{s['fps']:.1f} FPS; outputs in {report.out_dir}")
     if report.mesh_error is not None:
         raise report.mesh_error  # one line, exit 2; every other output is in place
-    return 130 if report.interrupted else 0
+    return report.exit_code
 
 
 def _cmd_fit_codebook(args: argparse.Namespace) -> int:
@@ -450,19 +454,42 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
     root.setLevel(level)
 
 
+def _terminate_like_ctrl_c():
+    """SIGTERM (schedulers, ``docker stop``, process pools) raises `Terminated` in the main thread, so a run
+    writes what it processed, as on Ctrl-C, and exits 143. Returns the previous handler (None off the main
+    thread, where signals cannot be handled)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
+    previous = _terminate_like_ctrl_c()
     try:
         return args.handler(args)
     except Pow3rmapError as exc:
         print(f"pow3rmap: error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except KeyboardInterrupt:
-        print("pow3rmap: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (Terminated)
+        terminated = isinstance(exc, Terminated)
+        print(f"pow3rmap: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return Terminated.exit_code if terminated else 130
+    finally:
+        if previous is not None:  # main() called in-process (tests, notebooks): leave the caller's handler
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)
 
 
 def entry() -> None:

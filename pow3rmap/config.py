@@ -476,6 +476,33 @@ class RelocConfig:
 
 
 @dataclass(frozen=True)
+class SourceConfig:
+    """How frames reach the pipeline: read ahead on a background thread, and from which streams."""
+
+    prefetch: int = _doc(
+        "Frames read ahead of the tracker on a background thread (decode, undistortion and resizing overlap "
+        "tracking); 0 = read on the tracking thread.",
+        default=4,
+    )
+    realtime: bool = _doc(
+        "Keep up with the source's frame rate (CLI --realtime): when tracking falls behind, the oldest read-ahead "
+        "frame is dropped for the newest (at most 8 in a row; counted in summary.json dropped_frames). "
+        "Recordings and folders are then played at their time stamps' pace; without it every frame is processed.",
+        default=False,
+    )
+    color_topic: str | None = _doc("ROS bags: the colour image topic; null = the bag's only colour topic.",
+                                   default=None)
+    depth_topic: str | None = _doc("ROS bags: the depth image topic; null = the bag's only depth topic.",
+                                   default=None)
+
+    def __post_init__(self) -> None:
+        if self.prefetch < 0:
+            raise ConfigError(f"source.prefetch must be >= 0, got {self.prefetch}")
+        if self.realtime and self.prefetch == 0:
+            raise ConfigError("source.realtime drops frames from the read-ahead queue: it needs source.prefetch >= 1")
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     """Where and how the computation runs."""
 
@@ -509,6 +536,7 @@ class Config:
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     reloc: RelocConfig = field(default_factory=RelocConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    source: SourceConfig = field(default_factory=SourceConfig)
 
     def __post_init__(self) -> None:
         # Rules across sections: rejected at start, with the reason.

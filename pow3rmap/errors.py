@@ -55,3 +55,10 @@ class TrajectoryError(Pow3rmapError):
 
 class DeviceError(Pow3rmapError):
     """A requested compute device that is not available."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread by the CLI's signal handler: a run stops as on Ctrl-C (the outputs of
+    the processed frames are written) and the process exits with 143 (128 + SIGTERM), as schedulers expect."""
+
+    exit_code = 143

@@ -1,10 +1,12 @@
-"""What every dataset reader yields: one `Frame` per processed RGB-D image."""
+"""What every dataset reader yields: one `Frame` per processed RGB-D image, as a `FrameRead`."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from .errors import DatasetError
 
 
 @dataclass(frozen=True)
@@ -33,3 +35,18 @@ class Frame:
     def shape(self) -> tuple[int, int]:
         """(H, W) of the images."""
         return self.rgb.shape[0], self.rgb.shape[1]
+
+
+@dataclass(frozen=True)
+class FrameRead:
+    """One item of a source's stream: the frame at ``position``, or why it could not be read.
+
+    Attributes:
+        position: 0-based position in the stream (after stride).
+        frame: the frame, or None when it could not be read.
+        error: the read error (an unreadable image, invalid depth), or None. A run skips the frame and goes on.
+    """
+
+    position: int
+    frame: Frame | None
+    error: DatasetError | None = None

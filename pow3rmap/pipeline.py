@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from collections.abc import Iterable, Iterator
 from typing import Callable, Protocol
 
 import numpy as np
@@ -28,8 +29,8 @@ import torch
 
 from .backend.backend import Backend
 from .config import Config
-from .errors import DatasetError, DepthError, ImageReadError
-from .frames import Frame
+from .errors import DatasetError
+from .frames import Frame, FrameRead
 from .mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
 from .models import Predictor, make_predictor
 from .retrieval import make_retrieval
@@ -52,16 +53,10 @@ MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: sk
 
 
 class FrameSource(Protocol):
-    """What `Pipeline.run` reads: a `pow3rmap.io.datasets.Sequence`, or a list of `Frame`.
+    """What `Pipeline.run` reads: a source with ``reads()`` (`pow3rmap.io.datasets.Sequence`, a recording, a
+    camera), or any iterable of `FrameRead` (a `pow3rmap.io.prefetch.Prefetcher`) or of `Frame` (a list)."""
 
-    Indexing reads frame ``position`` (it may raise `ImageReadError` or `DepthError`: the frame is skipped).
-    A source may have ``gt_poses`` ((N, 4, 4), NaN where there is none) so that frames without a pose are
-    passed over unread.
-    """
-
-    def __len__(self) -> int: ...
-
-    def __getitem__(self, position: int) -> Frame: ...
+    def reads(self) -> Iterator[FrameRead]: ...
 
 
 @dataclass(frozen=True)
@@ -180,40 +175,35 @@ class Pipeline:
         self.results.append(result)
         return result
 
-    def run(self, frames: FrameSource, on_step: Callable[[FrameOutcome], None] | None = None) -> list[StepResult]:
+    def run(self, frames: FrameSource | Iterable[FrameRead] | Iterable[Frame],
+            on_step: Callable[[FrameOutcome], None] | None = None) -> list[StepResult]:
         """The loop: every frame of ``frames`` through the skip policy (`process`) and `step`, then `finish`.
 
-        ``frames`` is a `pow3rmap.io.datasets.Sequence` or any list of `Frame` (``len`` and indexing; a read
-        error raised by indexing skips that frame). ``on_step`` sees every frame's `FrameOutcome` (progress
-        bars, viewers). An exception, Ctrl-C included, stops the loop after `finish`: what was processed is
-        kept in `results`.
+        ``on_step`` sees every frame's `FrameOutcome` (progress bars, viewers). An exception, Ctrl-C
+        included, stops the loop after `finish`: what was processed is kept in `results`.
         """
+        items = frames.reads() if hasattr(frames, "reads") else frames
         try:
-            for position in range(len(frames)):
-                outcome = self.process(frames, position)
+            for position, item in enumerate(items):
+                read = item if isinstance(item, FrameRead) else FrameRead(position, item)
+                outcome = self.process(read)
                 if on_step is not None:
                     on_step(outcome)
         finally:
             self.finish()
         return self.results
 
-    def process(self, frames: FrameSource, position: int) -> FrameOutcome:
-        """Read frame ``position`` and `step` it, unless the skip policy passes over it.
+    def process(self, read: FrameRead) -> FrameOutcome:
+        """`step` the frame of ``read``, unless the skip policy passes over it.
 
         One broken frame (unreadable image, depth that is invalid or nearly empty) does not end a run: it is
         skipped with a warning and counted (``skipped_frames``). A predictor that needs ground truth (the
         oracle) passes over frames without a GT pose (``frames_without_gt``; `check_ground_truth` warned
         once).
         """
-        if self.predictor.needs_ground_truth:
-            gt = getattr(frames, "gt_poses", None)
-            if gt is not None and not np.isfinite(gt[position]).all():
-                self.frames_without_gt += 1
-                return FrameOutcome(position, NO_GT)
-        try:
-            frame = frames[position]
-        except (ImageReadError, DepthError) as exc:
-            log.warning("skipping frame %d: %s", position, exc)
+        position, frame = read.position, read.frame
+        if frame is None:
+            log.warning("skipping frame %d: %s", position, read.error)
             self.skipped_frames += 1
             return FrameOutcome(position, SKIPPED)
         if self.predictor.needs_ground_truth and frame.pose_gt is None:

@@ -45,8 +45,8 @@ class RunReport:
     Attributes:
         summary: summary.json's content.
         out_dir: the output folder (every output is in place).
-        interrupted: the run was stopped (Ctrl-C) before the end of the sequence; the outputs hold the
-            frames processed so far.
+        interrupted: the run was stopped (Ctrl-C, SIGTERM) before the end of the sequence; the outputs hold
+            the frames processed so far.
         mesh_error: the mesh could not be made or written (the other outputs are in place), or None.
     """
 
@@ -54,6 +54,12 @@ class RunReport:
     out_dir: Path
     interrupted: bool = False
     mesh_error: OutputError | None = None
+    terminated: bool = False  # stopped by SIGTERM (`pow3rmap.errors.Terminated`) rather than Ctrl-C
+
+    @property
+    def exit_code(self) -> int:
+        """0, or 130 after Ctrl-C and 143 after SIGTERM (128 + the signal), the outputs written either way."""
+        return 143 if self.terminated else 130 if self.interrupted else 0
 
 
 def run_sequence(cfg: Config, seq: str | None, out: str | None, show_progress: bool = False,
@@ -75,8 +81,7 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     import torch
 
     from .device import resolve_device
-    from .io.datasets import open_sequence
-    from .pipeline import Pipeline, check_ground_truth
+    from .io.datasets import open_input
 
     seq_path = Path(seq) if seq is not None else bundled_sample()
     out_dir = Path(out) if out is not None else Path("runs") / seq_path.name
@@ -85,8 +90,20 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     if cfg.runtime.threads is not None:
         torch.set_num_threads(cfg.runtime.threads)
     d = cfg.data
-    sequence = open_sequence(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
-                             long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib)
+    sequence = open_input(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
+                          long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib, settings=cfg.source)
+    try:
+        return _run_on(cfg, sequence, seq_path, out_dir, device, show_progress, record)
+    finally:
+        sequence.close()  # a camera or a recording file is released whatever happened
+
+
+def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_progress: bool,
+            record: str | None) -> RunReport:
+    from .errors import Terminated
+    from .io.prefetch import Prefetcher, paced
+    from .pipeline import Pipeline, check_ground_truth
+
     pipeline = Pipeline(cfg, device)
     check_ground_truth(sequence, pipeline.predictor)  # one warning, or an error when the GT covers no frame
     recording = None
@@ -104,18 +121,28 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
             progress.set_postfix(kf=len(pipeline.map), pts=_short(pipeline.map_points), lost=pipeline.lost_frames,
                                  state=outcome.status)
 
-    interrupted, crash = False, None
+    interrupted, terminated, crash = False, False, None
+    reads = sequence.reads()
+    if cfg.source.realtime and not sequence.live:
+        reads = paced(reads)  # a recording or folder delivered as its camera did
+    reader = None
+    if cfg.source.prefetch > 0:
+        reader = Prefetcher(reads, cfg.source.prefetch, "realtime" if cfg.source.realtime else "block")
     t0 = time.perf_counter()
     try:
-        pipeline.run(sequence, on_step)  # finishes a background solve whatever happens: the poses are final
-    except KeyboardInterrupt:
-        interrupted = True
-        log.warning("interrupted: writing the %d frames processed so far", len(pipeline.results))
+        # Finishes a background solve whatever happens: the poses are final.
+        pipeline.run(reader if reader is not None else reads, on_step)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (Terminated)
+        interrupted, terminated = True, isinstance(exc, Terminated)
+        log.warning("%s: writing the %d frames processed so far", "terminated" if terminated else "interrupted",
+                    len(pipeline.results))
     except Exception as exc:  # noqa: BLE001 - kept, written down with the outputs, then raised again below
         interrupted, crash = True, exc
         log.error("run stopped by %s: %s; writing the %d frames processed so far", type(exc).__name__, exc,
                   len(pipeline.results))
     finally:
+        if reader is not None:
+            reader.close()
         if progress is not None:
             progress.close()
     wall_s = time.perf_counter() - t0
@@ -135,6 +162,7 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
         "keyframe_edges": pipeline.keyframe_edges,
         "lost_frames": pipeline.lost_frames,
         "skipped_frames": pipeline.skipped_frames,
+        "dropped_frames": reader.dropped if reader is not None else 0,
         "frames_without_gt": pipeline.frames_without_gt,
         "interrupted": interrupted,
         "wall_s": wall_s,
@@ -150,7 +178,7 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
     if crash is not None:
         raise crash  # the outputs of the frames before it are in place
-    return RunReport(summary, out_dir, interrupted, mesh_error)
+    return RunReport(summary, out_dir, interrupted, mesh_error, terminated)
 
 
 def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> OutputError | None:

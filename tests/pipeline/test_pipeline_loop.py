@@ -8,6 +8,7 @@ import torch
 
 from pow3rmap.config import load_config
 from pow3rmap.errors import ImageReadError
+from pow3rmap.frames import FrameRead
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import NO_GT, SKIPPED, Pipeline
 from pow3rmap.testing import BUNDLED_SAMPLE
@@ -27,13 +28,9 @@ class Flaky:
     def __init__(self, frames, bad):
         self.frames, self.bad = frames, bad
 
-    def __len__(self):
-        return len(self.frames)
-
-    def __getitem__(self, i):
-        if i == self.bad:
-            raise ImageReadError("not a PNG", f"frame-{i}.png")
-        return self.frames[i]
+    def reads(self):
+        for i, frame in enumerate(self.frames):
+            yield FrameRead(i, None, ImageReadError("not a PNG", f"frame-{i}.png")) if i == self.bad else FrameRead(i, frame)
 
 
 def test_unreadable_and_empty_frames_are_skipped_counted_and_reported(frames):

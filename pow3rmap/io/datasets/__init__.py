@@ -111,6 +111,8 @@ from .groundtruth import GroundTruth, GtLoader
 from .listing import NOMINAL_FPS, FrameFiles, Layout
 from .registry import DatasetFormat, detect_format, format_names, get_format, register_format, registered_formats
 from .sequence import Sequence, open_sequence
+from .sources import (FrameStream, SourceOptions, StreamSource, claiming_source, open_input, register_source,
+                      registered_sources)
 from .tum import MAX_STAMP_DIFFERENCE_S
 
 # The built-in formats, in detection order: the order of the single-module reader this package replaced,
@@ -129,15 +131,22 @@ __all__ = [
     "NOMINAL_FPS",
     "DatasetFormat",
     "FrameFiles",
+    "FrameStream",
     "GroundTruth",
     "GtLoader",
     "Layout",
     "Sequence",
+    "SourceOptions",
+    "StreamSource",
+    "claiming_source",
     "detect_format",
     "format_names",
     "get_format",
+    "open_input",
     "open_sequence",
     "register_format",
+    "register_source",
     "registered_formats",
+    "registered_sources",
     "resolve_calibration",
 ]

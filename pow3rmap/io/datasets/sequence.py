@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pow3rmap.errors import CalibrationError, ConfigError, DatasetError, DepthError, ImageReadError
-from pow3rmap.frames import Frame
+from pow3rmap.frames import Frame, FrameRead
 from pow3rmap.io.preprocess import Calibration, Resampler
 from pow3rmap.io.registration import ColourCalibration, load_colour_calibration, register_colour
 
@@ -106,6 +106,21 @@ class Sequence:
     def __iter__(self) -> Iterator[Frame]:
         for position in range(len(self)):
             yield self[position]
+
+    #: Files on disk, read at the tracker's pace (a camera is ``live``: it produces frames at its own rate).
+    live = False
+
+    def reads(self) -> Iterator[FrameRead]:
+        """Every kept frame in order, as `FrameRead` items: a frame that cannot be read (an unreadable image,
+        invalid depth) is an item with its error, so a run skips it and goes on."""
+        for position in range(len(self)):
+            try:
+                yield FrameRead(position, self[position])
+            except (ImageReadError, DepthError) as exc:
+                yield FrameRead(position, None, exc)
+
+    def close(self) -> None:
+        """Nothing to release (files are opened per frame); sources that hold a device or a file do."""
 
     def __getitem__(self, position: int) -> Frame:
         """The ``position``-th kept frame (after stride), read from disk now."""
