@@ -150,4 +150,9 @@ source:
   realtime: false
   color_topic: null
   depth_topic: null
+resume:
+  map: null
+  window: 30
+  on_fail: stop
+  strict: false
 

@@ -62,6 +62,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
     run.add_argument("--no-mesh", action="store_true",
                      help="skip mesh.ply and surface.ply (the TSDF fusion of the map; tsdf.mesh_at_end)")
+    resume = run.add_mutually_exclusive_group()
+    resume.add_argument("--resume", metavar="RUN_DIR",
+                        help="continue the map of a finished run: the first frames relocalise against it and the "
+                        "outputs hold both sessions, in its world frame (resume.map)")
+    resume.add_argument("--map", metavar="MAP.npz", help="as --resume, naming the map file")
+    run.add_argument("--resume-window", type=int, metavar="N",
+                     help="frames that may try to relocalise against the resumed map (resume.window, default 30)")
     run.add_argument("--realtime", action="store_true",
                      help="keep up with the source's frame rate: drop read-ahead frames when tracking falls behind "
                      "(counted as dropped_frames); recordings play at their time stamps' pace (source.realtime)")
@@ -255,6 +262,9 @@ def _resolve_config(args: argparse.Namespace):
         "hybrid.enabled": None if getattr(args, "mode", None) is None else args.mode == "hybrid",
         "tsdf.mesh_at_end": False if getattr(args, "no_mesh", False) else None,
         "source.realtime": True if getattr(args, "realtime", False) else None,
+        "resume.map": getattr(args, "map", None) or (str(Path(args.resume) / "map.npz") if getattr(args, "resume", None)
+                                                     else None),
+        "resume.window": getattr(args, "resume_window", None),
     }
     return load_config(args.config, args.set, flags)
 

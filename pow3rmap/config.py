@@ -503,6 +503,32 @@ class SourceConfig:
 
 
 @dataclass(frozen=True)
+class ResumeConfig:
+    """Continue a finished run's map with a new sequence (CLI --resume RUN_DIR, --map FILE)."""
+
+    map: str | None = _doc("The map.npz to continue (--resume RUN_DIR sets RUN_DIR/map.npz); null = a new map.",
+                           default=None)
+    window: int = _doc("Frames of the new sequence that may try to relocalise against the map before on_fail "
+                       "applies (CLI --resume-window).", default=30)
+    on_fail: Literal["stop", "new_map"] = _doc(
+        "When no frame of the window relocalises: stop (one line, exit 2, nothing written) or start a new map "
+        "disconnected from the old one (both are written; a later loop closure may join them).",
+        default="stop",
+    )
+    strict: bool = _doc(
+        "Relocalising against the resumed map: true = every retrieved candidate must pass (reloc.strict), false = "
+        "at least one. A session's first frame sees one part of a map that its retrieval's top candidates may "
+        "span more widely (measured on the 7-Scenes kitchen halves: strict refused 30 frames in a row whose best "
+        "candidate matched).",
+        default=False,
+    )
+
+    def __post_init__(self) -> None:
+        if self.window < 1:
+            raise ConfigError(f"resume.window must be >= 1, got {self.window}")
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     """Where and how the computation runs."""
 
@@ -537,6 +563,7 @@ class Config:
     reloc: RelocConfig = field(default_factory=RelocConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     source: SourceConfig = field(default_factory=SourceConfig)
+    resume: ResumeConfig = field(default_factory=ResumeConfig)
 
     def __post_init__(self) -> None:
         # Rules across sections: rejected at start, with the reason.
@@ -609,7 +636,8 @@ def _set_nested(tree: dict[str, Any], dotted: str, value: Any) -> None:
 
 # Keys naming files: a relative path inside a configuration file is relative to that file (as base:
 # is), so presets can point at each other wherever the command is run from.
-_FILE_KEYS = (("data", "calib"), ("data", "colour_calib"), ("model", "checkpoint"), ("backend", "confidence_map"), ("retrieval", "codebook"))
+_FILE_KEYS = (("data", "calib"), ("data", "colour_calib"), ("model", "checkpoint"), ("backend", "confidence_map"), ("retrieval", "codebook"),
+              ("resume", "map"))
 
 
 def _resolve_file_paths(tree: dict[str, Any], path: Path) -> None:

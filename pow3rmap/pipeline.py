@@ -29,12 +29,15 @@ import torch
 
 from .backend.backend import Backend
 from .config import Config
-from .errors import DatasetError
+from .errors import ConfigError, DatasetError, Pow3rmapError
 from .frames import Frame, FrameRead
+from .geometry.camera import backproject_depth
 from .mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
+from .mapping.store import KEYFRAME, MapSnapshot
 from .models import Predictor, make_predictor
 from .retrieval import make_retrieval
 from .timing import StageTimer
+from .types import Pointmap
 from .tracking.frontends import make_frontend
 from .tracking.hybrid import HybridIcp
 
@@ -50,6 +53,10 @@ SKIPPED = "skipped"  # unreadable, or too little valid depth
 NO_GT = "no ground truth"  # the predictor needs a ground-truth pose and the frame has none
 
 MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
+
+
+class ResumeError(Pow3rmapError):
+    """A resumed session whose first ``resume.window`` frames did not relocalise against the map."""
 
 
 class FrameSource(Protocol):
@@ -156,6 +163,9 @@ class Pipeline:
         self.map_points = 0  # keyframe and map-only pixels above map.conf_threshold (before voxel down-sampling)
         self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
         self._consecutive_lost = 0
+        self.resumed_keyframes = 0  # keyframes loaded from a finished run's map (`resume_from`)
+        self.relocalised_at: int | None = None  # the frame that placed a resumed session against that map
+        self._resume_left = 0  # frames that may still try to relocalise against it
         needs_retrieval = cfg.retrieval.enabled and (cfg.backend.enabled or cfg.reloc.enabled)
         self.retrieval = make_retrieval(cfg.retrieval, self.predictor, device) if needs_retrieval else None
         self.backend = (Backend(cfg.backend, self.frontend, self.map, self.retrieval, device, matching=cfg.matching,
@@ -163,6 +173,53 @@ class Pipeline:
                         if cfg.backend.enabled else None)
         self.hybrid = HybridIcp(cfg.hybrid, device) if cfg.hybrid.enabled else None
         self.hybrid_counts = {"icp_frames": 0, "icp_fallbacks": 0, "network_frames": 0}
+
+    def resume_from(self, snapshot: MapSnapshot) -> None:
+        """Continue the map of a finished run (``map.npz``) instead of starting a new one.
+
+        Its keyframes (and map-only entries) become this pipeline's first keyframes, in that run's world frame.
+        The backend indexes them for retrieval and never moves them (their edges are not stored; the first
+        session's solve already placed them). The first frames then relocalise against them: until one does
+        (at most ``resume.window`` frames), every frame is lost; then tracking continues from the relocalised
+        keyframe, in the same world frame, and loops may close with either session.
+
+        A keyframe's frame is rebuilt from the store: colour, and the canonical pointmap's depth as the
+        frame's depth (for the sensor front end that is the sensor depth itself).
+
+        Raises:
+            ValueError: the pipeline has already processed frames.
+        """
+        if self.map or self.results:
+            raise ValueError("resume_from needs a fresh pipeline")
+        if self.backend is None or self.retrieval is None or not self.cfg.reloc.enabled:
+            raise ConfigError("resuming a map relocalises against it: it needs backend.enabled, retrieval.enabled "
+                              "and reloc.enabled")
+        entries = np.flatnonzero(snapshot.kind == KEYFRAME)
+        for i in entries:
+            frame, pointmap = self._stored_entry(snapshot, i)
+            k = self.map.add(Keyframe(int(snapshot.frame_index[i]), float(snapshot.timestamp[i]),
+                                      snapshot.T_WC[i].copy(), snapshot.K[i].copy(), pointmap, frame))
+            if self.backend is not None:
+                self.backend.add_resumed_keyframe(k)
+        position = {int(i): k for k, i in enumerate(entries)}  # store entry → keyframe index
+        for i in np.flatnonzero(snapshot.kind != KEYFRAME):
+            _, pointmap = self._stored_entry(snapshot, i)
+            self.map.map_only.append(MapOnlyKeyframe(position[int(snapshot.parent[i])], snapshot.T_parent[i].copy(),
+                                                     int(snapshot.frame_index[i]), float(snapshot.timestamp[i]),
+                                                     snapshot.K[i].copy(), pointmap))
+        self.resumed_keyframes = len(self.map)
+        self._resume_left = self.cfg.resume.window
+
+    def _stored_entry(self, snapshot: MapSnapshot, i: int) -> tuple[Frame, Pointmap]:
+        z = snapshot.depth[i]
+        valid = (snapshot.conf[i] > 0) & np.isfinite(z) & (z > 0)
+        depth = np.where(valid, z, 0.0).astype(np.float32)
+        frame = Frame(int(snapshot.frame_index[i]), float(snapshot.timestamp[i]), snapshot.rgb[i], depth,
+                      snapshot.K[i].copy(), None, f"map entry {i}")
+        zt = torch.from_numpy(np.ascontiguousarray(z)).to(self.device)
+        X = backproject_depth(zt, torch.from_numpy(snapshot.K[i]).to(self.device, torch.float32))
+        C = torch.from_numpy(np.ascontiguousarray(snapshot.conf[i])).to(self.device)
+        return frame, Pointmap(X=X, C=C, rgb=torch.from_numpy(np.ascontiguousarray(snapshot.rgb[i])).to(self.device))
 
     # -- the paper's Fig. 2, one frame ---------------------------------------------------------
 
@@ -251,6 +308,8 @@ class Pipeline:
         if not self.map:
             k = self._add_keyframe(frame, np.eye(4))
             return StepResult(frame.index, frame.timestamp, np.eye(4), INIT, True), (k, None, True)
+        if self._resume_left > 0:
+            return self._resume_step(frame)
         keyframe = self.map.latest
         reference = len(self.map) - 1
         if self.hybrid is not None:
@@ -297,6 +356,26 @@ class Pipeline:
         self._T_kf_prev = r.T_target_source
         T_WC = self._keyframe_pose(reference) @ r.T_target_source
         return self._tracked(frame, T_WC, r.inlier_fraction, reference, r.T_target_source, by_icp=True)
+
+    def _resume_step(self, frame: Frame) -> tuple[StepResult, tuple | None]:
+        """A frame of a resumed session before one relocalised: tried against the map like a lost frame."""
+        result, added = self._lost(frame, "not yet placed against the resumed map", float("nan"), reinit=False,
+                                   strict=self.cfg.resume.strict)
+        if result.status == RELOCALISED:
+            self._resume_left, self.relocalised_at = 0, frame.index
+            return result, added
+        self._resume_left -= 1
+        if self._resume_left == 0:
+            if self.cfg.resume.on_fail == "stop":
+                raise ResumeError(f"no frame relocalised against the resumed map within resume.window = "
+                                  f"{self.cfg.resume.window} frames (the sequence may not see that place; "
+                                  "resume.on_fail: new_map starts a new map instead)")
+            log.warning("frame %d: no frame relocalised against the resumed map in %d frames; a new map starts "
+                        "here, disconnected from it", frame.index, self.cfg.resume.window)
+            k = self._add_keyframe(frame, result.T_WC)
+            return (StepResult(frame.index, frame.timestamp, result.T_WC, LOST, True, result.inlier_fraction,
+                               result.reason, reference=k), (k, None, False))
+        return result, added
 
     @staticmethod
     def _tracked(frame: Frame, T_WC: np.ndarray, score: float, reference: int, T_kf: np.ndarray,
@@ -368,7 +447,8 @@ class Pipeline:
                                                      frame.timestamp, frame.K.copy(), pointmap))
             self.map_points += self._confident_points(pointmap)
 
-    def _lost(self, frame: Frame, reason: str, score: float, prediction=None) -> tuple[StepResult, tuple | None]:
+    def _lost(self, frame: Frame, reason: str, score: float, prediction=None, reinit: bool = True,
+              strict: bool | None = None) -> tuple[StepResult, tuple | None]:
         """A lost frame: relocalised (a new keyframe built from its ``prediction``: the sensor front end's
         pyramid and SIFT are reused), re-anchored after too many in a row (a keyframe at a guessed pose, which
         the backend gets without a consecutive edge), or kept at the last tracked pose."""
@@ -382,7 +462,7 @@ class Pipeline:
             log.warning("frame %d: tracking lost (%s); %d lost so far", frame.index, reason, self.lost_frames)
         if self.backend is not None:
             with self.timer("reloc"):
-                reloc = self.backend.relocalise(frame, self.frontend.frame_features(prediction))
+                reloc = self.backend.relocalise(frame, self.frontend.frame_features(prediction), strict)
             if reloc is not None:
                 # Continue from the relocalised pose, not the stale pre-loss one (docs/design.md §Known upstream bugs).
                 self.relocalisations += 1
@@ -391,7 +471,7 @@ class Pipeline:
                 self._consecutive_lost = 0
                 return (StepResult(frame.index, frame.timestamp, reloc.T_WC, RELOCALISED, True, score, reason,
                                    reference=k), (k, reloc, True))
-        if self._consecutive_lost >= self.cfg.keyframes.reinit_after_lost:
+        if reinit and self._consecutive_lost >= self.cfg.keyframes.reinit_after_lost:
             # Re-anchor tracking on this frame so that the run continues (drift is accepted).
             log.warning("frame %d: %d frames lost in a row, new keyframe at the last pose",
                         frame.index, self._consecutive_lost)

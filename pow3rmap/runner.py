@@ -102,10 +102,12 @@ def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_p
             record: str | None) -> RunReport:
     from .errors import Terminated
     from .io.prefetch import Prefetcher, paced
-    from .pipeline import Pipeline, check_ground_truth
+    from .pipeline import Pipeline, ResumeError, check_ground_truth
 
     pipeline = Pipeline(cfg, device)
     check_ground_truth(sequence, pipeline.predictor)  # one warning, or an error when the GT covers no frame
+    if cfg.resume.map is not None:
+        pipeline.resume_from(_resumable_map(Path(cfg.resume.map), cfg, sequence.out_shape))
     recording = None
     if record is not None:
         from .viewer.recording import RunRecording
@@ -136,6 +138,8 @@ def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_p
         interrupted, terminated = True, isinstance(exc, Terminated)
         log.warning("%s: writing the %d frames processed so far", "terminated" if terminated else "interrupted",
                     len(pipeline.results))
+    except ResumeError:
+        raise  # the new session never joined the map: nothing of it to write
     except Exception as exc:  # noqa: BLE001 - kept, written down with the outputs, then raised again below
         interrupted, crash = True, exc
         log.error("run stopped by %s: %s; writing the %d frames processed so far", type(exc).__name__, exc,
@@ -169,6 +173,8 @@ def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_p
         "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
         "stage_ms": pipeline.timer.means_ms(),
         "image_size": list(sequence.out_shape),
+        **({"resumed_map": cfg.resume.map, "resumed_keyframes": pipeline.resumed_keyframes,
+            "relocalised_at": pipeline.relocalised_at} if cfg.resume.map is not None else {}),
         **pipeline.summary(),
     }
     if crash is not None:
@@ -239,6 +245,30 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return mesh_error
+
+
+def _resumable_map(path: Path, cfg: Config, image_size: tuple[int, int]):
+    """The map to resume, checked against this run: same map format version (`MapSnapshot.load`), the same
+    front end, and the same network resolution. Each refusal is one line naming the map file."""
+    import yaml
+
+    from .mapping.store import MapFileError, MapSnapshot
+
+    if path.is_dir():
+        path = path / "map.npz"
+    snapshot = MapSnapshot.load(path)
+    try:
+        model = (yaml.safe_load(snapshot.config_yaml) or {}).get("model", {}).get("name")
+    except (yaml.YAMLError, AttributeError):
+        model = None
+    if model != cfg.model.name:
+        raise MapFileError(f"a map of a --model {model} run cannot be resumed with --model {cfg.model.name} "
+                           "(its pointmaps and confidences come from that front end)", path)
+    if tuple(snapshot.depth.shape[1:]) != tuple(image_size):
+        h, w = snapshot.depth.shape[1:]
+        raise MapFileError(f"the map's keyframes are {w}x{h} and this sequence's frames {image_size[1]}x"
+                           f"{image_size[0]}: resume with the same data.long_side and camera", path)
+    return snapshot
 
 
 def rigid_part(T_WC) -> np.ndarray:

@@ -148,6 +148,7 @@ class Backend:
             budget = frontend.correspondences
         self._budget = budget or None  # 0: every correspondence
         self._features: dict[int, object] = {}
+        self._frozen = 0  # keyframes below this index came from a resumed map: no solve moves them
         self._adjacent: dict[int, set[int]] = {}  # every edge's keyframes (solve windows, redundancy)
         self._anchored: dict[int, tuple[object, torch.Tensor, torch.Tensor]] = {}  # k → (pointmap, z, C) on device
         self.keyframe_ms: dict[int, float] = {}  # backend wall time each keyframe caused (edges, loops, solves)
@@ -191,9 +192,21 @@ class Backend:
             self._request_solve(self._solve_window(k, new, constraints))
         self._charge(k, (time.perf_counter() - t0) * 1e3)
 
-    def relocalise(self, frame: Frame, features=None) -> Relocalisation | None:
+    def add_resumed_keyframe(self, k: int) -> None:
+        """Keyframe k of a resumed map (`pow3rmap.pipeline.Pipeline.resume_from`): indexed for retrieval, so
+        frames of the new session can relocalise against it and close loops with it, and held where the first
+        session left it (its edges are not stored, so no solve moves it; new edges move the new keyframes)."""
+        kf = self.map.keyframes[k]
+        if self.retrieval is not None:
+            with self.timer("describe"):
+                self._remember(k, self.retrieval.describe(kf.frame, known=kf.features))
+        self._frozen = max(self._frozen, k + 1)
+
+    def relocalise(self, frame: Frame, features=None, strict: bool | None = None) -> Relocalisation | None:
         """Try to place a lost frame against the map; None when retrieval or the matches say no.
-        ``features``: the frame's SIFT when tracking computed it already."""
+        ``features``: the frame's SIFT when tracking computed it already; ``strict``: every candidate must pass
+        (None: ``reloc.strict``), else at least one."""
+        strict = self.reloc.strict if strict is None else strict
         if self.retrieval is None or not self.reloc.enabled or not self.map:
             return None
         self.wait()
@@ -217,7 +230,7 @@ class Backend:
             ok = cand.edge is not None and cand.fraction >= self.reloc.min_match_fraction
             if ok:
                 edges.append(cand.edge)
-            elif self.reloc.strict:
+            elif strict:
                 log.info("frame %d: relocalisation against keyframe %d refused (match fraction %.2f)",
                          frame.index, c, cand.fraction)
                 return None
@@ -471,7 +484,7 @@ class Backend:
         t0 = time.perf_counter()
         N = len(self.map)
         everything = [d for d in self.graph.directed() if d.i < N and d.j < N]
-        gauge = set(gauge_keyframes(N, everything))
+        gauge = set(gauge_keyframes(N, everything)) | set(range(self._frozen))  # and a resumed map's keyframes
         if window is None:
             free = set(range(N)) - gauge
             directed = everything
