@@ -23,17 +23,23 @@ def _read_bytes(path: Path) -> bytes:
 
 
 def _decode_image(path: Path, flags: int) -> np.ndarray:
-    data = _read_bytes(path)
+    return decode_image_bytes(_read_bytes(path), flags, path)
+
+
+def decode_image_bytes(data: bytes, flags: int, path: Path, what: str = "") -> np.ndarray:
+    """An encoded image (JPEG, PNG, ...) in memory → the array OpenCV decodes with ``flags``; ``path`` and
+    ``what`` (e.g. a bag's topic and stamp) name it in the `ImageReadError` raised when it cannot be decoded."""
+    where = f"{what}: " if what else ""
     # OpenCV decodes a truncated JPEG without error (grey lower part, warning on stderr only), so
     # check that the end-of-image marker is there; trailing zero padding is tolerated.
     if data[:2] == b"\xff\xd8" and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
-        raise ImageReadError("corrupt JPEG: no end-of-image marker (truncated file?)", path=path)
+        raise ImageReadError(f"{where}corrupt JPEG: no end-of-image marker (truncated file?)", path=path)
     try:
         image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     except cv2.error:
         image = None
     if image is None:
-        raise ImageReadError("corrupt or unsupported image: OpenCV cannot decode it", path=path)
+        raise ImageReadError(f"{where}corrupt or unsupported image: OpenCV cannot decode it", path=path)
     return image
 
 
