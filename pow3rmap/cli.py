@@ -21,7 +21,7 @@ from .errors import Pow3rmapError, Terminated
 log = logging.getLogger("pow3rmap")
 
 MODELS = ("pow3r", "sensor", "oracle")
-FORMATS = ("tum", "7scenes", "3dmatch", "replica", "eth3d", "icl", "folder")
+FORMATS = ("tum", "7scenes", "3dmatch", "replica", "eth3d", "icl", "folder", "rosbag")
 
 
 # ------------------------------------------------------------------------------------------------

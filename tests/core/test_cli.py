@@ -117,7 +117,8 @@ def test_cli_choices_match_the_library():
 
     from pow3rmap import cli
     from pow3rmap.config import ModelConfig
-    from pow3rmap.io.datasets import FORMATS
+    from pow3rmap.io.datasets import FORMATS, registered_sources
 
-    assert set(cli.FORMATS) == set(FORMATS)
+    # --format names a folder format or a source (a recording: rosbag).
+    assert set(cli.FORMATS) == set(FORMATS) | {s.name for s in registered_sources()}
     assert set(cli.MODELS) == set(typing.get_args(typing.get_type_hints(ModelConfig)["name"]))

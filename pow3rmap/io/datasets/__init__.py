@@ -77,6 +77,8 @@ Modules
 ``replica``       NICE-SLAM's Replica renderings, ``traj.txt``
 ``icl``           ICL-NUIM / Open3D / Redwood folders, ``trajectory.log``
 ``folder``        ``<key>_rgb`` + ``<key>_depth`` files, no GT
+``sources``       `StreamSource`, `register_source`, `open_input`: sources that are not folders
+``rosbag``        the ``rosbag`` source: ROS 1 bags, ROS 2 bags (``rosbags``, the ``ros`` extra)
 ================  =======================================================================================
 
 All text files (lists, calibration files, trajectories) are split into lines by `pow3rmap.io.textlines`;
@@ -105,7 +107,7 @@ added there too.
 
 from __future__ import annotations
 
-from . import eth3d, folder, icl, replica, seven_scenes, threedmatch, tum
+from . import eth3d, folder, icl, replica, rosbag, seven_scenes, threedmatch, tum
 from .calibration import resolve_calibration
 from .groundtruth import GroundTruth, GtLoader
 from .listing import NOMINAL_FPS, FrameFiles, Layout
@@ -121,6 +123,8 @@ for _builtin in (tum.FORMAT, seven_scenes.FORMAT, threedmatch.FORMAT, replica.FO
                  folder.FORMAT):
     register_format(_builtin)
 del _builtin
+# Sources that are not folders (`sources`): ROS bags (rosbags is imported when one is opened).
+register_source(rosbag.SOURCE)
 
 #: Names of the built-in formats, in detection order (`format_names()` also lists formats registered later).
 FORMATS: tuple[str, ...] = format_names()
