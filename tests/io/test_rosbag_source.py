@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -162,14 +163,22 @@ def small_bag(path: Path, ros: int = 1, frames: int = 3, colour_topics=(COLOUR,)
     return path
 
 
-@pytest.fixture(autouse=True)
-def _cli_logging_restored():
-    """`main` gives the pow3rmap logger a handler on the stderr of its test (capsys's, closed afterwards); put
-    the logger back, so that a later test's log records do not go to a closed stream."""
+@contextmanager
+def logging_restored():
+    """`main` gives the pow3rmap logger a handler on the stderr of the moment (capsys's, closed after its test);
+    put the logger back, so that later log records do not go to a closed stream."""
     root = logging.getLogger("pow3rmap")
     handlers, level = list(root.handlers), root.level
-    yield
-    root.handlers, root.level = handlers, level
+    try:
+        yield
+    finally:
+        root.handlers, root.level = handlers, level
+
+
+@pytest.fixture(autouse=True)
+def _cli_logging_restored():
+    with logging_restored():
+        yield
 
 
 def opened(path: Path, long_side: int = 512, **settings):
@@ -195,7 +204,8 @@ def run_cli(seq: Path, out: Path, *extra: str) -> int:
 @pytest.fixture(scope="module")
 def folder_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("folder") / "run"
-    assert run_cli(TUM, out) == 0
+    with logging_restored():
+        assert run_cli(TUM, out) == 0
     return out
 
 
