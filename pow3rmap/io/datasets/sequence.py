@@ -122,8 +122,9 @@ class Sequence:
     def close(self) -> None:
         """Nothing to release (files are opened per frame); sources that hold a device or a file do."""
 
-    def __getitem__(self, position: int) -> Frame:
-        """The ``position``-th kept frame (after stride), read from disk now."""
+    def raw_images(self, position: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``position``-th kept frame's images at the raw resolution, as `calibration` describes them (not
+        undistorted, not resized): (H, W, 3) uint8 RGB registered to depth, (H, W) float32 metres (0 = invalid)."""
         if not isinstance(position, (int, np.integer)):
             raise TypeError(f"Sequence indices must be integers, not {type(position).__name__}")
         if not -len(self) <= position < len(self):
@@ -134,6 +135,12 @@ class Sequence:
         _check_frame_sizes(files, rgb, depth, self.raw_shape)
         if self.colour is not None:  # colour not registered to depth (7-Scenes): resample it into the depth camera
             rgb = register_colour(rgb, depth, self.calibration.K(), self.colour)
+        return rgb, depth
+
+    def __getitem__(self, position: int) -> Frame:
+        """The ``position``-th kept frame (after stride), read from disk now."""
+        rgb, depth = self.raw_images(position)
+        files = self._frames[int(position)]
         pose = None
         if self.gt_poses is not None and np.isfinite(self.gt_poses[position]).all():
             pose = self.gt_poses[position].copy()
