@@ -105,7 +105,7 @@ added there too.
 
 from __future__ import annotations
 
-from . import eth3d, folder, icl, replica, seven_scenes, threedmatch, tum
+from . import eth3d, folder, icl, realsense, replica, seven_scenes, threedmatch, tum
 from .calibration import resolve_calibration
 from .groundtruth import GroundTruth, GtLoader
 from .listing import NOMINAL_FPS, FrameFiles, Layout
@@ -121,6 +121,10 @@ for _builtin in (tum.FORMAT, seven_scenes.FORMAT, threedmatch.FORMAT, replica.FO
                  folder.FORMAT):
     register_format(_builtin)
 del _builtin
+
+# Sources, in claiming order. RealSense first: its recordings are ROS bags, and it claims a .db3/.bag only when
+# the file holds a RealSense device's topics, leaving any other bag to a generic ROS-bag source registered after.
+register_source(realsense.SOURCE)
 
 #: Names of the built-in formats, in detection order (`format_names()` also lists formats registered later).
 FORMATS: tuple[str, ...] = format_names()
