@@ -21,7 +21,8 @@ from .errors import Pow3rmapError, Terminated
 log = logging.getLogger("pow3rmap")
 
 MODELS = ("pow3r", "sensor", "oracle")
-FORMATS = ("tum", "7scenes", "3dmatch", "replica", "eth3d", "icl", "folder")
+# Folder formats (`pow3rmap.io.datasets.FORMATS`), then sources (`registered_sources`): recordings and cameras.
+FORMATS = ("tum", "7scenes", "3dmatch", "replica", "eth3d", "icl", "folder", "realsense")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -47,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run SLAM on an RGB-D sequence and write the trajectory, map and summary to --out. "
         "Without SEQ, runs on the small sample sequence bundled with pow3rmap.",
     )
-    run.add_argument("seq", nargs="?", metavar="SEQ", help="sequence folder (default: the bundled sample)")
+    run.add_argument("seq", nargs="?", metavar="SEQ",
+                     help="sequence folder, RealSense recording (.db3, .bag) or camera (realsense://[SERIAL]) "
+                     "(default: the bundled sample)")
     run.add_argument("--out", metavar="DIR", help="output folder (default: runs/<sequence name>)")
     run.add_argument("--overwrite", action="store_true", help="replace a previous run in --out")
     run.add_argument("--model", choices=MODELS, help="front end (default from config: sensor)")

@@ -33,7 +33,8 @@ class DataConfig:
     """How a sequence is read and brought to network resolution."""
 
     format: str | None = _doc(
-        "Dataset layout (tum, 7scenes, 3dmatch, replica, eth3d, icl, folder); null = detect from marker files.",
+        "Dataset layout (tum, 7scenes, 3dmatch, replica, eth3d, icl, folder) or source (realsense: a RealSense "
+        "recording or camera); null = detect from marker files (a source claims its recordings and URLs).",
         default=None,
     )
     calib: str | None = _doc(

@@ -83,22 +83,35 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     from .device import resolve_device
     from .io.datasets import open_input
 
-    seq_path = Path(seq) if seq is not None else bundled_sample()
-    out_dir = Path(out) if out is not None else Path("runs") / seq_path.name
+    # The argument as given, not as a Path: a camera URL (realsense://SERIAL) would lose its '//'.
+    seq_arg = str(seq) if seq is not None else str(bundled_sample())
+    out_dir = Path(out) if out is not None else Path("runs") / default_run_name(seq_arg)
     check_output_dir(out_dir, overwrite)
     device = resolve_device(cfg.runtime.device)
     if cfg.runtime.threads is not None:
         torch.set_num_threads(cfg.runtime.threads)
     d = cfg.data
-    sequence = open_input(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
+    sequence = open_input(seq_arg, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
                           long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib, settings=cfg.source)
     try:
-        return _run_on(cfg, sequence, seq_path, out_dir, device, show_progress, record)
+        return _run_on(cfg, sequence, seq_arg, out_dir, device, show_progress, record)
     finally:
         sequence.close()  # a camera or a recording file is released whatever happened
 
 
-def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_progress: bool,
+def default_run_name(seq: str | Path) -> str:
+    """The folder under ``runs/`` a run of ``seq`` writes to without ``--out``: a sequence folder's or recording's
+    name, and for a camera URL its scheme and what follows (``realsense://`` → ``realsense``,
+    ``realsense://123`` → ``realsense-123``)."""
+    text = str(seq)
+    scheme, separator, rest = text.partition("://")
+    if not separator:
+        return Path(text).name
+    rest = "".join(c if c.isalnum() or c in "-_." else "-" for c in rest.strip("/"))
+    return f"{scheme}-{rest}" if rest else scheme
+
+
+def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progress: bool,
             record: str | None) -> RunReport:
     from .errors import Terminated
     from .io.prefetch import Prefetcher, paced
@@ -149,11 +162,11 @@ def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_p
     if not pipeline.results:
         if crash is not None:
             raise crash
-        raise DatasetError("no frame of the sequence has valid depth; nothing to map", seq_path)
+        raise DatasetError(f"{seq}: no frame of the sequence has valid depth; nothing to map")
 
     summary = {
         "version": __version__,
-        "sequence": str(seq_path),
+        "sequence": seq,
         "format": sequence.format,
         "model": cfg.model.name,
         "device": str(device),

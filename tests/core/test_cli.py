@@ -117,7 +117,7 @@ def test_cli_choices_match_the_library():
 
     from pow3rmap import cli
     from pow3rmap.config import ModelConfig
-    from pow3rmap.io.datasets import FORMATS
+    from pow3rmap.io.datasets import FORMATS, registered_sources
 
-    assert set(cli.FORMATS) == set(FORMATS)
+    assert set(cli.FORMATS) == set(FORMATS) | {source.name for source in registered_sources()}
     assert set(cli.MODELS) == set(typing.get_args(typing.get_type_hints(ModelConfig)["name"]))
