@@ -1,0 +1,447 @@
+"""RealSense input (`pow3rmap.io.datasets.realsense`): recordings written by librealsense itself, played back.
+
+No camera is attached where these tests run. librealsense's software device and recorder write real recordings
+(`write_recording`: the same file layout, topics and stream descriptions as a camera's session), and a
+recording plays through `RealSenseStream`, whose code past the opening of the device is the live camera's too.
+
+The recordings hold TUM fr1/rpy's raw frames with TUM's depth units (0.0002 m = 1/5000 m) and its Freiburg 1
+calibration, distortion included, on both streams (TUM's depth is registered to its colour: one camera). A run on
+the recording therefore undistorts and resizes the very images the folder run does, with the same coefficients,
+and the two runs can be compared frame for frame. The one difference is librealsense's depth-to-colour
+alignment, which is applied to every frameset as for a real camera: between two identical cameras it is the
+identity in exact arithmetic, but its float rounding moves some rows of depth pixels by one (and leaves a few
+rows empty), changing 1-2 % of them.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from importlib.util import find_spec
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pow3rmap.errors import CalibrationError, DatasetError
+from pow3rmap.io.datasets import claiming_source, open_input, open_sequence
+from pow3rmap.io.datasets import realsense_files
+from pow3rmap.runner import default_run_name
+from pow3rmap.testing import REPO, SHARED_DATA
+
+TUM = SHARED_DATA / "tum_fr1_rpy_first30"
+FRAMES = 15  # half of the shared sequence keeps each run to a few seconds
+
+requires_rs = pytest.mark.skipif(find_spec("pyrealsense2") is None,
+                                 reason="pyrealsense2 is not installed (extra: realsense)")
+requires_tum = pytest.mark.skipif(not TUM.is_dir(), reason=f"shared data {TUM} is not there")
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    """TUM fr1/rpy's first `FRAMES` frames as a RealSense recording (about 8 MB, half a second to write)."""
+    if find_spec("pyrealsense2") is None:
+        pytest.skip("pyrealsense2 is not installed (extra: realsense)")
+    if not TUM.is_dir():
+        pytest.skip(f"shared data {TUM} is not there")
+    from pow3rmap.io.datasets.realsense_record import write_recording
+
+    path = tmp_path_factory.mktemp("realsense") / "fr1_rpy.db3"
+    assert write_recording(path, open_sequence(TUM, max_frames=FRAMES), depth_units=0.0002) == FRAMES
+    return path
+
+
+def _pow3rmap(*args, timeout=300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pow3rmap", *map(str, args)], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _trajectory(path: Path) -> np.ndarray:
+    """(N, 8) stamp, t, q rows of a TUM trajectory file."""
+    return np.loadtxt(path, comments="#", ndmin=2)
+
+
+# ------------------------------------------------------------------------------------------------
+# The goal: a recording reproduces the folder's run
+
+
+@requires_rs
+@requires_tum
+def test_a_run_on_the_recording_reproduces_the_folder_run(recording, tmp_path):
+    folder = _pow3rmap("run", TUM, "--no-mesh", "--max-frames", FRAMES, "-q", "--out", tmp_path / "folder")
+    played = _pow3rmap("run", recording, "--no-mesh", "--max-frames", FRAMES, "-q", "--out", tmp_path / "recording")
+    assert folder.returncode == 0, folder.stderr
+    assert played.returncode == 0, played.stderr
+    expected, got = _trajectory(tmp_path / "folder" / "trajectory.txt"), _trajectory(tmp_path / "recording" / "trajectory.txt")
+    assert len(got) == len(expected) == FRAMES
+    np.testing.assert_allclose(got[:, 0], expected[:, 0], rtol=0, atol=1e-6)  # the recording keeps TUM's stamps
+    # Measured 0.36 mm at most (2.59, 2 CPU cores); the alignment's 1-2 % of changed depth pixels is all that differs.
+    assert np.linalg.norm(got[:, 1:4] - expected[:, 1:4], axis=1).max() < 1e-3
+    import json
+
+    summary = json.loads((tmp_path / "recording" / "summary.json").read_text())
+    assert summary["format"] == "realsense" and summary["sequence"] == str(recording)
+
+
+@requires_rs
+@requires_tum
+def test_opened_frames_match_the_folder(recording):
+    folder = open_sequence(TUM, max_frames=FRAMES)
+    stream = open_input(recording)
+    try:
+        assert claiming_source(recording).name == "realsense" and stream.format == "realsense"
+        assert not stream.live and stream.gt_poses is None and stream.gt_path is None
+        assert len(stream) == FRAMES  # from the recording's topic table, before any frame is read
+        # Intrinsics, distortion and depth scale from the recording's streams (float32 there, TUM's decimals back).
+        assert stream.calibration == replace(folder.calibration, width=640, height=480)
+        assert stream.out_shape == folder.out_shape == (384, 512)
+        np.testing.assert_array_equal(stream.K, folder.K)
+        agreeing, pixels = 0, 0
+        for read in stream.reads():
+            frame, expected = read.frame, folder[read.position]
+            assert read.error is None and frame.index == expected.index == read.position
+            assert abs(frame.timestamp - expected.timestamp) < 1e-6
+            assert frame.rgb.dtype == np.uint8 and frame.depth.dtype == np.float32 and frame.pose_gt is None
+            np.testing.assert_array_equal(frame.rgb, expected.rgb)  # colour is stored losslessly and not aligned
+            np.testing.assert_array_equal(frame.K, expected.K)
+            close = np.abs(frame.depth - expected.depth) <= 2e-4
+            # Per frame 97.96-99.38 % measured: the alignment's rounding (module docstring) grows with the depths.
+            assert close.mean() >= 0.975, read.position
+            agreeing, pixels = agreeing + int(close.sum()), pixels + close.size
+        assert read.position == FRAMES - 1
+        assert agreeing / pixels >= 0.98  # 98.7 % measured over the 15 frames
+    finally:
+        stream.close()
+
+
+@requires_rs
+@requires_tum
+def test_stride_and_max_frames_apply(recording):
+    stream = open_input(recording, stride=4, max_frames=3)
+    try:
+        assert len(stream) == 3
+        assert [read.frame.index for read in stream.reads()] == [0, 4, 8]
+    finally:
+        stream.close()
+    stream = open_input(recording, stride=4)
+    try:
+        assert len(stream) == 4 and [read.frame.index for read in stream.reads()] == [0, 4, 8, 12]
+    finally:
+        stream.close()
+
+
+@requires_rs
+@requires_tum
+def test_a_calib_file_overrides_the_recordings_calibration(recording, tmp_path):
+    calib = tmp_path / "calib.yaml"
+    calib.write_text("fx: 500.0\nfy: 501.0\ncx: 320.0\ncy: 240.0\ndepth_scale: 1000\n")
+    stream = open_input(recording, calib=str(calib), max_frames=1)
+    try:
+        assert (stream.calibration.fx, stream.calibration.depth_scale) == (500.0, 1000.0)
+        assert stream.calibration_source == str(calib)
+        frame = next(stream.reads()).frame
+        # The same raw units, read as millimetres instead of fifths of a millimetre.
+        reference = open_sequence(TUM, max_frames=1)[0].depth
+        assert np.median(frame.depth[frame.depth > 0]) == pytest.approx(5 * np.median(reference[reference > 0]),
+                                                                        rel=0.05)
+    finally:
+        stream.close()
+
+
+# A ROS 1 bag written by librealsense 2.56 (the last to write them; 2.59 still plays them) with
+# `write_recording` from `_tiny_folder`'s four frames, depth_units 0.001:
+#   PYTHONPATH=<pyrealsense2 2.56.5 here>:. python -c "from pow3rmap.io.datasets import open_sequence; \
+#   from pow3rmap.io.datasets.realsense_record import write_recording; \
+#   write_recording('realsense_2.56_tiny.bag', open_sequence('TINY'), depth_units=0.001)"
+LEGACY_BAG = Path(__file__).parent / "data" / "realsense_2.56_tiny.bag"
+
+
+def _tiny_folder(root: Path) -> Path:
+    """Four 64x48 frames in the ``folder`` layout (depth in mm, a 4x4 hole in a corner) with a calibration."""
+    import cv2
+
+    u, v = np.meshgrid(np.arange(64), np.arange(48))
+    for k in range(4):
+        rgb = np.stack([(u * 4 + k * 10) % 256, (v * 5) % 256, ((u + v) * 2) % 256], -1).astype(np.uint8)
+        depth = (1000 + 10 * u + 5 * v + 100 * k).astype(np.uint16)
+        depth[:4, :4] = 0
+        cv2.imwrite(str(root / f"{k}_rgb.png"), rgb[..., ::-1])
+        cv2.imwrite(str(root / f"{k}_depth.png"), depth)
+    (root / "calibration.yaml").write_text("fx: 50.0\nfy: 51.0\ncx: 31.5\ncy: 23.5\ndepth_scale: 1000\n")
+    return root
+
+
+@requires_rs
+def test_a_legacy_ros1_bag_plays(tmp_path):
+    folder = open_sequence(_tiny_folder(tmp_path), long_side=64)  # 64x48 as recorded: one pixel is one pixel
+    assert claiming_source(LEGACY_BAG).name == "realsense"
+    stream = open_input(LEGACY_BAG, long_side=64)
+    try:
+        assert len(stream) == 4  # from the bag's index
+        assert stream.calibration == replace(folder.calibration, width=64, height=48)
+        frames = [read.frame for read in stream.reads()]
+    finally:
+        stream.close()
+    # librealsense's pipeline loses a ROS 1 bag's first frameset (2.56 and 2.59 alike; its sensor API does not):
+    # the others come whole, in order, with their stamps (index / 30 s in a folder).
+    assert [round(frame.timestamp * 30) for frame in frames] == [1, 2, 3]
+    for frame in frames:
+        expected = folder[round(frame.timestamp * 30)]
+        np.testing.assert_array_equal(frame.rgb, expected.rgb)
+        # This depth changes by 10 mm per column, so the alignment's rounding (module docstring) shows: 12 % of the
+        # pixels moved by one or emptied (measured 87.6-87.8 % equal), each an empty one or a neighbour's value.
+        same = np.isclose(frame.depth, expected.depth, rtol=0, atol=1e-6)
+        neighbour = frame.depth == 0
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                neighbour |= np.isclose(frame.depth, np.roll(expected.depth, (dy, dx), axis=(0, 1)), rtol=0, atol=1e-6)
+        assert same.mean() >= 0.85 and neighbour.mean() >= 0.995
+
+
+# ------------------------------------------------------------------------------------------------
+# Stopping
+
+
+@requires_rs
+@requires_tum
+def test_close_wakes_a_read_that_waits_for_frames(recording):
+    stream = open_input(recording)
+    got, failures = [], []
+
+    def read_all():
+        try:
+            for read in stream.reads():
+                got.append(read.position)
+                if len(got) == 2:
+                    stream.device.as_playback().pause()  # no frameset comes any more: the next read waits
+        except BaseException as exc:  # noqa: BLE001 - reported by the test below
+            failures.append(exc)
+
+    reader = threading.Thread(target=read_all, daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 10
+    while len(got) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.3)  # the reader is now inside the pipeline's wait
+    assert reader.is_alive() and len(got) == 2
+    t0 = time.monotonic()
+    stream.close()
+    reader.join(timeout=2)
+    assert time.monotonic() - t0 < 1.0 and not reader.is_alive()
+    assert failures == [] and got == [0, 1]
+    stream.close()  # again: nothing to do
+
+
+@requires_rs
+@requires_tum
+def test_a_recording_ends_by_itself(recording):
+    stream = open_input(recording)
+    try:
+        t0 = time.monotonic()
+        assert len(list(stream.reads())) == FRAMES
+        assert time.monotonic() - t0 < 10  # the end is seen, not waited out
+    finally:
+        stream.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad input: one line, exit 2, nothing written
+
+
+def _write_depth_only(path: Path) -> None:
+    """A two-frame 64x48 recording with a depth stream and no colour stream."""
+    import pyrealsense2 as rs
+
+    device = rs.software_device()
+    sensor = device.add_sensor("Stereo Module")
+    intrinsics = rs.intrinsics()
+    intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy = 64, 48, 50.0, 50.0
+    intrinsics.ppx, intrinsics.ppy, intrinsics.model = 32.0, 24.0, rs.distortion.none
+    stream = rs.video_stream()
+    stream.type, stream.index, stream.uid, stream.width, stream.height = rs.stream.depth, 0, 0, 64, 48
+    stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, 2, rs.format.z16, intrinsics
+    profile = sensor.add_video_stream(stream).as_video_stream_profile()
+    sensor.add_read_only_option(rs.option.depth_units, 0.001)
+    recorder = rs.recorder(str(path), device)
+    sensor.open(profile)
+    sensor.start(lambda frame: None)
+    for number in range(2):
+        frame = rs.software_video_frame()
+        frame.pixels, frame.stride, frame.bpp = np.full((48, 64), 1000, np.uint16), 128, 2
+        frame.timestamp, frame.domain = 1000.0 * (1 + number / 30), rs.timestamp_domain.system_time
+        frame.frame_number, frame.profile = number, profile
+        sensor.on_video_frame(frame)
+    sensor.stop()
+    sensor.close()
+    recorder.pause()
+    del recorder
+
+
+def _assert_refused(result: subprocess.CompletedProcess, *words: str) -> None:
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2, result.stderr
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert all(word in lines[0] for word in words), lines[0]
+
+
+@requires_rs
+def test_a_recording_without_colour_is_refused(tmp_path):
+    path = tmp_path / "depth_only.db3"
+    _write_depth_only(path)
+    assert claiming_source(path).name == "realsense"
+    result = _pow3rmap("run", path, "--out", tmp_path / "out")
+    _assert_refused(result, str(path), "no colour stream", "Depth 64x48 z16", "needs a depth and a colour stream")
+    assert not (tmp_path / "out").exists()
+
+
+@requires_rs
+@requires_tum
+def test_a_truncated_recording_is_refused(recording, tmp_path):
+    data = recording.read_bytes()
+    for fraction in (0.5, 0.999):  # the topic table is intact either way: still claimed as a RealSense recording
+        path = tmp_path / f"cut_{fraction}.db3"
+        path.write_bytes(data[:int(len(data) * fraction)])
+        assert claiming_source(path).name == "realsense"
+        with pytest.raises(DatasetError, match="truncated"):
+            open_input(path)
+    result = _pow3rmap("run", path, "--out", tmp_path / "out")
+    _assert_refused(result, str(path), "recording is truncated", f"{len(data)}")
+    assert not (tmp_path / "out").exists()
+
+
+@requires_rs
+def test_no_camera_is_one_line(tmp_path):
+    import pyrealsense2 as rs
+
+    if len(rs.context().query_devices()):
+        pytest.skip("a RealSense camera is connected here")
+    result = _pow3rmap("run", "realsense://", "--out", tmp_path / "out")
+    _assert_refused(result, "realsense://", "no RealSense camera connected")
+    with pytest.raises(DatasetError, match="no camera with serial 0123: no RealSense camera connected"):
+        open_input("realsense://0123")
+    assert not (tmp_path / "out").exists()
+
+
+def test_without_pyrealsense2_the_error_says_how_to_install_it(monkeypatch):
+    from pow3rmap.io.datasets.realsense import import_pyrealsense2
+
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails, as when it is not installed
+    with pytest.raises(DatasetError, match=r"pip install 'pow3rmap\[realsense\]'"):
+        import_pyrealsense2()
+
+
+# ------------------------------------------------------------------------------------------------
+# Claims and the files themselves (no librealsense needed)
+
+
+def _write_ros1_bag(path: Path, topics: dict[str, int], compression=None) -> None:
+    """A ROS 1 bag with ``topics[name]`` std_msgs/String messages per topic, written by `rosbags`."""
+    rosbag1 = pytest.importorskip("rosbags.rosbag1", reason="rosbags writes the ROS 1 bags of this test")
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    writer = rosbag1.Writer(path)
+    if compression is not None:
+        writer.set_compression(getattr(rosbag1.Writer.CompressionFormat, compression))
+    writer.open()
+    message = store.serialize_ros1(store.types["std_msgs/msg/String"](data="x" * 100), "std_msgs/msg/String")
+    for topic, count in topics.items():
+        connection = writer.add_connection(topic, "std_msgs/msg/String", typestore=store)
+        for number in range(count):
+            writer.write(connection, 1_000_000 + number, message)
+    writer.close()
+
+
+def test_claims(tmp_path, monkeypatch):
+    claims = __import__("pow3rmap.io.datasets.realsense", fromlist=["SOURCE"]).SOURCE.claims
+    assert claims("realsense://") and claims("realsense://0123456789") and claims("RealSense://x")
+    other = tmp_path / "other.db3"
+    import sqlite3
+
+    with sqlite3.connect(other) as db:  # a ROS 2 bag of something else
+        db.execute("CREATE TABLE topics (id INTEGER PRIMARY KEY, name TEXT)")
+        db.execute("INSERT INTO topics VALUES (1, '/camera/color/image_raw')")
+    (tmp_path / "text.bag").write_text("#ROSBAG V2.0\nnot really\n")
+    (tmp_path / "folder.bag").mkdir()
+    (tmp_path / "device.txt").write_text("/device_0/ but not a bag")
+    for path in (other, tmp_path / "text.bag", tmp_path / "folder.bag", tmp_path / "missing.db3",
+                 tmp_path / "device.txt", TUM):
+        assert not claims(str(path)), path
+        assert claiming_source(path) is None
+    monkeypatch.chdir(tmp_path)
+    assert not claims("")
+
+
+@pytest.mark.parametrize("compression", [None, "LZ4", "BZ2"])
+def test_ros1_bags_are_claimed_by_their_topics_and_counted_from_their_index(tmp_path, compression):
+    realsense = tmp_path / "camera.bag"
+    _write_ros1_bag(realsense, {"/file_version": 1, "/device_0/sensor_0/Depth_0/image/data": 7,
+                                "/device_0/sensor_0/Depth_0/image/metadata": 7,
+                                "/device_0/sensor_1/Color_0/image/data": 5}, compression)
+    assert realsense_files.is_realsense_recording(realsense)
+    assert realsense_files.image_counts(realsense) == (7, 5)
+    realsense_files.check_complete(realsense)
+    cut = tmp_path / "cut.bag"
+    data = realsense.read_bytes()
+    for size in (len(data) - 10, len(data) // 2):  # part of the index at the end is gone; all of it
+        cut.write_bytes(data[:size])
+        with pytest.raises(DatasetError, match="truncated or was never closed"):
+            realsense_files.check_complete(cut)
+    generic = tmp_path / "robot.bag"
+    _write_ros1_bag(generic, {"/camera/color/image_raw": 3}, compression)
+    assert not realsense_files.is_realsense_recording(generic)  # left to a generic ROS-bag source
+
+
+def test_image_topics():
+    image = realsense_files._is_image_topic
+    assert image("/device_0/sensor_0/Depth_0/image/data", "Depth")
+    assert image("/device_0/sensor_0/Depth_0/image/data/compressedDepth", "Depth")
+    assert image("/device_0/sensor_1/Color_0/image/data/compressed", "Color")
+    assert not image("/device_0/sensor_0/Depth_0/image/metadata", "Depth")
+    assert not image("/device_0/sensor_1/Color_0/image/data", "Depth")
+    assert not image("/camera/Depth_0/image/data", "Depth")
+
+
+def test_default_run_folder_of_a_camera_url():
+    assert default_run_name("realsense://") == "realsense"
+    assert default_run_name("realsense://0123") == "realsense-0123"
+    assert default_run_name("/data/rec/fr1.db3") == "fr1.db3"
+    assert default_run_name("data/rgbd_dataset_freiburg1_rpy/") == "rgbd_dataset_freiburg1_rpy"
+
+
+# ------------------------------------------------------------------------------------------------
+# librealsense's distortion models → OpenCV's
+
+
+@requires_rs
+def test_distortion_models_map_to_opencv():
+    import cv2
+    import pyrealsense2 as rs
+
+    from pow3rmap.io.datasets.realsense import opencv_distortion
+
+    def intrinsics(model, coeffs):
+        i = rs.intrinsics()
+        i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = 640, 480, 600.0, 601.0, 318.0, 242.0
+        i.model, i.coeffs = model, coeffs
+        return i
+
+    assert opencv_distortion(rs, intrinsics(rs.distortion.inverse_brown_conrady, [0.0] * 5)) is None
+    tum = [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]
+    assert opencv_distortion(rs, intrinsics(rs.distortion.brown_conrady, tum)) == tuple(tum)
+    # A D400 colour camera's small inverse Brown-Conrady terms: fitted, and OpenCV then projects as librealsense.
+    camera = intrinsics(rs.distortion.inverse_brown_conrady, [-0.055, 0.065, 0.0004, 0.0008, -0.021])
+    fitted = opencv_distortion(rs, camera)
+    points = np.array([[x, y, 1.0] for x in np.linspace(-0.5, 0.5, 9) for y in np.linspace(-0.38, 0.38, 7)])
+    K = np.array([[600.0, 0, 318.0], [0, 601.0, 242.0], [0, 0, 1]])
+    opencv, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), K, np.array(fitted))
+    theirs = np.array([rs.rs2_project_point_to_pixel(camera, list(p)) for p in points])
+    assert np.abs(opencv[:, 0] - theirs).max() < 0.05
+    # A fisheye lens is not a Brown-Conrady one: refused, asking for --calib.
+    fisheye = intrinsics(rs.distortion.kannala_brandt4, [-0.0077, 0.0431, -0.0406, 0.0077, 0.0])  # T265-like
+    fisheye.width, fisheye.height, fisheye.fx, fisheye.fy, fisheye.ppx, fisheye.ppy = 848, 800, 285.7, 285.8, 424, 400
+    with pytest.raises(CalibrationError, match="px away from any OpenCV .* --calib"):
+        opencv_distortion(rs, fisheye)
