@@ -77,6 +77,10 @@ Modules
 ``replica``       NICE-SLAM's Replica renderings, ``traj.txt``
 ``icl``           ICL-NUIM / Open3D / Redwood folders, ``trajectory.log``
 ``folder``        ``<key>_rgb`` + ``<key>_depth`` files, no GT
+``sources``       `StreamSource`, `register_source`, `open_input`: recordings and cameras (not folders)
+``realsense``     the ``realsense`` source: RealSense cameras (``realsense://[SERIAL]``) and recordings
+``realsense_...`` ``_files``: a recording read without librealsense (claims, truncation, counts);
+                  ``_record``: `write_recording`, a sequence folder written as a RealSense recording
 ================  =======================================================================================
 
 All text files (lists, calibration files, trajectories) are split into lines by `pow3rmap.io.textlines`;

@@ -1,7 +1,7 @@
 """RealSense recordings as files, read without librealsense: is it one, is it complete, how many images.
 
 librealsense writes a device's streams to a ROS bag: a ROS 2 rosbag2 SQLite file (``.db3``, what librealsense
-2.57 and later write) or, from older versions, a ROS 1 bag (``.bag``, which librealsense still plays). Either
+2.58 and later write) or, up to 2.56, a ROS 1 bag (``.bag``, which librealsense still plays). Either
 way every topic of the device starts with ``/device_0/`` (``/device_0/sensor_0/Depth_0/image/data``...), which
 is what tells a RealSense recording from any other ROS bag.
 
