@@ -75,7 +75,8 @@ def test_a_run_on_the_recording_reproduces_the_folder_run(recording, tmp_path):
     played = _pow3rmap("run", recording, "--no-mesh", "--max-frames", FRAMES, "-q", "--out", tmp_path / "recording")
     assert folder.returncode == 0, folder.stderr
     assert played.returncode == 0, played.stderr
-    expected, got = _trajectory(tmp_path / "folder" / "trajectory.txt"), _trajectory(tmp_path / "recording" / "trajectory.txt")
+    expected = _trajectory(tmp_path / "folder" / "trajectory.txt")
+    got = _trajectory(tmp_path / "recording" / "trajectory.txt")
     assert len(got) == len(expected) == FRAMES
     np.testing.assert_allclose(got[:, 0], expected[:, 0], rtol=0, atol=1e-6)  # the recording keeps TUM's stamps
     # Measured 0.36 mm at most (2.59, 2 CPU cores); the alignment's 1-2 % of changed depth pixels is all that differs.

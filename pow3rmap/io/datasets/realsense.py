@@ -109,7 +109,10 @@ def _open_recording(path: Path, options: SourceOptions) -> "RealSenseStream":
     if not path.is_file():
         raise DatasetError("recording does not exist" if not path.exists() else "a recording must be a file",
                            path=path)
-    check_complete(path)
+    try:
+        check_complete(path)
+    except OSError as error:  # no permission, a read error: the file, not pow3rmap
+        raise DatasetError(f"cannot read the recording ({error.strerror or error})", path=path) from None
     rs = import_pyrealsense2()
     config = rs.config()
     config.enable_device_from_file(str(path), repeat_playback=False)
@@ -213,12 +216,15 @@ class RealSenseStream:
     def _streams(self, profile):
         """The depth and colour video stream profiles, or a `DatasetError` naming what the source has instead."""
         rs = self._rs
-        streams = {s.stream_type(): s.as_video_stream_profile() for s in profile.get_streams() if s.is_video_stream_profile()}
-        missing = [what for what, kind in (("depth", rs.stream.depth), ("colour", rs.stream.color)) if kind not in streams]
+        streams = {s.stream_type(): s.as_video_stream_profile() for s in profile.get_streams()
+                   if s.is_video_stream_profile()}
+        missing = [what for what, kind in (("depth", rs.stream.depth), ("colour", rs.stream.color))
+                   if kind not in streams]
         if missing:
             has = ", ".join(_describe(s) for s in streams.values()) or "no video stream"
-            raise DatasetError(f"{'camera' if self.live else 'recording'} has no {' and no '.join(missing)} stream (it has: {has}); pow3rmap needs "
-                               "a depth and a colour stream", **self._where)
+            what = "camera" if self.live else "recording"
+            raise DatasetError(f"{what} has no {' and no '.join(missing)} stream (it has: {has}); pow3rmap needs a "
+                               "depth and a colour stream", **self._where)
         depth, colour = streams[rs.stream.depth], streams[rs.stream.color]
         if depth.format() != rs.format.z16:
             raise DatasetError(f"depth stream is {_describe(depth)}; pow3rmap reads z16 depth", **self._where)
@@ -303,7 +309,8 @@ class RealSenseStream:
                                  f"{self.raw_shape[1]}x{self.raw_shape[0]}", **self._where)
         metres = raw_depth.astype(np.float32) / np.float32(self.calibration.depth_scale)
         return Frame(index=index, timestamp=colour.get_timestamp() / 1000.0, rgb=self._resampler.rgb(rgb),
-                     depth=self._resampler.depth(metres), K=self.K, pose_gt=None, name=f"frame {colour.get_frame_number()}")
+                     depth=self._resampler.depth(metres), K=self.K, pose_gt=None,
+                     name=f"frame {colour.get_frame_number()}")
 
     def close(self) -> None:
         """Stop the pipeline (the camera, or the player and its file). A read waiting for a frameset on another
@@ -354,7 +361,7 @@ def _fitted_distortion(rs, intrinsics) -> tuple[float, ...]:
     xd = (projected[:, 0] - intrinsics.ppx) / intrinsics.fx
     yd = (projected[:, 1] - intrinsics.ppy) / intrinsics.fy
     r2 = x * x + y * y
-    # OpenCV: xd = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2 x²), yd alike: linear in (k1 k2 p1 p2 k3).
+    # OpenCV: xd = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2 x²), yd alike: linear in k1 k2 p1 p2 k3.
     rows_x = np.stack([x * r2, x * r2 ** 2, 2 * x * y, r2 + 2 * x * x, x * r2 ** 3], axis=1)
     rows_y = np.stack([y * r2, y * r2 ** 2, r2 + 2 * y * y, 2 * x * y, y * r2 ** 3], axis=1)
     A = np.concatenate([rows_x, rows_y])
