@@ -77,7 +77,10 @@ Modules
 ``replica``       NICE-SLAM's Replica renderings, ``traj.txt``
 ``icl``           ICL-NUIM / Open3D / Redwood folders, ``trajectory.log``
 ``folder``        ``<key>_rgb`` + ``<key>_depth`` files, no GT
-``sources``       `StreamSource`, `register_source`, `open_input`: sources that are not folders
+``sources``       `StreamSource`, `register_source`, `open_input`: recordings and cameras (not folders)
+``realsense``     the ``realsense`` source: RealSense cameras (``realsense://[SERIAL]``) and recordings
+``realsense_...`` ``_files``: a recording read without librealsense (claims, truncation, counts);
+                  ``_record``: `write_recording`, a sequence folder written as a RealSense recording
 ``rosbag``        the ``rosbag`` source: ROS 1 bags, ROS 2 bags (``rosbags``, the ``ros`` extra)
 ================  =======================================================================================
 
@@ -107,7 +110,7 @@ added there too.
 
 from __future__ import annotations
 
-from . import eth3d, folder, icl, replica, rosbag, seven_scenes, threedmatch, tum
+from . import eth3d, folder, icl, realsense, replica, rosbag, seven_scenes, threedmatch, tum
 from .calibration import resolve_calibration
 from .groundtruth import GroundTruth, GtLoader
 from .listing import NOMINAL_FPS, FrameFiles, Layout
@@ -123,7 +126,10 @@ for _builtin in (tum.FORMAT, seven_scenes.FORMAT, threedmatch.FORMAT, replica.FO
                  folder.FORMAT):
     register_format(_builtin)
 del _builtin
-# Sources that are not folders (`sources`): ROS bags (rosbags is imported when one is opened).
+# Sources that are not folders (`sources`), in claiming order. RealSense first: its recordings are ROS bags,
+# and it claims a .db3/.bag only when the file holds a RealSense device's topics, leaving any other bag to the
+# generic ROS-bag source (rosbags and pyrealsense2 are imported when a file is opened).
+register_source(realsense.SOURCE)
 register_source(rosbag.SOURCE)
 
 #: Names of the built-in formats, in detection order (`format_names()` also lists formats registered later).
