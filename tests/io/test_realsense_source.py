@@ -371,7 +371,8 @@ def test_claims(tmp_path, monkeypatch):
     for path in (other, tmp_path / "text.bag", tmp_path / "folder.bag", tmp_path / "missing.db3",
                  tmp_path / "device.txt", TUM):
         assert not claims(str(path)), path
-        assert claiming_source(path) is None
+        # Not RealSense's: a ROS bag goes to the generic rosbag source, anything else to the folder formats.
+        assert getattr(claiming_source(path), "name", None) != "realsense"
     monkeypatch.chdir(tmp_path)
     assert not claims("")
 
