@@ -8,6 +8,7 @@ Heavy imports (torch, open3d, cv2) happen inside the sub-commands so ``--help`` 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 from pathlib import Path
@@ -67,6 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
                      "(counted as dropped_frames); recordings play at their time stamps' pace (source.realtime)")
     run.add_argument("--record", metavar="FILE.rrd",
                      help="write a rerun recording of the run (open with `rerun FILE.rrd`; extra: viewer)")
+    run.add_argument("--viewer", nargs="?", const=8080, type=_port, metavar="PORT",
+                     help="serve a live 3D view of the run at http://127.0.0.1:PORT (default 8080; 0 = a free port); "
+                     "it closes when the run ends (extra: viewer-web)")
+    run.add_argument("--viewer-host", metavar="HOST",
+                     help="address the live viewer binds to (default 127.0.0.1, this machine only; 0.0.0.0 = every "
+                     "interface: anyone who reaches this machine sees the map)")
     run.add_argument("--colour-calib", metavar="YAML",
                      help="colour camera calibration for unregistered colour (7-Scenes): resampled into the depth camera")
     run.set_defaults(handler=_cmd_run)
@@ -270,14 +277,47 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .runner import run_sequence
 
     cfg = _resolve_config(args)
-    report = run_sequence(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet, overwrite=args.overwrite,
-                          record=args.record)
+    with _live_viewer(args, cfg) as viewer:
+        report = run_sequence(cfg, seq=args.seq, out=args.out, show_progress=not args.quiet,
+                              overwrite=args.overwrite, record=args.record, viewer=viewer)
     s = report.summary
     print(f"pow3rmap: {s['frames']} frames, {s['keyframes']} keyframes, {s['lost_frames']} lost, "
           f"{s['fps']:.1f} FPS; outputs in {report.out_dir}")
     if report.mesh_error is not None:
         raise report.mesh_error  # one line, exit 2; every other output is in place
     return report.exit_code
+
+
+@contextlib.contextmanager
+def _live_viewer(args: argparse.Namespace, cfg):
+    """The `LiveViewer` of ``--viewer`` (None without it), started before the run so that its page can be
+    opened while the model loads, and closed when the run ends, however it ends."""
+    if args.viewer is None:
+        if args.viewer_host is not None:
+            raise Pow3rmapError("--viewer-host needs --viewer [PORT]")
+        yield None
+        return
+    from .viewer.live import DEFAULT_HOST, LiveViewer
+
+    viewer = LiveViewer(args.viewer_host or DEFAULT_HOST, args.viewer, cfg.map.conf_threshold)
+    try:
+        if not logging.getLogger("pow3rmap").isEnabledFor(logging.INFO):  # else the viewer's own log line says it
+            print(f"pow3rmap: live viewer at {viewer.url} (it closes when the run ends)", file=sys.stderr)
+        yield viewer
+    finally:
+        viewer.close()
+
+
+def _port(text: str) -> int:
+    """argparse type of --viewer: a TCP port, 0 … 65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        # nargs="?" takes the next word: `run --viewer SEQ` lands here.
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r} (put SEQ before --viewer)") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0 … 65535, got {port}")
+    return port
 
 
 def _cmd_fit_codebook(args: argparse.Namespace) -> int:

@@ -63,8 +63,12 @@ class RunReport:
 
 
 def run_sequence(cfg: Config, seq: str | None, out: str | None, show_progress: bool = False,
-                 overwrite: bool = False, record: str | None = None) -> RunReport:
+                 overwrite: bool = False, record: str | None = None, viewer=None) -> RunReport:
     """Run SLAM on ``seq`` (default: the bundled sample) and write the outputs to ``out``.
+
+    ``record`` names a rerun recording to write; ``viewer`` is a started `pow3rmap.viewer.live.LiveViewer`
+    (or anything with its ``on_step`` and ``finish``), fed every processed frame and the final map. The
+    caller started it, so that its page can be opened before the run begins, and the caller closes it.
 
     Raises:
         Pow3rmapError: bad input (before anything runs), or a sequence with no usable frame.
@@ -73,11 +77,11 @@ def run_sequence(cfg: Config, seq: str | None, out: str | None, show_progress: b
     from .device import deterministic_open3d
 
     with deterministic_open3d(cfg.runtime.deterministic):
-        return _run(cfg, seq, out, show_progress, overwrite, record)
+        return _run(cfg, seq, out, show_progress, overwrite, record, viewer)
 
 
 def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, overwrite: bool,
-         record: str | None) -> RunReport:
+         record: str | None, viewer) -> RunReport:
     import torch
 
     from .device import resolve_device
@@ -93,13 +97,13 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     sequence = open_input(seq_path, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
                           long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib, settings=cfg.source)
     try:
-        return _run_on(cfg, sequence, seq_path, out_dir, device, show_progress, record)
+        return _run_on(cfg, sequence, seq_path, out_dir, device, show_progress, record, viewer)
     finally:
         sequence.close()  # a camera or a recording file is released whatever happened
 
 
 def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_progress: bool,
-            record: str | None) -> RunReport:
+            record: str | None, viewer) -> RunReport:
     from .errors import Terminated
     from .io.prefetch import Prefetcher, paced
     from .pipeline import Pipeline, check_ground_truth
@@ -116,6 +120,8 @@ def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_p
     def on_step(outcome) -> None:
         if recording is not None and outcome.result is not None:
             recording.on_step(outcome)
+        if viewer is not None and outcome.result is not None:
+            viewer.on_step(outcome)  # hands over references; the viewer draws on its own thread
         if progress is not None:
             progress.update(1)
             progress.set_postfix(kf=len(pipeline.map), pts=_short(pipeline.map_points), lost=pipeline.lost_frames,
@@ -175,6 +181,8 @@ def _run_on(cfg: Config, sequence, seq_path: Path, out_dir: Path, device, show_p
         summary["error"] = f"{type(crash).__name__}: {crash}"
     if recording is not None:
         recording.finish(pipeline.map, pipeline.poses(), pipeline.results[-1].index)
+    if viewer is not None:
+        viewer.finish(pipeline.map, pipeline.poses(), pipeline.results[-1].index)
     mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
     if crash is not None:
         raise crash  # the outputs of the frames before it are in place
