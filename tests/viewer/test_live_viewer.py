@@ -1,0 +1,337 @@
+"""The live viewer (``pow3rmap run --viewer``, optional extra ``viewer-web``), tested as a user meets it.
+
+The browser test starts ``pow3rmap run`` on the bundled sample (played forward, back and forward) with
+``--viewer 0`` (a free port, read back from the URL line the CLI prints), loads the page in headless
+Chromium during the run (WebGL through SwiftShader, so no GPU or display is needed) and takes screenshots
+through the DevTools protocol until the run ends and closes the server. The reference is a screenshot of
+an empty `LiveViewer` (same page, same camera, nothing fed): the best screenshot taken while frames were
+being tracked (the page's status line says which frame) must differ from it in at least ``MIN_CHANGED``
+of its pixels (the map points), and the run must still end with exit 0 and its outputs. Skipped when
+Chromium is absent. How much the open page slows the run is measured, not tested (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import base64
+import itertools
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pow3rmap.testing import REPO
+
+pytest.importorskip("viser", reason="the viewer-web extra (viser) is not installed")
+
+CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no chromium to load the page (apt-get install chromium)")
+
+SIZE = (800, 600)  # the browser window, pixels
+MIN_CHANGED = 0.02  # share of the page's pixels the map must change
+# Where the best screenshot is kept (docs/viewer.png is one of them); a temporary folder when unset.
+SHOTS = os.environ.get("POW3RMAP_SCREENSHOTS")
+
+
+class Browser:
+    """Headless Chromium driven through the DevTools protocol (a page target, one call at a time)."""
+
+    def __init__(self, profile: Path):
+        from websockets.sync.client import connect
+
+        self.proc = subprocess.Popen(
+            [CHROMIUM, "--headless=new", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox",
+             f"--window-size={SIZE[0]},{SIZE[1]}", "--remote-debugging-port=0", f"--user-data-dir={profile}",
+             "--no-first-run", "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        port_file = profile / "DevToolsActivePort"  # Chromium writes its debugging port there
+        deadline = time.monotonic() + 60
+        while not (port_file.is_file() and port_file.read_text().count("\n") >= 1):
+            assert time.monotonic() < deadline and self.proc.poll() is None, "chromium did not start"
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+            page = next(t for t in json.load(r) if t["type"] == "page")
+        self.ws = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=30)
+        self.ids = itertools.count(1)
+
+        self.call("Page.enable")  # page events: the load of a navigation
+        # The page itself SIZE (the window's size includes the browser's own bars).
+        self.call("Emulation.setDeviceMetricsOverride", width=SIZE[0], height=SIZE[1], deviceScaleFactor=1,
+                  mobile=False)
+
+    def call(self, method: str, **params) -> dict:
+        i = next(self.ids)
+        self.ws.send(json.dumps({"id": i, "method": method, "params": params}))
+        return self._wait(lambda msg: msg.get("id") == i)
+
+    def _wait(self, match, timeout: float = 60) -> dict:
+        """The first message ``match`` accepts (events of the page come in between); its result."""
+        while True:
+            msg = json.loads(self.ws.recv(timeout=timeout))
+            if match(msg):
+                assert "error" not in msg, msg["error"]
+                return msg.get("result", msg.get("params", {}))
+
+    def open(self, url: str) -> None:
+        """Load ``url`` and wait for its load event (the page's script then opens the websocket)."""
+        self.call("Page.navigate", url=url)
+        self._wait(lambda msg: msg.get("method") == "Page.loadEventFired")
+
+    def dismiss_notices(self) -> None:
+        """Close the page's pop-up notices (viser's "software WebGL" notice), which would hide part of the scene."""
+        self.call("Runtime.evaluate",
+                  expression="document.querySelectorAll('.mantine-Notification-closeButton').forEach(b => b.click())")
+
+    def status(self) -> str:
+        """The viewer's status line (its control panel's text), e.g. ``pow3rmap: frame 12, tracked, 2 keyframes``."""
+        text = self.call("Runtime.evaluate", expression="document.body.innerText", returnByValue=True)
+        return next((line for line in text["result"].get("value", "").splitlines() if "pow3rmap:" in line), "")
+
+    def screenshot(self) -> np.ndarray:
+        """(H, W, 3) uint8 of the page as drawn now."""
+        import cv2
+
+        png = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+
+    def close(self) -> None:
+        self.ws.close()
+        self.proc.terminate()
+        self.proc.wait(timeout=30)
+
+
+@pytest.fixture
+def browser(tmp_path):
+    b = Browser(tmp_path / "profile")
+    yield b
+    b.close()
+
+
+def changed_share(a: np.ndarray, b: np.ndarray) -> float:
+    """Share of pixels whose colour differs by more than 30 (of 255) in some channel."""
+    return float((np.abs(a.astype(np.int16) - b.astype(np.int16)).max(axis=2) > 30).mean())
+
+
+def settle(browser: Browser, seconds: float) -> np.ndarray:
+    """A screenshot once the page has had ``seconds`` to load and draw (WebGL in software is slow to start)."""
+    time.sleep(seconds)
+    browser.dismiss_notices()
+    time.sleep(0.5)  # the notice slides away
+    return browser.screenshot()
+
+
+def save(image: np.ndarray, name: str, tmp_path: Path) -> Path:
+    import cv2
+
+    folder = Path(SHOTS) if SHOTS else tmp_path
+    folder.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / name), image, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return folder / name
+
+
+def bounced_sample(folder: Path) -> Path:
+    """The bundled sample played forward, back and forward again (118 frames, links to its files): the
+    40-frame run alone tracks for only a few seconds, less than a page in software WebGL may take to load."""
+    from pow3rmap.testing import BUNDLED_SAMPLE
+
+    order = [*range(40), *range(38, -1, -1), *range(1, 40)]
+    for sub, suffix in (("image", ".jpg"), ("depth", ".png")):
+        (folder / sub).mkdir(parents=True)
+        for i, source in enumerate(order):
+            (folder / sub / f"{i:05d}{suffix}").symlink_to(BUNDLED_SAMPLE / sub / f"{source:05d}{suffix}")
+    shutil.copy(BUNDLED_SAMPLE / "calibration.yaml", folder / "calibration.yaml")
+    return folder
+
+
+def start_run(out: Path, *flags: str) -> tuple[subprocess.Popen, list[str]]:
+    """``pow3rmap run`` in the background (``flags`` may name the sequence); its stderr lines are collected as
+    they come."""
+    proc = subprocess.Popen([sys.executable, "-m", "pow3rmap", "-q", "run", "--out", str(out), "--no-mesh", *flags],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
+    return proc, lines
+
+
+def wait_for_url(proc: subprocess.Popen, lines: list[str], timeout: float = 120) -> str:
+    """The page's address from the CLI's ``live viewer at URL`` line."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for line in list(lines):
+            if "live viewer at " in line:
+                return line.split("live viewer at ", 1)[1].split()[0]
+        assert proc.poll() is None, f"the run ended before serving the viewer: {''.join(lines)}"
+        time.sleep(0.1)
+    raise AssertionError("no 'live viewer at URL' line")
+
+
+def listening_address(port: int) -> str | None:
+    """The IPv4 address a TCP socket listens on at ``port`` (Linux /proc/net/tcp), or None."""
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        address, hex_port = local.split(":")
+        if int(hex_port, 16) == port and state == "0A":  # 0A: LISTEN
+            return socket.inet_ntoa(bytes.fromhex(address)[::-1])
+    return None
+
+
+@needs_chromium
+def test_the_page_shows_the_map_while_the_run_goes_on(tmp_path, browser):
+    from pow3rmap.viewer.live import LiveViewer
+
+    with LiveViewer(port=0) as empty:  # the same page with nothing fed: the reference
+        browser.open(empty.url)
+        reference = settle(browser, 5.0)
+    out = tmp_path / "out"
+    proc, lines = start_run(out, str(bounced_sample(tmp_path / "seq")), "--viewer", "0")
+    try:
+        url = wait_for_url(proc, lines)
+        port = int(url.rsplit(":", 1)[1])
+        assert url.startswith("http://127.0.0.1:") and listening_address(port) == "127.0.0.1"
+        browser.open(url)
+        shots = []  # (share of pixels changed, status line, screenshot) while the server is up
+        while proc.poll() is None:
+            browser.dismiss_notices()
+            # Status after the screenshot: a status of a frame (not 'finished') means the shot is of tracking too.
+            shot, status = browser.screenshot(), browser.status()
+            if proc.poll() is None:  # else the server may have closed during the screenshot
+                shots.append((changed_share(shot, reference), status, shot))
+            time.sleep(0.3)
+        assert proc.wait(timeout=300) == 0, "".join(lines)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert (out / "trajectory.txt").is_file() and (out / "pointcloud.ply").is_file()
+    assert json.loads((out / "summary.json").read_text())["frames"] == 118
+    print("screenshots while the server was up:", [f"{share:.1%} ({status})" for share, status, _ in shots])
+    # The map is on the page while frames are being tracked, not only once the final map is drawn.
+    tracking = [shot for shot in shots if "pow3rmap: frame " in shot[1]]
+    assert tracking, f"no screenshot while the run was tracking: {[status for _, status, _ in shots]}"
+    share, status, best = max(tracking, key=lambda shot: shot[0])
+    path = save(best, "viewer.png", tmp_path)
+    save(reference, "viewer_empty.png", tmp_path)
+    assert share >= MIN_CHANGED, f"only {share:.2%} of the page changed at '{status}' ({path})"
+
+
+# ------------------------------------------------------------------------------------------------
+# Without a browser: the address, the errors, what the scene holds.
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pow3rmap", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_it_binds_to_localhost_unless_told_otherwise(capsys):
+    from pow3rmap.cli import build_parser
+    from pow3rmap.viewer.live import LiveViewer
+
+    args = build_parser().parse_args(["run", "--viewer"])
+    assert args.viewer == 8080 and args.viewer_host is None  # None: the viewer's default, 127.0.0.1
+    with LiveViewer(port=0) as viewer:
+        assert listening_address(viewer.port) == "127.0.0.1"
+        assert viewer.url == f"http://127.0.0.1:{viewer.port}"
+    with LiveViewer(host="0.0.0.0", port=0) as viewer:
+        assert listening_address(viewer.port) == "0.0.0.0"
+    assert capsys.readouterr().out == ""  # viser's banner and goodbye are kept off stdout: the library never prints
+
+
+def test_a_port_in_use_is_one_line_and_exit_2(tmp_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = _cli("run", "--out", str(tmp_path / "out"), "--viewer", str(port))
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"pow3rmap: error: port {port} on 127.0.0.1 is in use; choose another "
+                                             "(--viewer PORT)"]
+    assert not (tmp_path / "out").exists()  # refused before anything ran
+
+
+def test_the_cli_serves_on_the_host_it_is_given(tmp_path):
+    # 192.0.2.1 (TEST-NET-1) is no address of this machine: the refusal shows the host reached the server.
+    r = _cli("run", "--out", str(tmp_path / "out"), "--viewer", "0", "--viewer-host", "192.0.2.1")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "cannot serve the live viewer on 192.0.2.1:0" in r.stderr
+    r = _cli("run", "--out", str(tmp_path / "out"), "--viewer-host", "0.0.0.0")
+    assert r.returncode == 2 and "--viewer-host needs --viewer" in r.stderr
+
+
+def test_a_sequence_after_a_bare_viewer_flag_is_explained(capsys):
+    from pow3rmap.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "--viewer", "some/sequence"])
+    assert exc.value.code == 2
+    assert "put SEQ before --viewer" in capsys.readouterr().err
+
+
+def _outcomes(n: int, keyframe_every: int):
+    """``n`` FrameOutcomes of a camera moving 1 cm a frame along x, a keyframe every ``keyframe_every``."""
+    import torch
+
+    from pow3rmap.frames import Frame
+    from pow3rmap.mapping.keyframes import Keyframe
+    from pow3rmap.pipeline import FrameOutcome, StepResult
+    from pow3rmap.types import Pointmap
+
+    H, W = 48, 64
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+    X = torch.zeros(H, W, 3)
+    X[..., 2] = 2.0
+    C = torch.ones(H, W)
+    C[:, : W // 2] = 0.0  # half the pixels below any threshold
+    pointmap = Pointmap(X, C, torch.full((H, W, 3), 128, dtype=torch.uint8))
+    for i in range(n):
+        T = np.eye(4)
+        T[0, 3] = 0.01 * i
+        frame = Frame(i, i / 30, np.zeros((H, W, 3), np.uint8), np.ones((H, W), np.float32), K)
+        kf = Keyframe(i, i / 30, T, K, pointmap, frame) if i % keyframe_every == 0 else None
+        yield FrameOutcome(i, "tracked", StepResult(i, i / 30, T, "tracked", kf is not None), frame, kf)
+
+
+def test_the_scene_follows_the_run_and_ends_at_the_final_poses():
+    from pow3rmap.viewer.live import PATH_CHUNK, LiveViewer
+
+    n = PATH_CHUNK + 20  # two path chunks
+    with LiveViewer(port=0, conf_threshold=0.5, points_per_keyframe=500) as viewer:
+        outcomes = list(_outcomes(n, keyframe_every=100))
+        costs = []
+        for outcome in outcomes:
+            t0 = time.perf_counter()
+            viewer.on_step(outcome)
+            costs.append(time.perf_counter() - t0)
+        keyframes = [o.new_keyframe for o in outcomes if o.new_keyframe is not None]
+        # The backend corrects a keyframe by assigning it a new (Sim(3)) pose: its node follows at finish.
+        corrected = np.diag([2.0, 2.0, 2.0, 1.0])
+        corrected[:3, 3] = (0.3, -0.1, 0.2)
+        keyframes[2].T_WC = corrected
+        final = [np.eye(4) for _ in outcomes]
+        viewer.finish(keyframes, final, n - 1)
+        scene = viewer._scene
+        assert len(scene.keyframes) == len(keyframes) == 6
+        node = scene.keyframes[2]
+        assert np.allclose(node.frame.position, (0.3, -0.1, 0.2)) and np.allclose(node.frame.wxyz, (1, 0, 0, 0))
+        assert node.points.scale == pytest.approx(2.0)  # s of s·R·X + t, on the cloud in the camera frame
+        assert 500 <= len(node.points.points) <= 1000  # a regular subsample of the confident half (1536 points)
+        assert np.allclose(np.asarray(node.points.points, np.float32)[:, 2], 2.0, atol=1e-2)  # float16 on the wire
+        assert len(scene.path_nodes) == 2 and np.allclose(np.stack(scene.centres), 0.0)  # the final trajectory
+    # References only: far below a frame's tracking time (tens of ms) even on a loaded machine.
+    assert np.median(costs) < 1e-3
+
+
+def test_a_missing_viser_names_the_extra(monkeypatch):
+    from pow3rmap.errors import ConfigError
+    from pow3rmap.viewer.live import LiveViewer
+
+    monkeypatch.setitem(sys.modules, "viser", None)
+    with pytest.raises(ConfigError, match=r"pip install \"pow3rmap\[viewer-web\]\""):
+        LiveViewer(port=0)
