@@ -118,8 +118,10 @@ def vertical_fov(K: np.ndarray, height: int) -> float:
 
 @dataclass
 class _KeyframeNode:
-    """A keyframe on the page: its frame node (placed at R, t), its cloud (scaled by s), the pose drawn."""
+    """A keyframe on the page: the keyframe, its frame node (placed at R, t), its cloud (scaled by s), and
+    the pose they were placed at."""
 
+    keyframe: object
     frame: object
     points: object
     T_WC: np.ndarray
@@ -139,7 +141,8 @@ class _Scene:
         server.initial_camera.look_at = (0.0, 0.0, 2.0)
         server.initial_camera.fov = np.deg2rad(60.0)
         self.status = server.gui.add_markdown("**pow3rmap**: waiting for the first frame")
-        self.keyframes: list[_KeyframeNode] = []  # in map order
+        self.keyframes: dict[int, _KeyframeNode] = {}  # by id() of the keyframe (held by the node: ids stay unique)
+        self._names = 0  # node names are never reused, so a removed node cannot be mistaken for a new one
         self.camera = None
         self.centres: list[np.ndarray] = []  # camera centres (3,) of the path drawn so far, metres
         self.path_nodes: list = []
@@ -148,7 +151,8 @@ class _Scene:
         """A keyframe's node: a small frustum and its confident points (about points_per_keyframe), at its pose."""
         T_WC = keyframe.T_WC
         wxyz, position, s = pose_wxyz_position(T_WC)
-        name = f"/keyframes/{len(self.keyframes)}"
+        name = f"/keyframes/{self._names}"
+        self._names += 1
         frame = self.scene.add_frame(name, show_axes=False, wxyz=wxyz, position=position)
         # Points in the keyframe's camera frame: the node's pose and the cloud's scale make s·R·X + t.
         points, colours = _keyframe_points(keyframe.pointmap, np.eye(4), self.conf_threshold)
@@ -158,12 +162,20 @@ class _Scene:
         H, W = keyframe.pointmap.C.shape
         self.scene.add_camera_frustum(f"{name}/frustum", fov=vertical_fov(keyframe.K, H), aspect=W / H, scale=0.06,
                                       thickness=2.0, thickness_units="screen", color=KEYFRAME_RGB)
-        self.keyframes.append(_KeyframeNode(frame, cloud, T_WC))
+        self.keyframes[id(keyframe)] = _KeyframeNode(keyframe, frame, cloud, T_WC)
 
-    def place_keyframes(self, keyframes: list) -> None:
-        """Move the nodes of keyframes whose pose changed (the backend reassigns ``T_WC`` when it corrects it);
-        the clouds themselves are not resent."""
-        for node, keyframe in zip(self.keyframes, keyframes):
+    def sync_keyframes(self, keyframes: list) -> None:
+        """Make the page's keyframes those of ``keyframes``: add the new ones, remove those no longer there,
+        and move those whose pose changed (the backend reassigns ``T_WC`` when it corrects it; the clouds
+        themselves are not resent)."""
+        wanted = {id(k) for k in keyframes}
+        for key in [key for key in self.keyframes if key not in wanted]:
+            self.keyframes.pop(key).frame.remove()
+        for keyframe in keyframes:
+            if id(keyframe) not in self.keyframes:
+                self.add_keyframe(keyframe)
+        for node in self.keyframes.values():
+            keyframe = node.keyframe
             if keyframe.T_WC is node.T_WC:
                 continue
             wxyz, position, s = pose_wxyz_position(keyframe.T_WC)
@@ -337,9 +349,7 @@ class LiveViewer:
             keyframes, poses, camera, status = list(self._keyframes), self._poses, self._camera, self._status
             self._poses = []
         scene = self._scene
-        for keyframe in keyframes[len(scene.keyframes):]:
-            scene.add_keyframe(keyframe)
-        scene.place_keyframes(keyframes)
+        scene.sync_keyframes(keyframes)
         scene.extend_path(poses)
         if camera is not None:
             scene.draw_camera(*camera)

@@ -315,10 +315,10 @@ def test_the_scene_follows_the_run_and_ends_at_the_final_poses():
         corrected[:3, 3] = (0.3, -0.1, 0.2)
         keyframes[2].T_WC = corrected
         final = [np.eye(4) for _ in outcomes]
-        viewer.finish(keyframes, final, n - 1)
+        viewer.finish(keyframes[:-1], final, n - 1)  # a keyframe the final map no longer holds leaves the page
         scene = viewer._scene
-        assert len(scene.keyframes) == len(keyframes) == 6
-        node = scene.keyframes[2]
+        assert len(keyframes) == 6 and [node.keyframe for node in scene.keyframes.values()] == keyframes[:-1]
+        node = scene.keyframes[id(keyframes[2])]
         assert np.allclose(node.frame.position, (0.3, -0.1, 0.2)) and np.allclose(node.frame.wxyz, (1, 0, 0, 0))
         assert node.points.scale == pytest.approx(2.0)  # s of s·R·X + t, on the cloud in the camera frame
         assert 500 <= len(node.points.points) <= 1000  # a regular subsample of the confident half (1536 points)
