@@ -263,6 +263,40 @@ def test_ctrl_c_keeps_the_finished_rows_and_the_interrupted_run_reruns(tmp_path)
     assert slow.status == "ok" and slow.frames == 30
 
 
+@pytest.mark.skipif(not TUM_RPY.is_dir() or not Path("/proc").is_dir(),
+                    reason="needs ../shared/data/tum_fr1_rpy_first30 and /proc to find the run process")
+def test_sigterm_of_the_panel_alone_reaches_its_run_which_keeps_its_frames(tmp_path):
+    # A scheduler (SLURM, docker stop, Ray) signals the panel's process only, not its group: the panel passes
+    # SIGTERM on, so the running run writes what it processed instead of being killed.
+    panel = tmp_path / "p.yaml"
+    panel.write_text(f"sequences:\n  - {{name: slow, path: {TUM_RPY}, model: oracle, set: [tsdf.mesh_at_end=false]}}\n")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "pow3rmap", "-q", "eval", "panel", str(panel), "--out", str(out)],
+                            cwd=REPO, start_new_session=True, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+
+    def run_cpu_seconds() -> float:
+        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+            try:
+                if str(out / "runs" / "slow").encode() in cmdline.read_bytes():
+                    fields = (cmdline.parent / "stat").read_text().rsplit(")", 1)[1].split()
+                    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            except (OSError, IndexError, ValueError):
+                continue
+        return 0.0
+
+    while run_cpu_seconds() < 6.0:  # inside the frame loop (see the Ctrl-C test above)
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)  # the panel's process alone
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 143 and err.strip().splitlines()[-1] == "pow3rmap: terminated"
+    summary = json.loads((out / "runs" / "slow" / "summary.json").read_text())
+    assert summary["interrupted"] and 0 < summary["frames"] < 30
+    rows = {r["name"]: r for r in json.loads((out / "results.json").read_text())["sequences"]}
+    assert rows["slow"]["status"] == "failed" and rows["slow"]["error"] == "interrupted"
+
+
 def test_an_output_path_that_is_a_file_is_one_line(tmp_path, capsys):
     out = tmp_path / "results"
     out.write_text("not a folder")
