@@ -223,17 +223,26 @@ def test_close_wakes_a_read_that_waits_for_frames(recording):
 
     reader = threading.Thread(target=read_all, daemon=True)
     reader.start()
-    deadline = time.monotonic() + 10
-    while len(got) < 2 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(0.3)  # the reader is now inside the pipeline's wait
-    assert reader.is_alive() and len(got) == 2
-    t0 = time.monotonic()
-    stream.close()
-    reader.join(timeout=2)
-    assert time.monotonic() - t0 < 1.0 and not reader.is_alive()
-    assert failures == [] and got == [0, 1]
-    stream.close()  # again: nothing to do
+    try:
+        deadline = time.monotonic() + 10
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        # A frameset already decoded when playback paused may still arrive (a race inside librealsense):
+        # wait until no more come, so that the reader is inside the pipeline's wait.
+        seen = -1
+        while seen != len(got) and time.monotonic() < deadline:
+            seen = len(got)
+            time.sleep(0.3)
+        assert reader.is_alive() and 2 <= len(got) < FRAMES
+        t0 = time.monotonic()
+        stream.close()
+        reader.join(timeout=2)
+        assert time.monotonic() - t0 < 1.0 and not reader.is_alive()
+        assert failures == [] and got == list(range(len(got)))
+    finally:
+        # Never leave a thread inside librealsense at interpreter exit: it aborts the process.
+        stream.close()  # again: nothing to do when the test got this far
+        reader.join(timeout=5)
 
 
 @requires_rs
