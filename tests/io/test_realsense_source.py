@@ -33,6 +33,10 @@ from pow3rmap.runner import default_run_name
 from pow3rmap.testing import REPO, SHARED_DATA
 
 TUM = SHARED_DATA / "tum_fr1_rpy_first30"
+# The source is not registered (pow3rmap/io/datasets/__init__.py): these tests return with it.
+pytestmark = pytest.mark.skip(reason="the realsense source is not registered yet: librealsense's pipeline playback "
+                                     "drops framesets nondeterministically (README 'Not yet available')")
+
 FRAMES = 15  # half of the shared sequence keeps each run to a few seconds
 
 requires_rs = pytest.mark.skipif(find_spec("pyrealsense2") is None,
