@@ -350,3 +350,25 @@ class Resampler:
         if (resized_h, resized_w) != self.raw_shape:
             depth = cv2.resize(depth, (resized_w, resized_h), interpolation=cv2.INTER_NEAREST_EXACT)
         return self._crop(depth)
+
+
+class ResampledFrames:
+    """``raw_shape``, ``out_shape`` and ``K`` of a stream whose frames go through ``self._resampler`` (a
+    `Resampler`): the folder `Sequence` and the recording sources share them."""
+
+    _resampler: Resampler
+
+    @property
+    def raw_shape(self) -> tuple[int, int]:
+        """(H, W) of the source images."""
+        return self._resampler.raw_shape
+
+    @property
+    def out_shape(self) -> tuple[int, int]:
+        """(h, w) of every frame, at network resolution."""
+        return self._resampler.out_shape
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) float64 intrinsics at ``out_shape``."""
+        return self._resampler.K_out

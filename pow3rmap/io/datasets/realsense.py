@@ -26,7 +26,7 @@ import numpy as np
 
 from pow3rmap.errors import CalibrationError, DatasetError, ImageReadError
 from pow3rmap.frames import Frame, FrameRead
-from pow3rmap.io.preprocess import Calibration, Resampler, load_calibration_yaml
+from pow3rmap.io.preprocess import Calibration, ResampledFrames, Resampler, load_calibration_yaml
 
 from .realsense_files import check_complete, image_counts, is_realsense_recording
 from .sources import SourceOptions, StreamSource
@@ -146,7 +146,7 @@ def _validated_sampling(options: SourceOptions) -> None:
 # The stream: everything past the opening
 
 
-class RealSenseStream:
+class RealSenseStream(ResampledFrames):
     """A started librealsense pipeline (a camera or a recording's player) as a `FrameStream`.
 
     Attributes:
@@ -189,18 +189,6 @@ class RealSenseStream:
         self._stop = threading.Event()
         self._waiting = threading.Lock()  # held while a read waits on the pipeline, which close() must not stop
         self._stopped = False
-
-    @property
-    def raw_shape(self) -> tuple[int, int]:
-        return self._resampler.raw_shape
-
-    @property
-    def out_shape(self) -> tuple[int, int]:
-        return self._resampler.out_shape
-
-    @property
-    def K(self) -> np.ndarray:
-        return self._resampler.K_out
 
     def __len__(self) -> int:
         """Frames a recording gives (from its file, after stride and max_frames); a camera: max_frames, or 0

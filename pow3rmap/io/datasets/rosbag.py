@@ -43,7 +43,7 @@ import numpy as np
 
 from pow3rmap.errors import CalibrationError, DatasetError, DepthError, ImageReadError, TimestampError
 from pow3rmap.frames import Frame, FrameRead
-from pow3rmap.io.preprocess import Calibration, Resampler, load_calibration_yaml
+from pow3rmap.io.preprocess import Calibration, ResampledFrames, Resampler, load_calibration_yaml
 
 from .images import decode_image_bytes
 from .sequence import _validated_sampling
@@ -541,7 +541,7 @@ def decode_pair(bag: Bag, topics: tuple[str, str], pair: Pair, colour_raw: Any, 
     return what, rgb, depth
 
 
-class RosbagStream:
+class RosbagStream(ResampledFrames):
     """A ROS bag's colour/depth pairs as `Frame`s at network resolution (a `FrameStream`). Build it with
     `open_rosbag`.
 
@@ -571,18 +571,6 @@ class RosbagStream:
         stamps = np.array([p.stamp for p in pairs], dtype=np.float64)
         stamps.flags.writeable = False
         self.stamps = stamps
-
-    @property
-    def raw_shape(self) -> tuple[int, int]:
-        return self._resampler.raw_shape
-
-    @property
-    def out_shape(self) -> tuple[int, int]:
-        return self._resampler.out_shape
-
-    @property
-    def K(self) -> np.ndarray:
-        return self._resampler.K_out
 
     def __len__(self) -> int:
         return len(self._pairs)

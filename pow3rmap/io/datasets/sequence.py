@@ -15,7 +15,7 @@ import numpy as np
 
 from pow3rmap.errors import CalibrationError, ConfigError, DatasetError, DepthError, ImageReadError
 from pow3rmap.frames import Frame, FrameRead
-from pow3rmap.io.preprocess import Calibration, Resampler
+from pow3rmap.io.preprocess import Calibration, ResampledFrames, Resampler
 from pow3rmap.io.registration import ColourCalibration, load_colour_calibration, register_colour
 
 from .calibration import resolve_calibration
@@ -27,7 +27,7 @@ from .registry import DatasetFormat, detect_format, get_format
 logger = logging.getLogger(__name__)
 
 
-class Sequence:
+class Sequence(ResampledFrames):
     """A streaming RGB-D sequence at network resolution. Build it with `open_sequence`.
 
     Attributes:
@@ -70,18 +70,6 @@ class Sequence:
         stamps = np.array([f.stamp for f in frames], dtype=np.float64)
         stamps.flags.writeable = False
         self.stamps = stamps
-
-    @property
-    def raw_shape(self) -> tuple[int, int]:
-        return self._resampler.raw_shape
-
-    @property
-    def out_shape(self) -> tuple[int, int]:
-        return self._resampler.out_shape
-
-    @property
-    def K(self) -> np.ndarray:
-        return self._resampler.K_out
 
     @property
     def gt_poses(self) -> np.ndarray | None:
