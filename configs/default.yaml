@@ -155,4 +155,8 @@ resume:
   window: 30
   on_fail: stop
   strict: false
+viewer:
+  max_rate_hz: 2.0
+  points_per_keyframe: 20000
+  image_stride: 4
 

@@ -312,7 +312,10 @@ def _live_viewer(args: argparse.Namespace, cfg):
         return
     from .viewer.live import DEFAULT_HOST, LiveViewer
 
-    viewer = LiveViewer(args.viewer_host or DEFAULT_HOST, args.viewer, cfg.map.conf_threshold)
+    settings = cfg.viewer
+    viewer = LiveViewer(args.viewer_host or DEFAULT_HOST, args.viewer, cfg.map.conf_threshold,
+                        points_per_keyframe=settings.points_per_keyframe, max_rate_hz=settings.max_rate_hz,
+                        image_stride=settings.image_stride)
     try:
         if not logging.getLogger("pow3rmap").isEnabledFor(logging.INFO):  # else the viewer's own log line says it
             print(f"pow3rmap: live viewer at {viewer.url} (it closes when the run ends)", file=sys.stderr)

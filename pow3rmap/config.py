@@ -530,6 +530,34 @@ class ResumeConfig:
 
 
 @dataclass(frozen=True)
+class ViewerConfig:
+    """The live web viewer of ``run --viewer`` (its address is CLI only: --viewer PORT, --viewer-host)."""
+
+    max_rate_hz: float = _doc(
+        "At most this many page updates a second (camera, path, new keyframes together). Each update makes the page "
+        "draw for a moment, so the rate, not the map's size, sets what an open page costs; measured in "
+        "docs/performance.md (a page drawn in software on the run's own 2 CPU cores: 1 Hz about 0.6 of a core, "
+        "5 Hz over a core).",
+        default=2.0,
+    )
+    points_per_keyframe: int = _doc(
+        "About this many confident points of each keyframe and map-only keyframe are sent to the page (between "
+        "this and twice this): a regular subsample.",
+        default=20000,
+    )
+    image_stride: int = _doc("The current frame's image in the camera frustum at 1/image_stride resolution.",
+                             default=4)
+
+    def __post_init__(self) -> None:
+        if not self.max_rate_hz > 0:
+            raise ConfigError(f"viewer.max_rate_hz must be > 0, got {self.max_rate_hz}")
+        if self.points_per_keyframe < 1:
+            raise ConfigError(f"viewer.points_per_keyframe must be >= 1, got {self.points_per_keyframe}")
+        if self.image_stride < 1:
+            raise ConfigError(f"viewer.image_stride must be >= 1, got {self.image_stride}")
+
+
+@dataclass(frozen=True)
 class RuntimeConfig:
     """Where and how the computation runs."""
 
@@ -565,6 +593,7 @@ class Config:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     source: SourceConfig = field(default_factory=SourceConfig)
     resume: ResumeConfig = field(default_factory=ResumeConfig)
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
 
     def __post_init__(self) -> None:
         # Rules across sections: rejected at start, with the reason.

@@ -130,6 +130,8 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
         from .viewer.recording import RunRecording
 
         recording = RunRecording(record, cfg.map.conf_threshold)
+    if viewer is not None:
+        viewer.watch(pipeline.map)  # its keyframes (a resumed map's already) and map-only keyframes, as they come
     progress = _progress(len(sequence), show_progress)
 
     def on_step(outcome) -> None:

@@ -302,6 +302,7 @@ def _outcomes(n: int, keyframe_every: int):
 
 
 def test_the_scene_follows_the_run_and_ends_at_the_final_poses():
+    from pow3rmap.mapping.keyframes import KeyframeMap
     from pow3rmap.viewer.live import PATH_CHUNK, LiveViewer
 
     n = PATH_CHUNK + 20  # two path chunks
@@ -318,7 +319,10 @@ def test_the_scene_follows_the_run_and_ends_at_the_final_poses():
         corrected[:3, 3] = (0.3, -0.1, 0.2)
         keyframes[2].T_WC = corrected
         final = [np.eye(4) for _ in outcomes]
-        viewer.finish(keyframes[:-1], final, n - 1)  # a keyframe the final map no longer holds leaves the page
+        final_map = KeyframeMap()
+        for keyframe in keyframes[:-1]:  # a keyframe the final map no longer holds leaves the page
+            final_map.add(keyframe)
+        viewer.finish(final_map, final, n - 1)
         scene = viewer._scene
         assert len(keyframes) == 6 and [node.keyframe for node in scene.keyframes.values()] == keyframes[:-1]
         node = scene.keyframes[id(keyframes[2])]
@@ -329,6 +333,57 @@ def test_the_scene_follows_the_run_and_ends_at_the_final_poses():
         assert len(scene.path_nodes) == 2 and np.allclose(np.stack(scene.centres), 0.0)  # the final trajectory
     # References only: far below a frame's tracking time (tens of ms) even on a loaded machine.
     assert np.median(costs) < 1e-3
+
+
+def _sim3(s: float, angle: float, t) -> np.ndarray:
+    """A (4, 4) Sim(3): scale s, rotation by ``angle`` radians about y, translation t (metres)."""
+    c, n = np.cos(angle), np.sin(angle)
+    T = np.eye(4)
+    T[:3, :3] = s * np.array([[c, 0, n], [0, 1, 0], [-n, 0, c]])
+    T[:3, 3] = t
+    return T
+
+
+def _page_points(server_node_chain, points: np.ndarray) -> np.ndarray:
+    """Where the page draws ``points`` (N, 3) of a cloud under a chain of frame nodes, outermost first, each
+    (wxyz, position), the cloud's own scale applied first: what three.js composes."""
+    from scipy.spatial.transform import Rotation
+
+    *frames, scale = server_node_chain
+    P = points * scale
+    for wxyz, position in reversed(frames):
+        w, x, y, z = wxyz
+        P = P @ Rotation.from_quat([x, y, z, w]).as_matrix().T + np.asarray(position)
+    return P
+
+
+def test_a_watched_map_draws_resumed_and_map_only_keyframes_where_the_map_puts_them():
+    from pow3rmap.mapping.keyframes import KeyframeMap, MapOnlyKeyframe
+    from pow3rmap.viewer.live import LiveViewer
+
+    outcome = next(_outcomes(1, keyframe_every=1))
+    keyframe = outcome.new_keyframe
+    keyframe.T_WC = _sim3(2.0, 0.4, (0.3, -0.1, 0.2))  # a resumed map's keyframe, in the map before the run
+    watched = KeyframeMap()
+    watched.add(keyframe)
+    with LiveViewer(port=0, points_per_keyframe=500) as viewer:
+        viewer.watch(watched)
+        # A map-only keyframe tracked against it: T_WC = T_WC[keyframe] · T_kf.
+        child = MapOnlyKeyframe(0, _sim3(1.5, -1.1, (0.1, 0.05, -0.2)), 7, 7 / 30, keyframe.K, keyframe.pointmap)
+        watched.map_only.append(child)
+        keyframe.T_WC = _sim3(0.5, 0.9, (-0.2, 0.4, 1.0))  # then the backend corrects the keyframe
+        viewer.finish(watched, [keyframe.T_WC], 7)
+        scene = viewer._scene
+        node = scene.keyframes[id(keyframe)]
+        assert scene.map_only_drawn == 1 and len(node.map_only) == 1
+        _, frame, cloud = node.map_only[0]
+        X = np.asarray(cloud.points, np.float64)
+        drawn = _page_points([(node.frame.wxyz, node.frame.position), (frame.wxyz, frame.position), cloud.scale], X)
+        T = keyframe.T_WC @ child.T_kf
+        expected = X @ T[:3, :3].T + T[:3, 3]
+        # The composition of node poses in float64: exact up to rounding (the points are ~2 m from the camera).
+        assert np.abs(drawn - expected).max() < 1e-9
+        assert "1 map-only" in scene.status.content
 
 
 def test_a_missing_viser_names_the_extra(monkeypatch):
