@@ -19,15 +19,13 @@ import pytest
 
 pytest.importorskip("rosbags", reason="the rosbag source needs the ros extra (pip install 'pow3rmap[ros]')")
 
-from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from pow3rmap.cli import main  # noqa: E402
 from pow3rmap.config import SourceConfig  # noqa: E402
 from pow3rmap.errors import DatasetError, ImageReadError  # noqa: E402
 from pow3rmap.io.datasets import claiming_source, open_input, open_sequence  # noqa: E402
 from pow3rmap.io.datasets.images import read_depth, read_rgb  # noqa: E402
+from pow3rmap.io.datasets.rosbag_record import BagWriter as Bag, stamp_ns, write_bag  # noqa: E402
 from pow3rmap.io.datasets.tum import parse_stamped_list  # noqa: E402
 from pow3rmap.io.preprocess import Calibration  # noqa: E402
 from pow3rmap.testing import REPO, SHARED_DATA  # noqa: E402
@@ -41,70 +39,6 @@ RUN_FRAMES = 10  # of the 30: enough motion for a trajectory, little enough for 
 # ------------------------------------------------------------------------------------------------------------
 # Writing bags
 # ------------------------------------------------------------------------------------------------------------
-
-
-def stamp_ns(text: str) -> int:
-    """A decimal stamp ("1305031229.528748") → integer nanoseconds, exactly."""
-    seconds, _, fraction = text.partition(".")
-    return int(seconds) * 1_000_000_000 + int(fraction.ljust(9, "0")[:9])
-
-
-class Bag:
-    """Writes a ROS 1 bag (``ros=1``) or a ROS 2 bag (``ros=2``, sqlite3 or ``mcap``) message by message."""
-
-    def __init__(self, path: Path, ros: int = 1, mcap: bool = False):
-        self.ros = ros
-        self.store = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
-        plugin = StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3
-        self.writer = Writer1(path) if ros == 1 else Writer2(path, version=9, storage_plugin=plugin)
-        self.connections: dict[str, object] = {}
-
-    def __enter__(self):
-        self.writer.open()
-        return self
-
-    def __exit__(self, *exc):
-        self.writer.close()
-
-    def _type(self, name: str):
-        return self.store.types[name]
-
-    def header(self, ns: int):
-        Header, Time = self._type("std_msgs/msg/Header"), self._type("builtin_interfaces/msg/Time")
-        extra = {"seq": 0} if self.ros == 1 else {}
-        return Header(stamp=Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000), frame_id="camera", **extra)
-
-    def write(self, topic: str, msg, record_ns: int) -> None:
-        if topic not in self.connections:
-            self.connections[topic] = self.writer.add_connection(topic, msg.__msgtype__, typestore=self.store)
-        serialise = self.store.serialize_ros1 if self.ros == 1 else self.store.serialize_cdr
-        self.writer.write(self.connections[topic], record_ns, serialise(msg, msg.__msgtype__))
-
-    def image(self, topic: str, ns: int, pixels: np.ndarray, encoding: str) -> None:
-        """A sensor_msgs/Image of ``pixels`` ((H, W) or (H, W, C), little-endian)."""
-        data = np.ascontiguousarray(pixels).view(np.uint8).reshape(-1)
-        height, width = pixels.shape[:2]
-        Image = self._type("sensor_msgs/msg/Image")
-        self.write(topic, Image(header=self.header(ns), height=height, width=width, encoding=encoding, is_bigendian=0,
-                                step=data.size // height, data=data), ns)
-
-    def compressed(self, topic: str, ns: int, encoded: bytes, fmt: str) -> None:
-        Compressed = self._type("sensor_msgs/msg/CompressedImage")
-        self.write(topic, Compressed(header=self.header(ns), format=fmt,
-                                     data=np.frombuffer(encoded, dtype=np.uint8)), ns)
-
-    def camera_info(self, topic: str, ns: int, calibration: Calibration, width: int, height: int,
-                    model: str = "plumb_bob") -> None:
-        CameraInfo, Roi = self._type("sensor_msgs/msg/CameraInfo"), self._type("sensor_msgs/msg/RegionOfInterest")
-        K = calibration.K()
-        P = np.hstack([K, np.zeros((3, 1))])
-        d = np.array(calibration.distortion or (), dtype=np.float64)
-        matrices = {"d": d, "k": K.reshape(-1), "r": np.eye(3).reshape(-1), "p": P.reshape(-1)}
-        if self.ros == 1:
-            matrices = {name.upper(): value for name, value in matrices.items()}
-        roi = Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        self.write(topic, CameraInfo(header=self.header(ns), height=height, width=width, distortion_model=model,
-                                     binning_x=0, binning_y=0, roi=roi, **matrices), ns)
 
 
 def tum_frames(count: int) -> list[tuple[str, np.ndarray, str, np.ndarray]]:
@@ -220,6 +154,19 @@ def test_a_bag_of_the_folders_frames_gives_the_folders_trajectory(ros, tmp_path,
     difference = float(np.abs(positions - folder_positions).max())
     print(f"ROS {ros} bag vs folder: max |Δposition| = {difference:.3g} m over {len(stamps)} frames")
     assert difference <= 1e-6
+
+
+@needs_tum
+def test_write_bag_of_an_opened_folder_gives_the_folders_trajectory(tmp_path, folder_run, capsys):
+    # The library's writer: the folder's raw frames, its stamps and its calibration as CameraInfo.
+    written = write_bag(tmp_path / "tum_ros2", open_sequence(TUM, max_frames=RUN_FRAMES + 2), ros=2)
+    assert written == RUN_FRAMES + 2
+    assert run_cli(tmp_path / "tum_ros2", tmp_path / "run") == 0, capsys.readouterr().err
+    stamps, positions = trajectory(tmp_path / "run")
+    folder_stamps, folder_positions = trajectory(folder_run)
+    assert stamps == folder_stamps
+    # The same float32 depth and uint8 colour reach the tracker: the same numbers, up to float rounding.
+    assert float(np.abs(positions - folder_positions).max()) <= 1e-6
 
 
 @needs_tum
