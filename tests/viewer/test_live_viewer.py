@@ -186,15 +186,40 @@ def listening_address(port: int) -> str | None:
     return None
 
 
+def prepared_source(kind: str, tmp_path: Path) -> tuple[list[str], int]:
+    """The arguments of a run of the bounced sample from source ``kind`` (its screenshot shows in the README), and
+    the keyframes already in the map when the run starts (a resumed map's)."""
+    sample = bounced_sample(tmp_path / "seq")
+    if kind == "folder":
+        return [str(sample)], 0
+    if kind == "rosbag":
+        pytest.importorskip("rosbags", reason="the ros extra (rosbags) writes and reads the bag")
+        from pow3rmap.io.datasets import open_sequence
+        from pow3rmap.io.datasets.rosbag_record import write_bag
+
+        write_bag(tmp_path / "seq.bag", open_sequence(sample), ros=1)
+        return [str(tmp_path / "seq.bag")], 0
+    if kind == "resume":  # a first session on the sample, then the bounced sample resumes its map
+        from pow3rmap.testing import BUNDLED_SAMPLE
+
+        first = tmp_path / "first"
+        r = _cli("-q", "run", str(BUNDLED_SAMPLE), "--out", str(first), "--no-mesh")
+        assert r.returncode == 0, r.stderr
+        return [str(sample), "--resume", str(first)], json.loads((first / "summary.json").read_text())["keyframes"]
+    raise AssertionError(kind)
+
+
 @needs_chromium
-def test_the_page_shows_the_map_while_the_run_goes_on(tmp_path, browser):
+@pytest.mark.parametrize("kind", ["folder", "rosbag", "resume"])
+def test_the_page_shows_the_map_while_the_run_goes_on(kind, tmp_path, browser):
     from pow3rmap.viewer.live import LiveViewer
 
     with LiveViewer(port=0) as empty:  # the same page with nothing fed: the reference
         browser.open(empty.url)
         reference = settle(browser, 5.0)
+    source, resumed_keyframes = prepared_source(kind, tmp_path)
     out = tmp_path / "out"
-    proc, lines = start_run(out, str(bounced_sample(tmp_path / "seq")), "--viewer", "0")
+    proc, lines = start_run(out, *source, "--viewer", "0")
     try:
         url = wait_for_url(proc, lines)
         port = int(url.rsplit(":", 1)[1])
@@ -214,14 +239,19 @@ def test_the_page_shows_the_map_while_the_run_goes_on(tmp_path, browser):
             proc.kill()
     assert (out / "trajectory.txt").is_file() and (out / "pointcloud.ply").is_file()
     assert json.loads((out / "summary.json").read_text())["frames"] == 118
-    print("screenshots while the server was up:", [f"{share:.1%} ({status})" for share, status, _ in shots])
+    print(f"{kind}: screenshots while the server was up:", [f"{share:.1%} ({status})" for share, status, _ in shots])
     # The map is on the page while frames are being tracked, not only once the final map is drawn.
     tracking = [shot for shot in shots if "pow3rmap: frame " in shot[1]]
     assert tracking, f"no screenshot while the run was tracking: {[status for _, status, _ in shots]}"
     share, status, best = max(tracking, key=lambda shot: shot[0])
-    path = save(best, "viewer.png", tmp_path)
-    save(reference, "viewer_empty.png", tmp_path)
+    path = save(best, "viewer.png" if kind == "folder" else f"viewer_{kind}.png", tmp_path)
+    if kind == "folder":
+        save(reference, "viewer_empty.png", tmp_path)
     assert share >= MIN_CHANGED, f"only {share:.2%} of the page changed at '{status}' ({path})"
+    if resumed_keyframes:
+        # The resumed map is on the page from the session's first drawn frame: all its keyframes are counted.
+        counted = int(tracking[0][1].split(", ")[2].split()[0])
+        assert counted >= resumed_keyframes, f"'{tracking[0][1]}' shows fewer than the map's {resumed_keyframes}"
 
 
 # ------------------------------------------------------------------------------------------------
