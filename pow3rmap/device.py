@@ -38,6 +38,13 @@ def is_cuda(device: torch.device) -> bool:
     return device.type == "cuda"
 
 
+def host_reads_are_free(device: torch.device) -> bool:
+    """True where reading a tensor's value on the host costs no synchronisation (the CPU): code may then test
+    convergence every iteration or return early. Elsewhere it keeps to its budget of reads (docs/performance.md,
+    "Host reads"); `pow3rmap.testing.count_host_reads` checks that budget on the CPU by patching this to False."""
+    return device.type == "cpu"
+
+
 def open3d_device(device: torch.device):
     """The Open3D `o3d.core.Device` matching a torch device (Open3D imported lazily: it is heavy)."""
     import open3d as o3d

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from .errors import DatasetError
 
@@ -31,10 +32,47 @@ class Frame:
     pose_gt: np.ndarray | None = None
     name: str = ""
 
+    # The frame's images on a device, uploaded once (`on`): every consumer of a frame shares them.
+    _uploads: dict = field(default_factory=dict, repr=False, compare=False)
+
     @property
     def shape(self) -> tuple[int, int]:
         """(H, W) of the images."""
         return self.rgb.shape[0], self.rgb.shape[1]
+
+    def on(self, device: torch.device) -> "FrameTensors":
+        """The frame's rgb, depth and K as tensors on ``device``, uploaded on the first call for that device
+        and shared afterwards. On the CPU they share the arrays' memory; elsewhere each goes through pinned
+        host memory with a non-blocking copy, so the upload overlaps the work already queued."""
+        key = str(device)
+        tensors = self._uploads.get(key)
+        if tensors is None:
+            tensors = FrameTensors(_upload(self.rgb, device), _upload(self.depth, device), _upload(self.K, device))
+            self._uploads[key] = tensors
+        return tensors
+
+
+@dataclass(frozen=True)
+class FrameTensors:
+    """A `Frame`'s images on a device (`Frame.on`).
+
+    Attributes:
+        rgb: (H, W, 3) uint8.
+        depth: (H, W) float32 metres, 0 = invalid.
+        K: (3, 3) float64.
+    """
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    K: torch.Tensor
+
+
+def _upload(array: np.ndarray, device: torch.device) -> torch.Tensor:
+    host = torch.from_numpy(np.ascontiguousarray(array))
+    if device.type == "cpu":
+        return host
+    # From pinned memory a copy is asynchronous; torch keeps the pinned buffer until the copy has run.
+    return host.pin_memory().to(device, non_blocking=True)
 
 
 @dataclass(frozen=True)

@@ -160,7 +160,8 @@ class Pipeline:
         self.relocalisations = 0
         self.skipped_frames = 0  # the skip policy's counts (`process`)
         self.frames_without_gt = 0
-        self.map_points = 0  # keyframe and map-only pixels above map.conf_threshold (before voxel down-sampling)
+        self._map_points = 0  # keyframe and map-only pixels above map.conf_threshold (before voxel down-sampling)
+        self._uncounted: list = []  # () device counts of the pointmaps added since `map_points` was last read
         self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
         self._consecutive_lost = 0
         self.resumed_keyframes = 0  # keyframes loaded from a finished run's map (`resume_from`)
@@ -389,9 +390,19 @@ class Pipeline:
         locally) and check the result by other means (the sensor front end's feature pose)."""
         return self.frontend.track(prediction, keyframe, self._initial_T_kf_f(keyframe), self._T_kf_prev)
 
-    def _confident_points(self, pointmap) -> int:
-        """Pixels above the map's confidence threshold (one host read per keyframe, for the progress bar)."""
-        return int((pointmap.C > self.cfg.map.conf_threshold).sum())
+    def _count_points(self, pointmap) -> None:
+        """Count a new pointmap's pixels above the map's confidence threshold, on the device: `map_points`
+        reads the counts when it is asked (the progress bar), not the frame that adds them."""
+        self._uncounted.append((pointmap.C > self.cfg.map.conf_threshold).sum())
+
+    @property
+    def map_points(self) -> int:
+        """Keyframe and map-only pixels above map.conf_threshold so far (before voxel down-sampling); one host
+        read when pointmaps were added since the last call, none otherwise."""
+        if self._uncounted:
+            self._map_points += int(torch.stack(self._uncounted).sum())
+            self._uncounted = []
+        return self._map_points
 
     def _keyframe_pose(self, k: int) -> np.ndarray:
         if self.backend is not None:
@@ -430,7 +441,7 @@ class Pipeline:
             pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
             k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame,
                                       self.frontend.keyframe_features()))
-            self.map_points += self._confident_points(pointmap)
+            self._count_points(pointmap)
         self._T_kf_prev = np.eye(4)
         return k
 
@@ -445,7 +456,7 @@ class Pipeline:
         if pointmap is not None:
             self.map.map_only.append(MapOnlyKeyframe(len(self.map) - 1, track.T_kf.copy(), frame.index,
                                                      frame.timestamp, frame.K.copy(), pointmap))
-            self.map_points += self._confident_points(pointmap)
+            self._count_points(pointmap)
 
     def _lost(self, frame: Frame, reason: str, score: float, prediction=None, reinit: bool = True,
               strict: bool | None = None) -> tuple[StepResult, tuple | None]:

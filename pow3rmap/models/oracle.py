@@ -39,7 +39,7 @@ class OraclePredictor:
         X, C = self._self_view(frame)
         s = self._pass_scale()
         X, C = self._perturb(X * s, C)
-        return Pointmap(X=X, C=C, rgb=torch.from_numpy(frame.rgb).to(self.device))
+        return Pointmap(X=X, C=C, rgb=frame.on(self.device).rgb)
 
     def predict_pair(self, frame: Frame, keyframe: Frame) -> PairPrediction:
         X_ff, C_ff = self._self_view(frame)
@@ -56,8 +56,8 @@ class OraclePredictor:
     # -- helpers --------------------------------------------------------------------------------
 
     def _self_view(self, frame: Frame) -> tuple[torch.Tensor, torch.Tensor]:
-        depth = torch.from_numpy(frame.depth).to(self.device)
-        K = torch.from_numpy(frame.K).to(self.device, torch.float32)
+        uploaded = frame.on(self.device)
+        depth, K = uploaded.depth, uploaded.K.to(torch.float32)
         C = (depth > 0).to(torch.float32) * self.cfg.confidence
         return backproject_depth(depth, K), C
 

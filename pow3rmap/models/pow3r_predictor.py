@@ -24,9 +24,11 @@ from ..errors import ConfigError
 from ..frames import Frame
 from ..types import PairPrediction, Pointmap
 from .pow3r import Pow3R, make_priors
+from .pow3r_priors import rays_from_intrinsics
 
 CHECKPOINT_NAME = "Pow3R_ViTLarge_BaseDecoder_512_linear.pth"
 _TOKEN_CACHE = 4  # encoder outputs kept: the current keyframe and the most recent frames
+_RAY_CACHE = 4  # ray images kept: one per camera (a sequence has one; a resumed map may add its own)
 
 
 def checkpoint_missing_message() -> str:
@@ -59,6 +61,7 @@ class Pow3rPredictor:
         self.device = device
         self.dtype = autocast_dtype(cfg.precision, device)
         self._tokens: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self._ray_images: dict[tuple, torch.Tensor] = {}  # by camera (K's bytes, (H, W)): `_rays`
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, device: torch.device) -> "Pow3rPredictor":
@@ -86,7 +89,7 @@ class Pow3rPredictor:
     def keyframe_pointmap(self, frame: Frame) -> Pointmap:
         """Single-view prediction: the pass F(I, I) with the frame as both views (as MASt3R-SLAM)."""
         pred = self.predict_pair(frame, frame)
-        return Pointmap(X=pred.X_ii, C=pred.C_ii, rgb=torch.from_numpy(frame.rgb).to(self.device))
+        return Pointmap(X=pred.X_ii, C=pred.C_ii, rgb=frame.on(self.device).rgb)
 
     @torch.inference_mode()
     def retrieval_tokens(self, frame: Frame) -> torch.Tensor:
@@ -119,14 +122,29 @@ class Pow3rPredictor:
             return self.model.encode(self._image(frame), priors.get("known_rays"), priors.get("known_depth"))
 
     def _image(self, frame: Frame) -> torch.Tensor:
-        rgb = torch.from_numpy(frame.rgb).to(self.device)  # (H, W, 3) uint8
+        rgb = frame.on(self.device).rgb  # (H, W, 3) uint8
         return (rgb.permute(2, 0, 1)[None].float() / 255.0 - 0.5) / 0.5  # (1, 3, H, W) in [-1, 1]
 
     def _priors(self, frame: Frame) -> dict[str, torch.Tensor]:
         use_depth = self.cfg.priors == "cond"
         use_rays = self.cfg.priors in ("cond", "intrinsics")
-        return make_priors(depth=frame.depth if use_depth else None, K=frame.K if use_rays else None,
-                           shape=frame.shape, device=self.device)
+        priors = make_priors(depth=frame.on(self.device).depth if use_depth else None, shape=frame.shape,
+                             device=self.device)
+        if use_rays:
+            priors["known_rays"] = self._rays(frame)
+        return priors
+
+    def _rays(self, frame: Frame) -> torch.Tensor:
+        """(1, 3, H, W) K⁻¹·[x, y, 1]ᵀ of the frame's camera, computed once per camera (K and size) and kept:
+        a sequence has one camera, so no frame pays for the inverse and the ray image again."""
+        key = (frame.K.tobytes(), frame.shape)
+        rays = self._ray_images.get(key)
+        if rays is None:
+            rays = rays_from_intrinsics(frame.on(self.device).K[None], frame.shape)
+            if len(self._ray_images) >= _RAY_CACHE:
+                self._ray_images.pop(next(iter(self._ray_images)))
+            self._ray_images[key] = rays
+        return rays
 
     def _grid(self, frame: Frame) -> tuple[int, int]:
         p = self.model.config.patch_size

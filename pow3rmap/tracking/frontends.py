@@ -266,11 +266,11 @@ class PointmapFrontEnd:
 
     @staticmethod
     def _depth(frame: Frame, like: torch.Tensor) -> torch.Tensor:
-        return torch.from_numpy(frame.depth).to(like.device, like.dtype)
+        return frame.on(like.device).depth.to(like.dtype)
 
     @staticmethod
     def _rgb(frame: Frame, device: torch.device) -> torch.Tensor:
-        return torch.from_numpy(frame.rgb).to(device)
+        return frame.on(device).rgb
 
 
 def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> FrontEnd:

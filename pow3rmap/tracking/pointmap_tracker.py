@@ -9,14 +9,12 @@ keyframe. The keyframe's own prediction ``X^k_f`` is moved into the keyframe fra
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ..config import MatchingConfig, TrackingConfig
-from ..device import is_cuda
 from ..geometry.camera import ray_constrain
 from ..geometry.lie import Sim3
 from ..mapping.keyframes import Keyframe
@@ -53,13 +51,6 @@ class PointmapTracker:
         self.tracking, self.matching = tracking, matching
         self._warm_idx: torch.Tensor | None = None
 
-    def _solver_cfg(self, device: torch.device):
-        # Convergence tests cost a host sync on CUDA only; on the CPU they are free, so test every
-        # iteration there and never run past convergence.
-        if is_cuda(device):
-            return self.tracking
-        return dataclasses.replace(self.tracking, check_every=1)
-
     def reset(self) -> None:
         """Forget the warm start (a new keyframe: matching starts from the identity mapping)."""
         self._warm_idx = None
@@ -80,12 +71,11 @@ class PointmapTracker:
         X_f = ray_constrain(pred.X_ii, K).reshape(P, 3)[idx]
         X_k = ray_constrain(keyframe.pointmap.X, K).reshape(P, 3)
         T_init = Sim3.from_matrix(torch.as_tensor(T_kf_init, dtype=torch.float64, device=device))
-        solution = solve_frame_to_keyframe(X_f, X_k, usable, K, H, W, T_init, self._solver_cfg(device))
-
-        # ω_k without a host sync until the decision: matched fraction and distinct frame pixels hit.
+        # ω_k (matched fraction and distinct frame pixels hit), read with the solve's result: one transfer.
         hit = torch.zeros(P, device=device).scatter_reduce_(0, idx, matched.float(), reduce="amax")
         omega = torch.minimum(matched.float().mean(), hit.mean())
+        solution = solve_frame_to_keyframe(X_f, X_k, usable, K, H, W, T_init, self.tracking,
+                                           also_read=omega[None])
 
-        T_kf = solution.T_kf.matrix().to(torch.float64).cpu().numpy()
         X_kk = solution.T_kf.to(dtype=pred.X_ji.dtype).act(pred.X_ji.reshape(P, 3)).reshape(H, W, 3)
-        return PointmapTrack(T_kf, solution.ok, solution.reason, float(omega), X_kk, pred.C_ji)
+        return PointmapTrack(solution.T_kf_host, solution.ok, solution.reason, solution.also[0], X_kk, pred.C_ji)

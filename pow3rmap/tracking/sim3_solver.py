@@ -40,8 +40,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 import torch
 
+from .. import device as device_module
 from ..config import TrackingConfig
 from ..geometry.camera import project
 from ..geometry.lie import Sim3
@@ -81,6 +84,8 @@ class Sim3Solution:
         cost: robust (Huber) cost at the returned pose, Σρ(whitened residual component); NaN when
             lost before solving.
         valid_fraction: fraction of all P pixels that contribute at the returned pose (0..1).
+        T_kf_host: (4, 4) float64 numpy matrix of ``T_kf``, read with the rest of the summary.
+        also: the values of the solve's ``also_read`` tensor, read in the same transfer (() without one).
     """
 
     T_kf: Sim3
@@ -89,6 +94,8 @@ class Sim3Solution:
     iterations: int
     cost: float
     valid_fraction: float
+    T_kf_host: np.ndarray | None = None
+    also: tuple[float, ...] = ()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -106,8 +113,14 @@ def solve_frame_to_keyframe(
     W: int,
     T_init: Sim3,
     cfg: TrackingConfig,
+    also_read: Tensor | None = None,
 ) -> Sim3Solution:
     """Robust Gauss-Newton for T_kf from per-keyframe-pixel correspondences.
+
+    Host reads: on an accelerator, at most one per ``cfg.check_every`` iterations inside the loop and one for
+    the result (its pose, cost, counts and ``also_read`` in one transfer); a frame with too few usable pixels
+    is found in that result, after a solve whose outcome is then discarded. On the CPU, where a read costs
+    nothing, that frame returns before solving and convergence is tested every iteration.
 
     Args:
         X_f: (P, 3) the frame's ray-constrained point matched to keyframe pixel n, frame coordinates.
@@ -118,6 +131,8 @@ def solve_frame_to_keyframe(
         H, W: keyframe image size, for the "projects into the image" test.
         T_init: unbatched Sim3 initial guess (e.g. the previous frame's T_kf).
         cfg: tracking settings (σ's, Huber threshold, iteration limits, tolerances, lost threshold).
+        also_read: optional (k,) tensor of the caller's, brought to the host in the result's transfer
+            (`Sim3Solution.also`), so that the caller needs no read of its own.
 
     Returns:
         Sim3Solution. Lost frames are reported with ok=False and a reason, never raised.
@@ -132,22 +147,38 @@ def solve_frame_to_keyframe(
     num_pixels = X_f.shape[0]
 
     usable, X_f, X_k = _usable_pixels(X_f, X_k, valid.to(device), cfg.min_depth)
-    start_fraction = float(usable.sum()) / num_pixels if num_pixels else 0.0  # host sync 1
-    if start_fraction < cfg.min_match_fraction:
+    usable_count = usable.sum()
+    extra = torch.zeros(0, dtype=torch.float64, device=device) if also_read is None else \
+        also_read.to(device=device, dtype=torch.float64).reshape(-1)
+
+    T_init_matrix = T_init.to(device=device, dtype=dtype).matrix().to(torch.float64).reshape(16)
+
+    def too_few(start_fraction: float, T_init_host: list[float], also: tuple[float, ...]) -> Sim3Solution:
         reason = (f"too few matched pixels: {100 * start_fraction:.1f} % usable < "
                   f"{100 * cfg.min_match_fraction:.1f} % required")
-        return Sim3Solution(T_init.to(device=device, dtype=dtype), False, reason, 0, float("nan"),
-                            start_fraction)
+        return Sim3Solution(T_init.to(device=device, dtype=dtype), False, reason, 0, float("nan"), start_fraction,
+                            np.array(T_init_host, dtype=np.float64).reshape(4, 4), also)
+
+    if device_module.host_reads_are_free(device):  # skip the solve of a frame that cannot track
+        start_fraction = float(usable_count) / num_pixels if num_pixels else 0.0
+        if start_fraction < cfg.min_match_fraction:
+            return too_few(start_fraction, T_init_matrix.tolist(), tuple(extra.tolist()))
 
     problem = _Problem(X_f, X_k, usable, K, H, W, cfg)
     T_data, iterations, failed = _gauss_newton(problem, T_init.data.to(device=device, dtype=torch.float64), cfg)
 
     final_cost, final_used = problem.cost_at(Sim3(T_data))
-    summary = torch.stack([iterations.double(), failed.double(), final_cost, final_used.double(),
-                           torch.isfinite(T_data).all().double()]).tolist()  # host sync: the result
-    n_iter, was_failed, cost, used, pose_finite = summary
-    fraction = used / num_pixels
     T_kf = Sim3(T_data.to(dtype))
+    summary = torch.cat([torch.stack([iterations.double(), failed.double(), final_cost, final_used.double(),
+                                      torch.isfinite(T_data).all().double(), usable_count.double()]),
+                         T_kf.matrix().to(torch.float64).reshape(16), T_init_matrix, extra]).tolist()  # the one read
+    n_iter, was_failed, cost, used, pose_finite, start_count = summary[:6]
+    T_host = np.array(summary[6:22], dtype=np.float64).reshape(4, 4)
+    also = tuple(summary[38:])
+    start_fraction = start_count / num_pixels if num_pixels else 0.0
+    if start_fraction < cfg.min_match_fraction:
+        return too_few(start_fraction, summary[22:38], also)
+    fraction = used / num_pixels
 
     if was_failed:
         reason = REASON_NOT_PD
@@ -158,7 +189,7 @@ def solve_frame_to_keyframe(
                   f"{100 * cfg.min_match_fraction:.1f} %")
     else:
         reason = ""
-    return Sim3Solution(T_kf, reason == "", reason, int(n_iter), cost, fraction)
+    return Sim3Solution(T_kf, reason == "", reason, int(n_iter), cost, fraction, T_host, also)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -381,7 +412,7 @@ def _gauss_newton(problem: _Problem, T_data: Tensor, cfg: TrackingConfig) -> tup
     cost_prev = torch.full((), float("inf"), dtype=torch.float64, device=device)
     # Reading ``done`` costs a sync only on an accelerator; on the CPU it is free, so test every
     # iteration there and never run the frozen iterations (TrackingConfig.check_every).
-    check_every = 1 if device.type == "cpu" else cfg.check_every
+    check_every = 1 if device_module.host_reads_are_free(device) else cfg.check_every
 
     for it in range(cfg.max_iter):
         H, g, cost = problem.linearise(Sim3(T_data))
@@ -395,6 +426,6 @@ def _gauss_newton(problem: _Problem, T_data: Tensor, cfg: TrackingConfig) -> tup
         small_step = torch.linalg.vector_norm(delta) < cfg.step_tol
         done = done | failed | (step & (small_change | small_step))
         cost_prev = torch.where(step, cost, cost_prev)
-        if (it + 1) % check_every == 0 and bool(done):  # the only host sync inside the loop
+        if (it + 1) % check_every == 0 and it + 1 < cfg.max_iter and bool(done):  # the loop's only host read
             break
     return T_data, iterations, failed
