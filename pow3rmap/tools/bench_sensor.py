@@ -55,7 +55,8 @@ def run_pow3rmap(frames, cfg, device):
     backend = summary.get("backend", {})
     return poses, times, {"keyframes": len(pipeline.map), "lost": pipeline.lost_frames,
                           "solves": backend.get("solves", 0), "loop_edges": backend.get("loop_edges", 0),
-                          "icp_frames": summary.get("hybrid", {}).get("icp_frames", 0)}
+                          "icp_frames": summary.get("hybrid", {}).get("icp_frames", 0),
+                          "stage_ms": pipeline.timer.means_ms()}
 
 
 def run_open3d_slam(frames, device, voxel_size=3.0 / 512, depth_max=3.0, depth_min=0.1, odometry_thr=0.07):
