@@ -145,6 +145,7 @@ runtime:
   device: auto
   threads: null
   deterministic: true
+  profile: false
 source:
   prefetch: 4
   realtime: false

@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
     run.add_argument("--max-frames", type=int, metavar="N", help="stop after N processed frames")
     run.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device (default auto)")
+    run.add_argument("--profile", action="store_true",
+                     help="wait for the device at every stage boundary, so that summary.json's stage_ms times each "
+                     "stage's own GPU work (runtime.profile; costs the host/device overlap; CPU times are exact anyway)")
     run.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
     run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
     run.add_argument("--no-mesh", action="store_true",
@@ -269,6 +272,7 @@ def _resolve_config(args: argparse.Namespace):
         "model.name": getattr(args, "model", None),
         "model.checkpoint": getattr(args, "checkpoint", None) or os.environ.get("POW3RMAP_CHECKPOINT"),
         "runtime.device": getattr(args, "device", None),
+        "runtime.profile": True if getattr(args, "profile", False) else None,
         "hybrid.enabled": None if getattr(args, "mode", None) is None else args.mode == "hybrid",
         "tsdf.mesh_at_end": False if getattr(args, "no_mesh", False) else None,
         "source.realtime": True if getattr(args, "realtime", False) else None,

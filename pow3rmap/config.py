@@ -541,6 +541,13 @@ class RuntimeConfig:
         "false = Open3D's threads (runs differ by ~1e-7 m). CUDA kernels stay non-deterministic either way.",
         default=True,
     )
+    profile: bool = _doc(
+        "Synchronise the device at every stage boundary (`run --profile`), so that stage_ms in summary.json is each "
+        "stage's own work on CUDA, where kernels run asynchronously (without it a stage's GPU time lands in the next "
+        "stage that waits for its results: the network's in scale). Costs the overlap of host and device; on the CPU "
+        "stage times are exact either way and nothing changes.",
+        default=False,
+    )
 
 
 @dataclass(frozen=True)

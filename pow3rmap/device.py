@@ -38,6 +38,13 @@ def is_cuda(device: torch.device) -> bool:
     return device.type == "cuda"
 
 
+def synchronize(device: torch.device) -> None:
+    """Wait until the work queued on ``device`` has run (CUDA kernels are asynchronous); on the CPU every op has
+    finished when it returns, so there is nothing to wait for. `StageTimer` calls it under ``runtime.profile``."""
+    if is_cuda(device):
+        torch.cuda.synchronize(device)
+
+
 def open3d_device(device: torch.device):
     """The Open3D `o3d.core.Device` matching a torch device (Open3D imported lazily: it is heavy)."""
     import open3d as o3d

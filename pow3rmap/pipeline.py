@@ -29,6 +29,7 @@ import torch
 
 from .backend.backend import Backend
 from .config import Config
+from .device import synchronize
 from .errors import ConfigError, DatasetError, Pow3rmapError
 from .frames import Frame, FrameRead
 from .geometry.camera import backproject_depth
@@ -155,7 +156,8 @@ class Pipeline:
         self.frontend = make_frontend(cfg, device, self.predictor)
         self.map = KeyframeMap()
         self.results: list[StepResult] = []
-        self.timer = StageTimer()
+        # Under runtime.profile every stage boundary waits for the device, so stage_ms is each stage's own work.
+        self.timer = StageTimer(sync=(lambda: synchronize(device)) if cfg.runtime.profile else None)
         self.lost_frames = 0
         self.relocalisations = 0
         self.skipped_frames = 0  # the skip policy's counts (`process`)
@@ -169,7 +171,8 @@ class Pipeline:
         needs_retrieval = cfg.retrieval.enabled and (cfg.backend.enabled or cfg.reloc.enabled)
         self.retrieval = make_retrieval(cfg.retrieval, self.predictor, device) if needs_retrieval else None
         self.backend = (Backend(cfg.backend, self.frontend, self.map, self.retrieval, device, matching=cfg.matching,
-                                reloc=cfg.reloc, min_gap=cfg.retrieval.min_gap, anchor=cfg.sites.anchor)
+                                reloc=cfg.reloc, min_gap=cfg.retrieval.min_gap, anchor=cfg.sites.anchor,
+                                sync=self.timer.sync)
                         if cfg.backend.enabled else None)
         self.hybrid = HybridIcp(cfg.hybrid, device) if cfg.hybrid.enabled else None
         self.hybrid_counts = {"icp_frames": 0, "icp_fallbacks": 0, "network_frames": 0}

@@ -191,6 +191,7 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
         "wall_s": wall_s,
         "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
         "stage_ms": pipeline.timer.means_ms(),
+        "profile": cfg.runtime.profile,  # stage_ms measured with the device synchronised at every stage boundary
         "image_size": list(sequence.out_shape),
         **({"resumed_map": cfg.resume.map, "resumed_keyframes": pipeline.resumed_keyframes,
             "relocalised_at": pipeline.relocalised_at} if cfg.resume.map is not None else {}),

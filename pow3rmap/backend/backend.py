@@ -37,6 +37,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -118,10 +119,12 @@ class Backend:
     """Factor graph, retrieval database and the global solve, behind one small interface."""
 
     def __init__(self, cfg: BackendConfig, frontend: PairSource, keyframes: KeyframeMap, retrieval, device: torch.device,
-                 *, matching: MatchingConfig, reloc: RelocConfig, min_gap: int, anchor: bool):
+                 *, matching: MatchingConfig, reloc: RelocConfig, min_gap: int, anchor: bool,
+                 sync: Callable[[], None] | None = None):
         """``cfg`` is the ``backend`` section; edges are matched with ``matching``, lost frames relocalised by
         ``reloc``; loop candidates are at least ``min_gap`` keyframes old (``retrieval.min_gap``); ``anchor``
-        is the depth-anchoring site (``sites.anchor``)."""
+        is the depth-anchoring site (``sites.anchor``); ``sync`` waits for the device at the boundaries of the
+        timer's parts (`StageTimer`, ``runtime.profile``)."""
         self.cfg = cfg
         self.matching, self.reloc, self.min_gap, self.anchor = matching, reloc, min_gap, anchor
         self.frontend = frontend
@@ -154,7 +157,7 @@ class Backend:
         self.keyframe_ms: dict[int, float] = {}  # backend wall time each keyframe caused (edges, loops, solves)
         self.solves: list[SolveRecord] = []
         self._rays: torch.Tensor | None = None
-        self.timer = StageTimer()  # describe, query, verify, edges, check (ms, all keyframes); solves: stats.solve_ms
+        self.timer = StageTimer(sync=sync)  # describe, query, verify, edges, check (ms, all keyframes); solves: stats.solve_ms
         self._window: set[int] | None = set()  # keyframes the pending solve frees; None = all (global)
         self._lock = threading.Lock()  # keyframe poses: written by the solve, read by the front end
         self._thread: threading.Thread | None = None

@@ -32,7 +32,7 @@ def test_run_has_its_final_options(capsys):
         main(["run", "--help"])
     text = capsys.readouterr().out
     for option in ("--out", "--model", "--config", "--set", "--stride", "--max-frames", "--device", "--format",
-                   "--calib", "--overwrite"):
+                   "--calib", "--overwrite", "--profile"):
         assert option in text
 
 
@@ -122,3 +122,21 @@ def test_cli_choices_match_the_library():
     # --format names a folder format or a source (a recording: rosbag).
     assert set(cli.FORMATS) == set(FORMATS) | {s.name for s in registered_sources()}
     assert set(cli.MODELS) == set(typing.get_args(typing.get_type_hints(ModelConfig)["name"]))
+
+
+def test_profile_flag_is_recorded_and_changes_no_cpu_output(tmp_path, capsys):
+    """--profile sets runtime.profile, which config.yaml and summary.json record; on the CPU the stage-boundary
+    sync has nothing to wait for, so the trajectory is byte-identical to a run without it."""
+    import yaml
+
+    base = ["-q", "run", str(SAMPLE), "--max-frames", "3", "--no-mesh"]
+    assert main([*base, "--out", str(tmp_path / "plain")]) == 0
+    assert main([*base, "--out", str(tmp_path / "prof"), "--profile"]) == 0
+    for name, expected in (("plain", False), ("prof", True)):
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        assert summary["profile"] is expected and summary["frames"] == 3
+        assert yaml.safe_load((tmp_path / name / "config.yaml").read_text())["runtime"]["profile"] is expected
+    plain, prof = ((tmp_path / n / "trajectory.txt").read_bytes() for n in ("plain", "prof"))
+    assert plain == prof and len(plain.splitlines()) == 1 + 3  # a header line, then one line per frame
+    assert main(["config", "--set", "runtime.profile=true"]) == 0
+    assert "profile: true" in capsys.readouterr().out

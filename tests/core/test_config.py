@@ -97,3 +97,10 @@ def test_a_key_that_moved_into_a_nested_section_says_where_it_went():
         load_config(overrides=["hybrid.icp.huber=abc"])
     with pytest.raises(ConfigError, match="'hybrid.icp' must be a mapping"):
         load_config(overrides=["hybrid.icp=3"])
+
+
+def test_profile_defaults_off():
+    assert load_config().runtime.profile is False
+    assert load_config(overrides=["runtime.profile=true"]).runtime.profile is True
+    with pytest.raises(ConfigError, match="runtime.profile"):
+        load_config(overrides=["runtime.profile=sometimes"])

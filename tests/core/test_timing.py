@@ -1,0 +1,55 @@
+"""StageTimer: wall-clock stage times, and device synchronisation at stage boundaries only under runtime.profile."""
+
+import time
+
+import pytest
+import torch
+
+import pow3rmap.pipeline
+from pow3rmap.config import load_config
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.pipeline import Pipeline
+from pow3rmap.testing import BUNDLED_SAMPLE
+from pow3rmap.timing import StageTimer
+
+CPU = torch.device("cpu")
+
+
+def test_stage_timer_syncs_at_both_boundaries_only_when_given_a_sync():
+    events = []
+    timer = StageTimer(sync=lambda: events.append("sync"))
+    with timer("a"):
+        events.append("work")
+    with pytest.raises(RuntimeError):
+        with timer("b"):
+            raise RuntimeError("a failing stage is still closed and timed")
+    assert events == ["sync", "work", "sync", "sync", "sync"]
+    assert dict(timer.counts) == {"a": 1, "b": 1}
+
+    plain = StageTimer()
+    with plain("a"):
+        time.sleep(0.02)
+    assert plain.sync is None and plain.counts["a"] == 1
+    # perf_counter is monotonic: a 20 ms sleep is at least 20 ms (and well under a second even on a loaded host).
+    assert 20.0 <= plain.means_ms()["a"] < 1000.0
+
+
+@pytest.fixture(scope="module")
+def frames():
+    seq = open_sequence(BUNDLED_SAMPLE, max_frames=4)
+    return [seq[i] for i in range(len(seq))]
+
+
+@pytest.mark.parametrize("profile", [False, True])
+def test_pipeline_syncs_the_device_only_under_profile(frames, monkeypatch, profile):
+    """Every stage of the pipeline and of the backend waits for the device twice with runtime.profile, never
+    without it; the call goes through pow3rmap.device.synchronize (the module that names CUDA)."""
+    calls = []
+    monkeypatch.setattr(pow3rmap.pipeline, "synchronize", lambda device: calls.append(device))
+    cfg = load_config(overrides=["model.name=sensor", f"runtime.profile={str(profile).lower()}"])
+    pipeline = Pipeline(cfg, CPU)
+    pipeline.run(frames)
+    stages = sum(pipeline.timer.counts.values()) + sum(pipeline.backend.timer.counts.values())
+    assert pipeline.timer.counts["track"] >= 3 and pipeline.backend.timer.counts["describe"] >= 1
+    assert len(calls) == (2 * stages if profile else 0)
+    assert all(d == CPU for d in calls)
