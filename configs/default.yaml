@@ -11,6 +11,7 @@ model:
   checkpoint: null
   priors: cond
   precision: auto
+  weights_dtype: auto
 icp:
   iterations:
   - 10

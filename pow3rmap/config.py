@@ -79,8 +79,30 @@ class ModelConfig:
         default="cond",
     )
     precision: Literal["auto", "fp32", "bf16", "fp16"] = _doc(
-        "Network precision (heads always fp32); auto = bf16 on CUDA, fp32 on CPU.", default="auto"
+        "Network precision: the dtype the encoder and decoders compute in, under autocast (heads always fp32); "
+        "auto = bf16 on CUDA, on the CPU fp32 (or the weights' dtype when model.weights_dtype is reduced).",
+        default="auto",
     )
+    weights_dtype: Literal["auto", "float32", "bfloat16", "float16"] = _doc(
+        "Dtype the network's weights are stored in, cast once at load; the heads (downstream_head1/2) keep float32 "
+        "weights, as upstream runs them in fp32 with autocast off. auto = the compute dtype on CUDA (bfloat16 under "
+        "the default precision: 1.04 GiB of weights instead of 2.07, and no fp32 -> bf16 cast of every weight on "
+        "every pass, which autocast would otherwise redo each time), float32 on the CPU (the outputs stay those of "
+        "the fp32 weights there; bf16 weights pay off only on CPUs with bf16 matrix units, so opt in after "
+        "python -m pow3rmap.tools.bench_network). Reduced weights need a reduced precision of the same dtype.",
+        default="auto",
+    )
+    def __post_init__(self) -> None:
+        reduced = {"bfloat16": "bf16", "float16": "fp16"}.get(self.weights_dtype)
+        if reduced is None:
+            return
+        if self.precision == "fp32":
+            raise ConfigError(f"model.weights_dtype {self.weights_dtype} cannot compute in model.precision fp32 "
+                              f"(the weights have lost those bits): use precision {reduced} or auto, or "
+                              "weights_dtype float32")
+        if self.precision not in ("auto", reduced):
+            raise ConfigError(f"model.weights_dtype {self.weights_dtype} with model.precision {self.precision} "
+                              f"would round every weight twice: use precision {reduced} or auto")
 
 
 @dataclass(frozen=True)

@@ -102,8 +102,10 @@ class Pow3R(nn.Module):
         return model.eval()
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu") -> "Pow3R":
-        """Load an official checkpoint strictly, in eval mode, on ``device``.
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu",
+                        weights_dtype: torch.dtype = torch.float32) -> "Pow3R":
+        """Load an official checkpoint strictly, in eval mode, on ``device``, its weights stored in
+        ``weights_dtype`` (`cast_weights`: the heads stay float32).
 
         The configuration comes from the file: its ``definition`` (parsed with `ast`, never
         evaluated) cross-checked against the state_dict's keys and shapes.
@@ -116,7 +118,28 @@ class Pow3R(nn.Module):
         with torch.device("meta"):  # no random init and no second copy of 2.2 GB
             model = cls(cfg)
         load_strict(model, weights, source=path)
-        return model.to(device).eval()
+        # Cast before the move: a bf16 model sends half the bytes and never holds fp32 weights on the device.
+        return model.cast_weights(weights_dtype).to(device).eval()
+
+    # Submodules whose weights stay float32 whatever `cast_weights` is given: upstream runs the heads in fp32
+    # with autocast off (the confidence is exp of their output), and they are 0.4 % of the weights.
+    FP32_MODULES = ("downstream_head1", "downstream_head2")
+
+    @torch.no_grad()
+    def cast_weights(self, dtype: torch.dtype) -> "Pow3R":
+        """Store every parameter in ``dtype`` except those of `FP32_MODULES`, which stay float32; returns self.
+
+        With reduced weights the encoder and decoders compute in ``dtype`` (`encode` feeds its inputs in the
+        weights' dtype), under autocast or not; the heads promote their input to float32. Casting back up does
+        not restore the bits a cast down dropped.
+        """
+        if not dtype.is_floating_point:
+            raise ValueError(f"weights must be floating point, got {dtype}")
+        for name, param in self.named_parameters():
+            target = torch.float32 if name.split(".", 1)[0] in self.FP32_MODULES else dtype
+            if param.dtype != target:
+                param.data = param.data.to(target)
+        return self
 
     @torch.no_grad()
     def reset_parameters(self) -> None:

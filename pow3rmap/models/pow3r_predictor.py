@@ -4,8 +4,10 @@ For a pass F(I^f, I^k, Ω) the images are normalised to [-1, 1] and the priors �
 frames' own sensor depth and K (`make_priors`): ``model.priors`` selects ``cond`` (depth + rays, the
 paper's setting), ``intrinsics`` (rays only) or ``none`` — the paper's ablation rows L1–L3. Encoder
 tokens depend only on their frame, so each frame is encoded once: the keyframe's tokens serve every
-frame tracked against it, and a frame that becomes a keyframe keeps those of its own pass. The decoders run under autocast in reduced precision where configured; the
-heads always run in float32 (their exp overflows in fp16).
+frame tracked against it, and a frame that becomes a keyframe keeps those of its own pass. The encoder
+and decoders run under autocast in reduced precision where configured (``model.precision``), with their
+weights stored in that precision on CUDA (``model.weights_dtype``); the heads always run in float32 with
+float32 weights (their exp overflows in fp16).
 
 The checkpoint is the user's own download (`Pow3R_ViTLarge_BaseDecoder_512_linear.pth`, from the Pow3R
 authors) under its own licence; pow3rmap ships no weights.
@@ -46,6 +48,25 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
 
 
+_WEIGHTS_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def network_dtypes(cfg: ModelConfig, device: torch.device) -> tuple[torch.dtype | None, torch.dtype]:
+    """(autocast dtype or None for none, weights dtype) of the network on ``device`` for ``cfg``.
+
+    ``weights_dtype: auto`` follows the compute dtype on CUDA (bf16 weights under bf16 autocast) and stays
+    float32 on the CPU, whatever ``precision`` says there. Explicitly reduced weights make ``precision: auto``
+    compute in their dtype on either device (`ModelConfig` refuses fp32 or a different reduced precision).
+    """
+    weights = _WEIGHTS_DTYPES.get(cfg.weights_dtype)  # None: auto
+    if weights is not None and weights != torch.float32 and cfg.precision == "auto":
+        return weights, weights
+    compute = autocast_dtype(cfg.precision, device)
+    if weights is None:
+        weights = compute if compute is not None and is_cuda(device) else torch.float32
+    return compute, weights
+
+
 class Pow3rPredictor:
     """Pow3R two-view passes for the pipeline (``two_view`` True)."""
 
@@ -54,10 +75,12 @@ class Pow3rPredictor:
     needs_ground_truth = False
 
     def __init__(self, model: Pow3R, cfg: ModelConfig, device: torch.device):
-        self.model = model.to(device).eval()
+        """Takes ``model`` over: its weights are cast to the configured dtype (in place) and it is moved to
+        ``device``."""
+        self.dtype, self.weights_dtype = network_dtypes(cfg, device)
+        self.model = model.cast_weights(self.weights_dtype).to(device).eval()
         self.cfg = cfg
         self.device = device
-        self.dtype = autocast_dtype(cfg.precision, device)
         self._tokens: OrderedDict[int, torch.Tensor] = OrderedDict()
 
     @classmethod
@@ -65,7 +88,8 @@ class Pow3rPredictor:
         """Load the checkpoint named by ``cfg.checkpoint``; a missing one is a one-line error."""
         if not cfg.checkpoint:
             raise ConfigError(checkpoint_missing_message())
-        return cls(Pow3R.from_checkpoint(cfg.checkpoint, device=device), cfg, device)
+        weights = network_dtypes(cfg, device)[1]  # cast at load: the device never holds the fp32 weights
+        return cls(Pow3R.from_checkpoint(cfg.checkpoint, device=device, weights_dtype=weights), cfg, device)
 
     # -- the predictor protocol -----------------------------------------------------------------
 

@@ -104,3 +104,17 @@ def test_profile_defaults_off():
     assert load_config(overrides=["runtime.profile=true"]).runtime.profile is True
     with pytest.raises(ConfigError, match="runtime.profile"):
         load_config(overrides=["runtime.profile=sometimes"])
+
+
+def test_reduced_weights_need_a_matching_precision():
+    assert load_config().model.weights_dtype == "auto"
+    cfg = load_config(overrides=["model.weights_dtype=bfloat16"])
+    assert (cfg.model.weights_dtype, cfg.model.precision) == ("bfloat16", "auto")
+    assert load_config(overrides=["model.weights_dtype=float16", "model.precision=fp16"]).model.weights_dtype == "float16"
+    assert load_config(overrides=["model.weights_dtype=float32", "model.precision=bf16"]).model.precision == "bf16"
+    with pytest.raises(ConfigError, match="cannot compute in model.precision fp32"):
+        load_config(overrides=["model.weights_dtype=bfloat16", "model.precision=fp32"])
+    with pytest.raises(ConfigError, match="would round every weight twice: use precision bf16 or auto"):
+        load_config(overrides=["model.weights_dtype=bfloat16", "model.precision=fp16"])
+    with pytest.raises(ConfigError, match="model.weights_dtype must be one of auto, float32, bfloat16, float16"):
+        load_config(overrides=["model.weights_dtype=bf16"])

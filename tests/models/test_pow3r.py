@@ -316,6 +316,58 @@ def test_bf16_autocast_keeps_heads_in_fp32():
             assert rel < 0.1, f"{key}: bf16 relative error {rel:.3g}"
 
 
+# bf16 weights against the fp32 upstream reference. bf16 keeps an 8-bit significand: each rounding is a relative
+# error of at most u = 2^-8 = 3.9e-3. On the way to a head the tiny models round about 4 times per block (the
+# residual stream after each add, the inputs of the matmuls) in 4 encoder and 4 decoder blocks; 32 independent
+# roundings add up like a random walk, sqrt(32)·u = 2.2e-2 relative. Hence: each pointmap within 2e-2 of its norm
+# (RMS over the map) and its worst element within 3e-2 of the map's largest value; measured 1.2e-2 and 1.7e-2.
+# The confidence is 1 + exp(x): its relative error is at most |Δx|, and with |x| <= 4 here 2e-2 relative of x
+# is 8e-2 of the confidence (measured 4.1e-2). fp32 weights and autocast stay at 1e-5 (the tests above).
+BF16_POINTS_RMS, BF16_POINTS_MAX, BF16_CONF = 2e-2, 3e-2, 8e-2
+
+
+@needs_fixtures
+@pytest.mark.parametrize("name", MODELS)
+def test_bf16_weights_match_upstream_at_bf16_tolerance(inputs, references, name):
+    """The CUDA default (weights cast to bf16 at load, bf16 autocast, fp32 heads) on the CPU, every case."""
+    model = Pow3R.from_checkpoint(FIXTURES / f"{name}.pth", weights_dtype=torch.bfloat16)
+    ref = references[name]
+    for case in CASES:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            pred1, pred2 = model(*case_views(inputs, case))
+        for group, key in OUTPUTS:
+            out = (pred1 if group == "pred1" else pred2)[key]
+            assert out.dtype == torch.float32, f"{case}/{key}: heads must return fp32"
+            out, r = out.double().numpy(), ref[f"{case}/{group}/{key}"].astype(np.float64)
+            what = f"{name}/{case}/{group}/{key}"
+            if key.startswith("conf"):
+                rel = (np.abs(out - r) / r).max()
+                assert rel <= BF16_CONF, f"{what}: confidence relative error {rel:.3g} > {BF16_CONF}"
+            else:
+                rms = np.linalg.norm(out - r) / np.linalg.norm(r)
+                worst = np.abs(out - r).max() / np.abs(r).max()
+                assert rms <= BF16_POINTS_RMS, f"{what}: relative RMS error {rms:.3g} > {BF16_POINTS_RMS}"
+                assert worst <= BF16_POINTS_MAX, f"{what}: worst element {worst:.3g} of max|ref| > {BF16_POINTS_MAX}"
+
+
+@needs_fixtures
+def test_cast_weights_keeps_the_heads_fp32_and_halves_the_rest():
+    fp32 = Pow3R.from_checkpoint(FIXTURES / "tiny_inject0_cls.pth")
+    low = Pow3R.from_checkpoint(FIXTURES / "tiny_inject0_cls.pth", weights_dtype=torch.bfloat16)
+    for name, param in low.named_parameters():
+        head = name.startswith(("downstream_head1.", "downstream_head2."))
+        assert param.dtype == (torch.float32 if head else torch.bfloat16), name
+        if head:  # never cast down and back: bit-identical to the file
+            assert torch.equal(param, dict(fp32.named_parameters())[name]), name
+    assert low.cls_token1.dtype == torch.bfloat16  # a direct parameter of the model, not of a child module
+    head_bytes = sum(p.numel() * 4 for n, p in fp32.named_parameters() if n.startswith("downstream_head"))
+    total = sum(p.numel() * p.element_size() for p in fp32.parameters())
+    assert sum(p.numel() * p.element_size() for p in low.parameters()) == (total - head_bytes) // 2 + head_bytes
+    assert low.cast_weights(torch.float32).enc_blocks[0].attn.qkv.weight.dtype == torch.float32
+    with pytest.raises(ValueError, match="floating point"):
+        low.cast_weights(torch.int8)
+
+
 def test_rope_tables_are_cached_per_resolution():
     model = Pow3R.from_definition(TINY_DEF)
     a = model.rope.tables(4, 6, 16, torch.device("cpu"), torch.float32)

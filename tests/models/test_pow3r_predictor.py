@@ -1,0 +1,69 @@
+"""The Pow3R predictor's network settings: weights dtype and compute dtype per device, weights cast at load."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pow3rmap.config import ModelConfig
+from pow3rmap.frames import Frame
+from pow3rmap.models.pow3r import Pow3R
+from pow3rmap.models.pow3r_predictor import Pow3rPredictor, network_dtypes
+
+CPU, CUDA = torch.device("cpu"), torch.device("cuda")  # a device object needs no GPU: only its type is read
+BF16, FP16, FP32 = torch.bfloat16, torch.float16, torch.float32
+
+# One encoder and one decoder block of width 32, with the release mode (CLS tokens, injection in block 0): the
+# smallest network with every kind of block.
+ONE_BLOCK_DEF = (
+    "Pow3R(mode='inject[0]_cls', patch_embed_cls='ManyAR_PatchEmbed', img_size=(512, 512), "
+    "head_type='linear_pts3d+conf;linear_pts3d+conf+pts3d2+conf2', pos_embed='RoPE100', enc_embed_dim=32, "
+    "enc_depth=1, enc_num_heads=2, dec_embed_dim=32, dec_depth=1, dec_num_heads=2)"
+)
+
+
+def _frames(n=2, h=64, w=96, seed=0):
+    """Smooth random RGB-D frames with a 640×480-like K scaled to w (values only need to be plausible)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    K = np.array([[0.8 * w, 0, (w - 1) / 2], [0, 0.8 * w, (h - 1) / 2], [0, 0, 1]])
+    frames = []
+    for i in range(n):
+        rgb = np.stack([np.sin(6 * xx + i + c) * np.cos(5 * yy - c) for c in range(3)], -1) * 100 + 128
+        rgb = (rgb + rng.normal(0, 10, rgb.shape)).clip(0, 255).astype(np.uint8)
+        depth = (1.5 + 0.5 * np.sin(3 * xx + i) + yy).astype(np.float32)
+        depth[rng.random((h, w)) < 0.2] = 0
+        frames.append(Frame(index=i, timestamp=float(i), rgb=rgb, depth=depth, K=K))
+    return frames
+
+
+@pytest.mark.parametrize(
+    "precision, weights, device, expected",
+    [
+        ("auto", "auto", CUDA, (BF16, BF16)),  # the CUDA default: bf16 weights under bf16 autocast
+        ("auto", "auto", CPU, (None, FP32)),  # the CPU default: fp32 as before (byte-identical runs)
+        ("bf16", "auto", CPU, (BF16, FP32)),  # CPU autocast opt-in keeps fp32 weights, as before
+        ("fp32", "auto", CUDA, (None, FP32)),
+        ("fp16", "auto", CUDA, (FP16, FP16)),
+        ("auto", "bfloat16", CPU, (BF16, BF16)),  # reduced weights make auto compute in their dtype
+        ("auto", "float16", CUDA, (FP16, FP16)),
+        ("bf16", "bfloat16", CPU, (BF16, BF16)),
+        ("auto", "float32", CUDA, (BF16, FP32)),  # fp32 weights under bf16 autocast (the former CUDA setting)
+    ],
+)
+def test_network_dtypes(precision, weights, device, expected):
+    assert network_dtypes(ModelConfig(precision=precision, weights_dtype=weights), device) == expected
+
+
+def test_predictor_casts_the_weights_it_is_given():
+    torch.manual_seed(0)
+    model = Pow3R.from_definition(ONE_BLOCK_DEF)
+    predictor = Pow3rPredictor(model, ModelConfig(name="pow3r", weights_dtype="bfloat16"), CPU)
+    assert (predictor.dtype, predictor.weights_dtype) == (BF16, BF16)
+    assert predictor.model.enc_blocks[0].mlp.fc1.weight.dtype == BF16
+    assert predictor.model.downstream_head2.proj.weight.dtype == FP32
+    f0, f1 = _frames()
+    pred = predictor.predict_pair(f1, f0)
+    assert pred.X_ii.dtype == FP32 and pred.X_ii.shape == (64, 96, 3) and torch.isfinite(pred.X_ji).all()
+    assert (pred.C_jj > 1).all()
