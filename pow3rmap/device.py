@@ -6,6 +6,7 @@ Everything else receives a `torch.device` and allocates on it, so the same code 
 from __future__ import annotations
 
 import os
+import threading
 from contextlib import contextmanager
 
 import torch
@@ -43,6 +44,41 @@ def synchronize(device: torch.device) -> None:
     finished when it returns, so there is nothing to wait for. `StageTimer` calls it under ``runtime.profile``."""
     if is_cuda(device):
         torch.cuda.synchronize(device)
+
+
+_tf32_lock = threading.Lock()
+_tf32_holders = 0
+_tf32_before = False
+
+
+@contextmanager
+def tf32_matmuls(device: torch.device):
+    """Within the block, float32 matmuls on a CUDA ``device`` may run on TF32 tensor cores (inputs rounded to
+    a 10-bit mantissa, float32 accumulation); on the CPU it changes nothing.
+
+    Used around the network's fp32 heads only. The switch (``torch.backends.cuda.matmul.allow_tf32``) is
+    process-wide, so it is scoped instead of set when the device is chosen: the tracker's and the backend's
+    float32 Gram products on the device must keep their full mantissa. Nested and concurrent holders are
+    counted under a lock, and the last one out restores the setting found by the first. While a holder is
+    inside, a float32 matmul launched by another thread (a `backend.mode: thread` solve) also may use TF32.
+    cuDNN convolutions are left alone: PyTorch already allows TF32 there by default.
+    """
+    global _tf32_holders, _tf32_before
+    if not is_cuda(device):
+        yield
+        return
+    with _tf32_lock:
+        if _tf32_holders == 0:
+            _tf32_before = torch.backends.cuda.matmul.allow_tf32
+            torch.backends.cuda.matmul.allow_tf32 = True
+        _tf32_holders += 1
+    try:
+        yield
+    finally:
+        with _tf32_lock:
+            _tf32_holders -= 1
+            if _tf32_holders == 0:
+                torch.backends.cuda.matmul.allow_tf32 = _tf32_before
 
 
 def open3d_device(device: torch.device):

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..device import tf32_matmuls
 from .rope import RoPE2D
 
 LN_EPS = 1e-6
@@ -257,7 +258,8 @@ class LinearHead(nn.Module):
     """Per-token Linear D -> C·p², pixel-shuffled to a dense (B, H, W, C) map, computed in fp32.
 
     Autocast is switched off and the input and weights are promoted to fp32: the confidence uses
-    exp, which overflows in fp16.
+    exp, which overflows in fp16. On CUDA the GEMM may run on TF32 tensor cores (`tf32_matmuls`): its
+    inputs rounded to a 10-bit mantissa, float32 accumulation and range.
     """
 
     def __init__(self, dim: int, channels: int, patch_size: int):
@@ -270,7 +272,7 @@ class LinearHead(nn.Module):
         """tokens (B, N, D), grid (h, w) -> (B, h·p, w·p, C) float32."""
         h, w = grid
         p, C = self.patch_size, self.channels
-        with torch.autocast(device_type=tokens.device.type, enabled=False):
+        with torch.autocast(device_type=tokens.device.type, enabled=False), tf32_matmuls(tokens.device):
             y = F.linear(tokens.float(), self.proj.weight.float(), self.proj.bias.float())  # (B, N, C·p²)
         # Feature c·p² + i·p + j of token (r, q) is channel c of pixel (r·p + i, q·p + j).
         y = y.view(-1, h, w, C, p, p).permute(0, 1, 4, 2, 5, 3)  # (B, h, i, w, j, C)

@@ -1,4 +1,5 @@
-"""The Pow3R predictor's network settings: weights dtype and compute dtype per device, weights cast at load."""
+"""The Pow3R predictor's network settings: weights dtype and compute dtype per device, weights cast at load,
+and TF32 scoped to the heads."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import pytest
 import torch
 
 from pow3rmap.config import ModelConfig
+from pow3rmap.device import tf32_matmuls
 from pow3rmap.frames import Frame
 from pow3rmap.models.pow3r import Pow3R
 from pow3rmap.models.pow3r_predictor import Pow3rPredictor, network_dtypes
@@ -67,3 +69,30 @@ def test_predictor_casts_the_weights_it_is_given():
     pred = predictor.predict_pair(f1, f0)
     assert pred.X_ii.dtype == FP32 and pred.X_ii.shape == (64, 96, 3) and torch.isfinite(pred.X_ji).all()
     assert (pred.C_jj > 1).all()
+
+
+def test_tf32_is_scoped_to_its_block_and_nests():
+    """The process-wide cuBLAS switch is on only inside the block (CUDA devices), restored by the last holder."""
+    matmul = torch.backends.cuda.matmul
+    before = matmul.allow_tf32
+    try:
+        matmul.allow_tf32 = False
+        with tf32_matmuls(CPU):
+            assert matmul.allow_tf32 is False  # the CPU has no TF32: nothing changes
+        with tf32_matmuls(CUDA):
+            assert matmul.allow_tf32 is True
+            with tf32_matmuls(CUDA):
+                assert matmul.allow_tf32 is True
+            assert matmul.allow_tf32 is True  # the outer block still holds it
+        assert matmul.allow_tf32 is False
+        matmul.allow_tf32 = True  # a user's own global choice is what comes back
+        with tf32_matmuls(CUDA):
+            pass
+        assert matmul.allow_tf32 is True
+        matmul.allow_tf32 = False
+        with pytest.raises(RuntimeError, match="inside"):
+            with tf32_matmuls(CUDA):
+                raise RuntimeError("inside")
+        assert matmul.allow_tf32 is False  # restored on an error too
+    finally:
+        matmul.allow_tf32 = before
