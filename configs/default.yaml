@@ -12,6 +12,7 @@ model:
   priors: cond
   precision: auto
   weights_dtype: auto
+  compile: false
 icp:
   iterations:
   - 10

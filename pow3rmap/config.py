@@ -92,6 +92,13 @@ class ModelConfig:
         "python -m pow3rmap.tools.bench_network). Reduced weights need a reduced precision of the same dtype.",
         default="auto",
     )
+    compile: bool = _doc(
+        "torch.compile the encoder and the decoders (inductor, static shapes): the first pass at each image size "
+        "compiles (tens of seconds on a GPU, minutes on a CPU), later ones run fused kernels. Needs a C++ compiler "
+        "on the CPU and Triton on CUDA.",
+        default=False,
+    )
+
     def __post_init__(self) -> None:
         reduced = {"bfloat16": "bf16", "float16": "fp16"}.get(self.weights_dtype)
         if reduced is None:

@@ -141,6 +141,27 @@ class Pow3R(nn.Module):
                 param.data = param.data.to(target)
         return self
 
+    def compile_network(self, **options) -> "Pow3R":
+        """`torch.compile` the encoder and the decoders of this instance (the tensor work of `encode` and
+        `decode`, which `forward` and the SLAM predictor call); returns self. The heads stay eager: fp32, one
+        GEMM each.
+
+        Shapes are static (``dynamic=False``): each image size and batch compiles once, into kernels
+        specialised for it (a SLAM run feeds one size). ``options`` go to `torch.compile` (``mode``,
+        ``backend``, …). The first call of each compiles, which needs a C++ compiler on the CPU and Triton
+        on CUDA. Calling it again changes nothing.
+        """
+        if "_encoder" not in self.__dict__:  # compiled wrappers live on the instance, shadowing the methods
+            options = {"dynamic": False, **options}
+            self._encoder = torch.compile(self._encoder, **options)
+            self._decoders = torch.compile(self._decoders, **options)
+        return self
+
+    @property
+    def compiled(self) -> bool:
+        """Whether `compile_network` was applied to this instance."""
+        return "_encoder" in self.__dict__
+
     @torch.no_grad()
     def reset_parameters(self) -> None:
         """Fresh weights: Xavier-uniform matrices (the patch kernel as a matrix), zero biases,
@@ -181,21 +202,31 @@ class Pow3R(nn.Module):
 
         Depends on nothing but that view, so a SLAM keyframe can be encoded once and reused.
         """
-        dtype = self.patch_embed.proj.weight.dtype
         h, w = img.shape[-2] // self.config.patch_size, img.shape[-1] // self.config.patch_size
-        x = self.patch_embed(img.to(dtype))
-        rays_tok = None if rays is None else self.patch_embed_rays(rays.to(dtype))
-        depth_tok = None if depth is None else self.patch_embed_depth(depth.to(dtype))
-        rope = self._rope(h, w, self.config.enc_embed_dim // self.config.enc_num_heads, x.device)
-        for block in self.enc_blocks:
-            x = block(x, rope, rays_tok, depth_tok)
-        return self.enc_norm(x)
+        rope = self._rope(h, w, self.config.enc_embed_dim // self.config.enc_num_heads, img.device)
+        return self._encoder(img, rays, depth, rope)
 
     def decode(self, feat1, feat2, grid: tuple[int, int], pose1=None, pose2=None):
         """Both decoders: encoder tokens (B, N, E) ×2 [+ poses (B, 4, 4)] -> final tokens (B, N, D) ×2.
 
         The outputs are after ``dec_norm``, with the CLS tokens removed (what the heads receive).
         """
+        rope = self._rope(*grid, self.config.dec_embed_dim // self.config.dec_num_heads, feat1.device)
+        return self._decoders(feat1, feat2, rope, pose1, pose2)
+
+    # The tensor work of `encode` and `decode`, which `compile_network` compiles. The RoPE tables are looked up
+    # (and cached) outside: a compiled function that fills a Python cache is recompiled once the cache changes.
+
+    def _encoder(self, img, rays, depth, rope) -> torch.Tensor:
+        dtype = self.patch_embed.proj.weight.dtype
+        x = self.patch_embed(img.to(dtype))
+        rays_tok = None if rays is None else self.patch_embed_rays(rays.to(dtype))
+        depth_tok = None if depth is None else self.patch_embed_depth(depth.to(dtype))
+        for block in self.enc_blocks:
+            x = block(x, rope, rays_tok, depth_tok)
+        return self.enc_norm(x)
+
+    def _decoders(self, feat1, feat2, rope, pose1, pose2):
         cfg = self.config
         f1, f2 = self.decoder_embed(feat1), self.decoder_embed(feat2)
         p1, p2 = self._pose_token(pose1), self._pose_token(pose2)
@@ -203,7 +234,6 @@ class Pow3R(nn.Module):
             B = f1.shape[0]
             f1 = torch.cat([self.cls_token1.to(f1.dtype).expand(B, 1, -1), f1], dim=1)
             f2 = torch.cat([self.cls_token2.to(f2.dtype).expand(B, 1, -1), f2], dim=1)
-        rope = self._rope(*grid, cfg.dec_embed_dim // cfg.dec_num_heads, f1.device)
         for block1, block2 in zip(self.dec_blocks, self.dec_blocks2):
             # Both streams advance from the previous outputs of both (parallel update).
             f1, f2 = block1(f1, f2, rope, rope, cfg.cls_token, p1), block2(f2, f1, rope, rope, cfg.cls_token, p2)

@@ -7,7 +7,7 @@ tokens depend only on their frame, so each frame is encoded once: the keyframe's
 frame tracked against it, and a frame that becomes a keyframe keeps those of its own pass. The encoder
 and decoders run under autocast in reduced precision where configured (``model.precision``), with their
 weights stored in that precision on CUDA (``model.weights_dtype``); the heads always run in float32 with
-float32 weights (their exp overflows in fp16).
+float32 weights (their exp overflows in fp16). ``model.compile`` compiles the encoder and decoders.
 
 The checkpoint is the user's own download (`Pow3R_ViTLarge_BaseDecoder_512_linear.pth`, from the Pow3R
 authors) under its own licence; pow3rmap ships no weights.
@@ -75,10 +75,12 @@ class Pow3rPredictor:
     needs_ground_truth = False
 
     def __init__(self, model: Pow3R, cfg: ModelConfig, device: torch.device):
-        """Takes ``model`` over: its weights are cast to the configured dtype (in place) and it is moved to
-        ``device``."""
+        """Takes ``model`` over: its weights are cast to the configured dtype (in place), it is moved to
+        ``device`` and, with ``cfg.compile``, its encoder and decoders are compiled."""
         self.dtype, self.weights_dtype = network_dtypes(cfg, device)
         self.model = model.cast_weights(self.weights_dtype).to(device).eval()
+        if cfg.compile:
+            self.model.compile_network()
         self.cfg = cfg
         self.device = device
         self._tokens: OrderedDict[int, torch.Tensor] = OrderedDict()

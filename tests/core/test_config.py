@@ -118,3 +118,10 @@ def test_reduced_weights_need_a_matching_precision():
         load_config(overrides=["model.weights_dtype=bfloat16", "model.precision=fp16"])
     with pytest.raises(ConfigError, match="model.weights_dtype must be one of auto, float32, bfloat16, float16"):
         load_config(overrides=["model.weights_dtype=bf16"])
+
+
+def test_compile_defaults_off():
+    assert load_config().model.compile is False
+    assert load_config(overrides=["model.compile=true"]).model.compile is True
+    with pytest.raises(ConfigError, match="model.compile"):
+        load_config(overrides=["model.compile=maybe"])

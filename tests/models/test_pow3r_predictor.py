@@ -1,5 +1,5 @@
 """The Pow3R predictor's network settings: weights dtype and compute dtype per device, weights cast at load,
-and TF32 scoped to the heads."""
+TF32 scoped to the heads, and torch.compile of the encoder and decoders (same outputs as eager)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ CPU, CUDA = torch.device("cpu"), torch.device("cuda")  # a device object needs n
 BF16, FP16, FP32 = torch.bfloat16, torch.float16, torch.float32
 
 # One encoder and one decoder block of width 32, with the release mode (CLS tokens, injection in block 0): the
-# smallest network with every kind of block.
+# smallest network with every kind of block, so that inductor compiles it in seconds rather than minutes.
 ONE_BLOCK_DEF = (
     "Pow3R(mode='inject[0]_cls', patch_embed_cls='ManyAR_PatchEmbed', img_size=(512, 512), "
     "head_type='linear_pts3d+conf;linear_pts3d+conf+pts3d2+conf2', pos_embed='RoPE100', enc_embed_dim=32, "
@@ -96,3 +96,31 @@ def test_tf32_is_scoped_to_its_block_and_nests():
         assert matmul.allow_tf32 is False  # restored on an error too
     finally:
         matmul.allow_tf32 = before
+
+
+@pytest.mark.slow
+def test_compiled_predictor_matches_eager():
+    """model.compile: inductor's fused CPU kernels give the eager outputs to float32 rounding.
+
+    Slow-ish: compiles two graphs with the C++ compiler (about 20 s on a quiet 2-core machine, over a minute on a
+    loaded one; seconds when torch's compile cache is warm). The tolerance is the one the reference fixture gives
+    for fused kernels (rtol 1e-4, atol 1e-5 in pointmap units); measured 5e-7.
+    """
+    from torch._dynamo.utils import counters
+
+    torch.manual_seed(0)
+    model = Pow3R.from_definition(ONE_BLOCK_DEF)
+    twin = Pow3R(model.config)
+    twin.load_state_dict(model.state_dict())
+    eager = Pow3rPredictor(model, ModelConfig(name="pow3r"), CPU)
+    compiled = Pow3rPredictor(twin.eval(), ModelConfig(name="pow3r", compile=True), CPU)
+    assert compiled.model.compiled and not eager.model.compiled
+    torch._dynamo.reset()
+    counters.clear()
+    f0, f1, f2 = _frames(3)
+    for frame, keyframe in ((f1, f0), (f2, f0)):  # the second pass reuses the compiled graphs (no recompile)
+        want, got = eager.predict_pair(frame, keyframe), compiled.predict_pair(frame, keyframe)
+        for key in ("X_ii", "C_ii", "X_ji", "C_ji", "X_jj", "C_jj"):
+            torch.testing.assert_close(getattr(got, key), getattr(want, key), rtol=1e-4, atol=1e-5)
+    assert counters["stats"]["unique_graphs"] == 2, dict(counters["stats"])  # encoder and decoders, once each
+    assert not counters["graph_break"], dict(counters["graph_break"])  # one graph each: nothing runs eagerly
