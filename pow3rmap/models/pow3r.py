@@ -212,6 +212,10 @@ class Pow3R(nn.Module):
         The outputs are after ``dec_norm``, with the CLS tokens removed (what the heads receive).
         """
         rope = self._rope(*grid, self.config.dec_embed_dim // self.config.dec_num_heads, feat1.device)
+        if feat2 is feat1 and self.compiled:
+            # The single-view pass F(I, I) gives one tensor twice; compiled code specialises on such aliasing
+            # and would compile a second graph for the distinct tokens of every other pass.
+            feat2 = feat2.clone()
         return self._decoders(feat1, feat2, rope, pose1, pose2)
 
     # The tensor work of `encode` and `decode`, which `compile_network` compiles. The RoPE tables are looked up

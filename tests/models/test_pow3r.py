@@ -11,7 +11,7 @@ import torch
 
 from pow3rmap.errors import Pow3rmapError
 from pow3rmap.models.pow3r import CheckpointError, NetworkInputError, Pow3R, make_priors
-from pow3rmap.testing import SHARED_FIXTURES
+from pow3rmap.testing import DEVICES, SHARED_FIXTURES
 
 FIXTURES = SHARED_FIXTURES / "pow3r_reference"
 needs_fixtures = pytest.mark.skipif(
@@ -327,18 +327,21 @@ BF16_POINTS_RMS, BF16_POINTS_MAX, BF16_CONF = 2e-2, 3e-2, 8e-2
 
 
 @needs_fixtures
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", MODELS)
-def test_bf16_weights_match_upstream_at_bf16_tolerance(inputs, references, name):
-    """The CUDA default (weights cast to bf16 at load, bf16 autocast, fp32 heads) on the CPU, every case."""
-    model = Pow3R.from_checkpoint(FIXTURES / f"{name}.pth", weights_dtype=torch.bfloat16)
+def test_bf16_weights_match_upstream_at_bf16_tolerance(inputs, references, name, device):
+    """The CUDA default (weights cast to bf16 at load, bf16 autocast, fp32 heads), every case; on the CPU too."""
+    model = Pow3R.from_checkpoint(FIXTURES / f"{name}.pth", device=device, weights_dtype=torch.bfloat16)
     ref = references[name]
     for case in CASES:
-        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-            pred1, pred2 = model(*case_views(inputs, case))
+        views = [{k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in view.items()}
+                 for view in case_views(inputs, case)]
+        with torch.no_grad(), torch.autocast(torch.device(device).type, dtype=torch.bfloat16):
+            pred1, pred2 = model(*views)
         for group, key in OUTPUTS:
             out = (pred1 if group == "pred1" else pred2)[key]
             assert out.dtype == torch.float32, f"{case}/{key}: heads must return fp32"
-            out, r = out.double().numpy(), ref[f"{case}/{group}/{key}"].astype(np.float64)
+            out, r = out.double().cpu().numpy(), ref[f"{case}/{group}/{key}"].astype(np.float64)
             what = f"{name}/{case}/{group}/{key}"
             if key.startswith("conf"):
                 rel = (np.abs(out - r) / r).max()

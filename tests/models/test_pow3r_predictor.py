@@ -12,6 +12,8 @@ from pow3rmap.device import tf32_matmuls
 from pow3rmap.frames import Frame
 from pow3rmap.models.pow3r import Pow3R
 from pow3rmap.models.pow3r_predictor import Pow3rPredictor, network_dtypes
+from pow3rmap.testing import CUDA as needs_cuda
+from pow3rmap.testing import DEVICES
 
 CPU, CUDA = torch.device("cpu"), torch.device("cuda")  # a device object needs no GPU: only its type is read
 BF16, FP16, FP32 = torch.bfloat16, torch.float16, torch.float32
@@ -71,6 +73,20 @@ def test_predictor_casts_the_weights_it_is_given():
     assert (pred.C_jj > 1).all()
 
 
+@needs_cuda
+def test_cuda_default_runs_bf16_weights_and_leaves_tf32_as_found():
+    torch.manual_seed(0)
+    matmul = torch.backends.cuda.matmul
+    before = matmul.allow_tf32
+    predictor = Pow3rPredictor(Pow3R.from_definition(ONE_BLOCK_DEF), ModelConfig(name="pow3r"), CUDA)
+    assert (predictor.dtype, predictor.weights_dtype) == (BF16, BF16)
+    assert predictor.model.downstream_head1.proj.weight.dtype == FP32
+    f0, f1 = _frames()
+    pred = predictor.predict_pair(f1, f0)
+    assert pred.X_ii.dtype == FP32 and pred.X_ii.device.type == "cuda" and torch.isfinite(pred.X_jj).all()
+    assert matmul.allow_tf32 == before  # on only around the heads' GEMM
+
+
 def test_tf32_is_scoped_to_its_block_and_nests():
     """The process-wide cuBLAS switch is on only inside the block (CUDA devices), restored by the last holder."""
     matmul = torch.backends.cuda.matmul
@@ -99,26 +115,31 @@ def test_tf32_is_scoped_to_its_block_and_nests():
 
 
 @pytest.mark.slow
-def test_compiled_predictor_matches_eager():
-    """model.compile: inductor's fused CPU kernels give the eager outputs to float32 rounding.
+@pytest.mark.parametrize("device", DEVICES)
+def test_compiled_predictor_matches_eager(device):
+    """model.compile: inductor's fused kernels give the eager outputs to float32 rounding.
 
-    Slow-ish: compiles two graphs with the C++ compiler (about 20 s on a quiet 2-core machine, over a minute on a
-    loaded one; seconds when torch's compile cache is warm). The tolerance is the one the reference fixture gives
-    for fused kernels (rtol 1e-4, atol 1e-5 in pointmap units); measured 5e-7.
+    Slow-ish: on the CPU it compiles two graphs with the C++ compiler (about 20 s on a quiet 2-core machine, over
+    a minute on a loaded one; seconds when torch's compile cache is warm). Both run fp32 (on CUDA too, where the
+    default would be bf16), so that the tolerance is the one the reference fixture gives for fused kernels
+    (rtol 1e-4, atol 1e-5 in pointmap units); measured 5e-7 on the CPU.
     """
     from torch._dynamo.utils import counters
 
+    device = torch.device(device)
     torch.manual_seed(0)
     model = Pow3R.from_definition(ONE_BLOCK_DEF)
     twin = Pow3R(model.config)
     twin.load_state_dict(model.state_dict())
-    eager = Pow3rPredictor(model, ModelConfig(name="pow3r"), CPU)
-    compiled = Pow3rPredictor(twin.eval(), ModelConfig(name="pow3r", compile=True), CPU)
+    fp32 = {"name": "pow3r", "precision": "fp32", "weights_dtype": "float32"}
+    eager = Pow3rPredictor(model, ModelConfig(**fp32), device)
+    compiled = Pow3rPredictor(twin.eval(), ModelConfig(**fp32, compile=True), device)
     assert compiled.model.compiled and not eager.model.compiled
     torch._dynamo.reset()
     counters.clear()
     f0, f1, f2 = _frames(3)
-    for frame, keyframe in ((f1, f0), (f2, f0)):  # the second pass reuses the compiled graphs (no recompile)
+    # A keyframe's single-view pass F(I, I) (its tokens twice), then passes against it: all reuse the same graphs.
+    for frame, keyframe in ((f0, f0), (f1, f0), (f2, f0)):
         want, got = eager.predict_pair(frame, keyframe), compiled.predict_pair(frame, keyframe)
         for key in ("X_ii", "C_ii", "X_ji", "C_ji", "X_jj", "C_jj"):
             torch.testing.assert_close(getattr(got, key), getattr(want, key), rtol=1e-4, atol=1e-5)
