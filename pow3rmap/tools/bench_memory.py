@@ -5,8 +5,8 @@ Runs the pipeline on a sequence (``--model oracle`` by default: exact passes, th
 state; ``sensor`` for the sensor front end), then accounts the bytes of every tensor the run still holds, by
 owner and device: keyframe pointmaps, map-only keyframe pointmaps, backend edges (both directions'
 correspondences), and keyframe source frames (host). Shared tensors are counted once. The release
-network's weights are counted from its definition on the meta device (float32 parameters; the decoders run
-under autocast, so weights stay float32). On CUDA the peak allocation of the run (activations included) is
+network's weights are counted from its definition on the meta device, in the dtype a run on that device stores
+them in (``model.weights_dtype``: bfloat16 on CUDA by default, heads float32; float32 on the CPU). On CUDA the peak allocation of the run (activations included) is
 printed too; on a CPU activations are not measured.
 
 From the per-keyframe averages (keyframe, its share of edges and of map-only keyframes) it prints the number
@@ -81,13 +81,18 @@ def account(pipeline: Pipeline) -> Ledger:
     return ledger
 
 
-def network_weight_bytes() -> tuple[int, int]:
+def network_weight_bytes(cfg=None, device: torch.device | None = None) -> tuple[int, int, torch.dtype]:
+    """Parameters, bytes and dtype of the release network's weights as a run with ``cfg`` (a ModelConfig; the
+    defaults when None) stores them on ``device`` (the CPU when None)."""
+    from pow3rmap.config import ModelConfig
     from pow3rmap.models.pow3r import Pow3R
     from pow3rmap.models.pow3r_config import RELEASE_DEFINITION
+    from pow3rmap.models.pow3r_predictor import network_dtypes
 
-    model = Pow3R.from_definition(RELEASE_DEFINITION, device="meta")
+    dtype = network_dtypes(cfg or ModelConfig(), device or torch.device("cpu"))[1]
+    model = Pow3R.from_definition(RELEASE_DEFINITION, device="meta").cast_weights(dtype)
     n = sum(p.numel() for p in model.parameters())
-    return n, sum(p.numel() * p.element_size() for p in model.parameters())
+    return n, sum(p.numel() * p.element_size() for p in model.parameters()), dtype
 
 
 def main() -> int:
@@ -119,11 +124,12 @@ def main() -> int:
         print(f"{owner:<22} {dev:<7} {b / 2**20:9.1f} {b / 2**20 / kfs:17.2f}")
     dev = device.type
     per_kf = ledger.total(device=dev) / kfs
-    n_params, weights = network_weight_bytes()
+    n_params, weights, weights_dtype = network_weight_bytes(cfg.model, device)
     print(f"on {dev}: {per_kf / 2**20:.2f} MiB per keyframe (its pointmap, {mos / kfs:.2f} map-only pointmaps, "
           f"{edges / kfs:.2f} edges; correspondences per edge direction: "
           f"{ledger.total('edges') / max(2 * edges, 1) / 10:.0f})")
-    print(f"release network: {n_params / 1e6:.0f} M parameters, {weights / GIB:.2f} GiB of float32 weights")
+    print(f"release network: {n_params / 1e6:.0f} M parameters, {weights / GIB:.2f} GiB of weights on {dev} "
+          f"({str(weights_dtype).removeprefix('torch.')}, heads float32; model.weights_dtype)")
     fit = int((BUDGET - weights) // per_kf)
     print(f"keyframes that fit in 8 GiB beside the weights (activations aside): {fit}; "
           f"a fixed {FIXED_BUFFER_KF}-keyframe buffer takes {FIXED_BUFFER_KF * FIXED_BUFFER_BYTES_PER_KF / 1e9:.1f} GB "

@@ -29,3 +29,13 @@ def test_keyframe_pointmaps_cost_what_their_shapes_say():
     # X float32 (12 B), C float32 (4 B), rgb uint8 (3 B) per pixel: 3.56 MiB at 512x384.
     assert ledger.total("keyframe pointmaps") == len(pipeline.map.keyframes) * h * w * 19
     assert ledger.total("keyframe frames", "host") == len(pipeline.map.keyframes) * h * w * (3 + 4)
+
+
+def test_network_weights_are_counted_in_the_dtype_a_run_stores_them_in():
+    from pow3rmap.tools.bench_memory import network_weight_bytes
+
+    n, fp32, dtype = network_weight_bytes()  # the CPU: float32
+    _, bf16, dtype_cuda = network_weight_bytes(None, torch.device("cuda"))  # CUDA default: bf16, heads float32
+    heads = (768 + 1) * (4 + 8) * 16 * 16  # two linear heads, 768 -> (4 and 8 channels) × 16² pixels, with biases
+    assert (dtype, dtype_cuda) == (torch.float32, torch.bfloat16) and n == 555_733_504
+    assert fp32 == 4 * n and bf16 == 2 * (n - heads) + 4 * heads  # 2.07 GiB -> 1.04 GiB
