@@ -11,6 +11,8 @@ model:
   checkpoint: null
   priors: cond
   precision: auto
+  weights_dtype: auto
+  compile: false
 icp:
   iterations:
   - 10
@@ -145,6 +147,7 @@ runtime:
   device: auto
   threads: null
   deterministic: true
+  profile: false
 source:
   prefetch: 4
   realtime: false

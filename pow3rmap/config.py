@@ -79,8 +79,37 @@ class ModelConfig:
         default="cond",
     )
     precision: Literal["auto", "fp32", "bf16", "fp16"] = _doc(
-        "Network precision (heads always fp32); auto = bf16 on CUDA, fp32 on CPU.", default="auto"
+        "Network precision: the dtype the encoder and decoders compute in, under autocast (heads always fp32); "
+        "auto = bf16 on CUDA, on the CPU fp32 (or the weights' dtype when model.weights_dtype is reduced).",
+        default="auto",
     )
+    weights_dtype: Literal["auto", "float32", "bfloat16", "float16"] = _doc(
+        "Dtype the network's weights are stored in, cast once at load; the heads (downstream_head1/2) keep float32 "
+        "weights, as upstream runs them in fp32 with autocast off. auto = the compute dtype on CUDA (bfloat16 under "
+        "the default precision: 1.04 GiB of weights instead of 2.07, and no fp32 -> bf16 cast of every weight on "
+        "every pass, which autocast would otherwise redo each time), float32 on the CPU (the outputs stay those of "
+        "the fp32 weights there; bf16 weights pay off only on CPUs with bf16 matrix units, so opt in after "
+        "python -m pow3rmap.tools.bench_network). Reduced weights need a reduced precision of the same dtype.",
+        default="auto",
+    )
+    compile: bool = _doc(
+        "torch.compile the encoder and the decoders (inductor, static shapes): the first pass at each image size "
+        "compiles (tens of seconds on a GPU, minutes on a CPU), later ones run fused kernels. Needs a C++ compiler "
+        "on the CPU and Triton on CUDA.",
+        default=False,
+    )
+
+    def __post_init__(self) -> None:
+        reduced = {"bfloat16": "bf16", "float16": "fp16"}.get(self.weights_dtype)
+        if reduced is None:
+            return
+        if self.precision == "fp32":
+            raise ConfigError(f"model.weights_dtype {self.weights_dtype} cannot compute in model.precision fp32 "
+                              f"(the weights have lost those bits): use precision {reduced} or auto, or "
+                              "weights_dtype float32")
+        if self.precision not in ("auto", reduced):
+            raise ConfigError(f"model.weights_dtype {self.weights_dtype} with model.precision {self.precision} "
+                              f"would round every weight twice: use precision {reduced} or auto")
 
 
 @dataclass(frozen=True)
@@ -568,6 +597,13 @@ class RuntimeConfig:
         "thread, whose sums have one order. Costs the sensor front end's ICP 36 -> 59 ms per frame on a 2-core CPU; "
         "false = Open3D's threads (runs differ by ~1e-7 m). CUDA kernels stay non-deterministic either way.",
         default=True,
+    )
+    profile: bool = _doc(
+        "Synchronise the device at every stage boundary (`run --profile`), so that stage_ms in summary.json is each "
+        "stage's own work on CUDA, where kernels run asynchronously (without it a stage's GPU time lands in the next "
+        "stage that waits for its results: the network's in scale). Costs the overlap of host and device; on the CPU "
+        "stage times are exact either way and nothing changes.",
+        default=False,
     )
 
 
