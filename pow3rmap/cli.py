@@ -23,7 +23,7 @@ log = logging.getLogger("pow3rmap")
 
 MODELS = ("pow3r", "sensor", "oracle")
 # Folder formats (`pow3rmap.io.datasets.FORMATS`), then sources (`registered_sources`): recordings and cameras.
-FORMATS = ("tum", "7scenes", "3dmatch", "replica", "eth3d", "icl", "folder", "rosbag")
+FORMATS = ("tum", "7scenes", "3dmatch", "replica", "eth3d", "icl", "folder", "realsense", "rosbag")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ rows empty), changing 1-2 % of them.
 
 from __future__ import annotations
 
+import hashlib
 import subprocess
 import sys
 import threading
@@ -33,9 +34,6 @@ from pow3rmap.runner import default_run_name
 from pow3rmap.testing import REPO, SHARED_DATA
 
 TUM = SHARED_DATA / "tum_fr1_rpy_first30"
-# The source is not registered (pow3rmap/io/datasets/__init__.py): these tests return with it.
-pytestmark = pytest.mark.skip(reason="the realsense source is not registered yet: librealsense's pipeline playback "
-                                     "drops framesets nondeterministically (README 'Not yet available')")
 
 FRAMES = 15  # half of the shared sequence keeps each run to a few seconds
 
@@ -190,9 +188,9 @@ def test_a_legacy_ros1_bag_plays(tmp_path):
         frames = [read.frame for read in stream.reads()]
     finally:
         stream.close()
-    # librealsense's pipeline loses a ROS 1 bag's first frameset (2.56 and 2.59 alike; its sensor API does not):
-    # the others come whole, in order, with their stamps (index / 30 s in a folder).
-    assert [round(frame.timestamp * 30) for frame in frames] == [1, 2, 3]
+    # All four (librealsense's pipeline lost the first, 2.56 and 2.59 alike), whole, in order, with their stamps
+    # (index / 30 s in a folder).
+    assert [round(frame.timestamp * 30) for frame in frames] == [0, 1, 2, 3]
     for frame in frames:
         expected = folder[round(frame.timestamp * 30)]
         np.testing.assert_array_equal(frame.rgb, expected.rgb)
@@ -207,12 +205,133 @@ def test_a_legacy_ros1_bag_plays(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------
+# Every frame, every time: the sensors, the pairing, the alignment
+
+
+def _plays(path: Path, times: int, **options) -> list[list[tuple]]:
+    """(position, stamp, name, digest of the images) of every frame read, per play of ``path``; the last play's
+    reader is slower than the player, which must then wait for it."""
+    plays = []
+    for play in range(times):
+        stream = open_input(path, **options)
+        try:
+            frames = []
+            for read in stream.reads():
+                frame = read.frame
+                digest = hashlib.sha1(frame.rgb.tobytes() + frame.depth.tobytes()).hexdigest()
+                frames.append((read.position, frame.timestamp, frame.name, digest))
+                if play == times - 1:
+                    time.sleep(0.1)  # the stream's queue fills up: librealsense's player waits
+            assert stream.unpaired == 0
+        finally:
+            stream.close()
+        plays.append(frames)
+    return plays
+
+
+@requires_rs
+@requires_tum
+def test_a_recording_plays_every_frame_every_time(recording):
+    # librealsense's pipeline gave 14 of these 15 frames in 2 of 7 plays.
+    plays = _plays(recording, 5)
+    expected = open_sequence(TUM, max_frames=FRAMES).stamps
+    assert [len(frames) for frames in plays] == [FRAMES] * 5
+    assert all(frames == plays[0] for frames in plays)  # same stamps, same images
+    np.testing.assert_allclose([stamp for _, stamp, _, _ in plays[0]], expected, rtol=0, atol=1e-6)
+    assert [name for _, _, name, _ in plays[0]] == [f"frame {k}" for k in range(FRAMES)]
+
+
+@requires_rs
+def test_a_legacy_bag_plays_every_frame_every_time():
+    plays = _plays(LEGACY_BAG, 5, long_side=64)  # the pipeline gave 3 of its 4 frames, or 1
+    assert [len(frames) for frames in plays] == [4] * 5 and all(frames == plays[0] for frames in plays)
+    assert [round(stamp * 30) for _, stamp, _, _ in plays[0]] == [0, 1, 2, 3]
+
+
+@requires_rs
+def test_streams_are_paired_by_time_stamp(tmp_path):
+    # A camera's depth and colour frames are not stamped alike: pairs are the frames less than half a frame
+    # period (16.7 ms at 30 fps) apart. Colour here comes 10 ms after depth, with a lone colour frame first
+    # (20 ms before the first depth) and a lone depth frame last.
+    t0 = 1.7e12  # ms, host time
+    period = 1000.0 / 30
+    depth = [(t0 + k * period, np.full((48, 64), 1000 + 100 * k, np.uint16)) for k in range(4)]
+    colour = [(t0 - 20.0, np.zeros((48, 64, 3), np.uint8))]
+    colour += [(t0 + k * period + 10.0, np.full((48, 64, 3), 10 * (k + 1), np.uint8)) for k in range(3)]
+    path = tmp_path / "offset.db3"
+    _write_software_recording(path, [("depth", (64, 48), 50.0, depth), ("colour", (64, 48), 50.0, colour)])
+    stream = open_input(path, long_side=64)
+    try:
+        frames = [read.frame for read in stream.reads()]
+    finally:
+        stream.close()
+    assert stream.unpaired == 2  # the first colour frame and the last depth frame
+    assert len(frames) == 3
+    for k, frame in enumerate(frames):
+        assert frame.timestamp == pytest.approx((t0 + k * period + 10.0) / 1000.0, abs=1e-6)  # the colour frame's
+        assert np.all(frame.rgb == 10 * (k + 1))
+        assert np.median(frame.depth) == pytest.approx(1.0 + 0.1 * k, abs=1e-6)  # depth k with colour k
+
+
+@requires_rs
+def test_depth_of_another_size_is_aligned_to_colour_by_librealsense(tmp_path):
+    # Depth 128x96 (fx 100) and colour 64x48 (fx 50) from one place: colour pixel u sees depth columns 2u and
+    # 2u+1. The depth rises 2 mm per depth column, so the aligned depth at u is 1000 + 4u or 1002 + 4u mm.
+    u = np.arange(128)[None, :].repeat(96, 0)
+    depth = [(1.7e12 + k * 1000 / 30, (1000 + 2 * u).astype(np.uint16)) for k in range(2)]
+    colour = [(stamp, np.zeros((48, 64, 3), np.uint8)) for stamp, _ in depth]
+    path = tmp_path / "sizes.db3"
+    _write_software_recording(path, [("depth", (128, 96), 100.0, depth), ("colour", (64, 48), 50.0, colour)])
+    stream = open_input(path, long_side=64)
+    try:
+        assert stream.raw_shape == stream.out_shape == (48, 64)  # the colour camera's
+        assert (stream.calibration.fx, stream.calibration.cx) == (50.0, 31.5)
+        frames = [read.frame for read in stream.reads()]
+    finally:
+        stream.close()
+    assert len(frames) == 2
+    columns = np.arange(64)[None, :]
+    for frame in frames:
+        millimetres = frame.depth * 1000.0
+        assert np.all(np.isclose(millimetres, 1000 + 4 * columns, atol=1e-3)
+                      | np.isclose(millimetres, 1002 + 4 * columns, atol=1e-3))
+
+
+@requires_rs
+@requires_tum
+def test_a_camera_that_outpaces_the_reader_loses_its_oldest_pairs(recording):
+    # A camera cannot wait for the reader: with a full queue its oldest pair goes, and the newest frames are
+    # read. A player in real time (the recording's 30 fps) stands for the camera, opened as one (live).
+    from pow3rmap.io.datasets.realsense import RealSenseStream, import_pyrealsense2, video_streams
+    from pow3rmap.io.datasets.sources import SourceOptions
+
+    rs = import_pyrealsense2()
+    context = rs.context()
+    device = context.load_device(str(recording))  # real time: librealsense's default for a player
+    stream = RealSenseStream(rs, context, device, video_streams(device), "camera", live=True,
+                             options=SourceOptions(), frames=0)
+    numbers = []
+    try:
+        for read in stream.reads():  # a camera does not end: read up to the recording's last frame
+            numbers.append(int(read.frame.name.split()[-1]))
+            if numbers[-1] == FRAMES - 1:
+                break
+            time.sleep(0.25)  # 7.5 frame periods per frame read
+    finally:
+        stream.close()
+    assert numbers == sorted(set(numbers)) and numbers[-1] == FRAMES - 1
+    assert stream.dropped >= 3  # 15 frames in 0.5 s, at most 4 in the queue and 1 read per 0.25 s
+    assert len(numbers) + stream.dropped + stream.unpaired <= FRAMES
+
+
+# ------------------------------------------------------------------------------------------------
 # Stopping
 
 
 @requires_rs
 @requires_tum
 def test_close_wakes_a_read_that_waits_for_frames(recording):
+    # A paused player stands for a camera that sends nothing: the reader waits for the next pair.
     stream = open_input(recording)
     got, failures = [], []
 
@@ -220,8 +339,6 @@ def test_close_wakes_a_read_that_waits_for_frames(recording):
         try:
             for read in stream.reads():
                 got.append(read.position)
-                if len(got) == 2:
-                    stream.device.as_playback().pause()  # no frameset comes any more: the next read waits
         except BaseException as exc:  # noqa: BLE001 - reported by the test below
             failures.append(exc)
 
@@ -231,8 +348,10 @@ def test_close_wakes_a_read_that_waits_for_frames(recording):
         deadline = time.monotonic() + 10
         while len(got) < 2 and time.monotonic() < deadline:
             time.sleep(0.01)
-        # A frameset already decoded when playback paused may still arrive (a race inside librealsense):
-        # wait until no more come, so that the reader is inside the pipeline's wait.
+        # Paused from here, not from the reader: librealsense's pause waits for the frames in flight, which wait
+        # for room in the stream's queue, which the reader makes. Those (a few) still arrive: wait until no more
+        # come, so that the reader waits for a pair that will not come.
+        stream.device.as_playback().pause()
         seen = -1
         while seen != len(got) and time.monotonic() < deadline:
             seen = len(got)
@@ -244,7 +363,6 @@ def test_close_wakes_a_read_that_waits_for_frames(recording):
         assert time.monotonic() - t0 < 1.0 and not reader.is_alive()
         assert failures == [] and got == list(range(len(got)))
     finally:
-        # Never leave a thread inside librealsense at interpreter exit: it aborts the process.
         stream.close()  # again: nothing to do when the test got this far
         reader.join(timeout=5)
 
@@ -265,33 +383,59 @@ def test_a_recording_ends_by_itself(recording):
 # Bad input: one line, exit 2, nothing written
 
 
-def _write_depth_only(path: Path) -> None:
-    """A two-frame 64x48 recording with a depth stream and no colour stream."""
+def _write_software_recording(path: Path, streams) -> None:
+    """A recording written by librealsense's recorder from a software device, one sensor per stream.
+
+    ``streams``: per stream (kind "depth" or "colour", (width, height), fx, [(stamp_ms, image), ...]): a pinhole
+    camera with fy = fx and the principal point at the image centre, all at one place (identity extrinsics), depth
+    in millimetres (depth_units 0.001). The frames are sent in the order of their stamps."""
     import pyrealsense2 as rs
 
     device = rs.software_device()
-    sensor = device.add_sensor("Stereo Module")
-    intrinsics = rs.intrinsics()
-    intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy = 64, 48, 50.0, 50.0
-    intrinsics.ppx, intrinsics.ppy, intrinsics.model = 32.0, 24.0, rs.distortion.none
-    stream = rs.video_stream()
-    stream.type, stream.index, stream.uid, stream.width, stream.height = rs.stream.depth, 0, 0, 64, 48
-    stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, 2, rs.format.z16, intrinsics
-    profile = sensor.add_video_stream(stream).as_video_stream_profile()
-    sensor.add_read_only_option(rs.option.depth_units, 0.001)
+    sensors, frames = [], []
+    for uid, (kind, (width, height), fx, images) in enumerate(streams):
+        depth = kind == "depth"
+        sensor = device.add_sensor("Stereo Module" if depth else "RGB Camera")
+        intrinsics = rs.intrinsics()
+        intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy = width, height, fx, fx
+        intrinsics.ppx, intrinsics.ppy, intrinsics.model = (width - 1) / 2, (height - 1) / 2, rs.distortion.none
+        stream = rs.video_stream()
+        stream.type, stream.index, stream.uid = (rs.stream.depth if depth else rs.stream.color), 0, uid
+        stream.width, stream.height, stream.fps, stream.intrinsics = width, height, 30, intrinsics
+        stream.bpp, stream.fmt = (2, rs.format.z16) if depth else (3, rs.format.rgb8)
+        profile = sensor.add_video_stream(stream).as_video_stream_profile()
+        if depth:
+            sensor.add_read_only_option(rs.option.depth_units, 0.001)
+        sensors.append((sensor, profile))
+        frames += [(stamp, uid, number, image) for number, (stamp, image) in enumerate(images)]
+    identity = rs.extrinsics()
+    identity.rotation, identity.translation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0]
+    for _, other in sensors[1:]:
+        sensors[0][1].register_extrinsics_to(other, identity)
     recorder = rs.recorder(str(path), device)
-    sensor.open(profile)
-    sensor.start(lambda frame: None)
-    for number in range(2):
+    for sensor, profile in sensors:
+        sensor.open(profile)
+        sensor.start(lambda frame: None)
+    for stamp, uid, number, image in sorted(frames, key=lambda f: (f[0], f[1])):
+        sensor, profile = sensors[uid]
         frame = rs.software_video_frame()
-        frame.pixels, frame.stride, frame.bpp = np.full((48, 64), 1000, np.uint16), 128, 2
-        frame.timestamp, frame.domain = 1000.0 * (1 + number / 30), rs.timestamp_domain.system_time
+        frame.pixels = np.ascontiguousarray(image)
+        frame.bpp = 2 if image.dtype == np.uint16 else 3
+        frame.stride = image.shape[1] * frame.bpp
+        frame.timestamp, frame.domain = stamp, rs.timestamp_domain.system_time
         frame.frame_number, frame.profile = number, profile
         sensor.on_video_frame(frame)
-    sensor.stop()
-    sensor.close()
+    for sensor, _ in sensors:
+        sensor.stop()
+        sensor.close()
     recorder.pause()
     del recorder
+
+
+def _write_depth_only(path: Path) -> None:
+    """A two-frame 64x48 recording with a depth stream and no colour stream."""
+    depth = [(1000.0 * (1 + number / 30), np.full((48, 64), 1000, np.uint16)) for number in range(2)]
+    _write_software_recording(path, [("depth", (64, 48), 50.0, depth)])
 
 
 def _assert_refused(result: subprocess.CompletedProcess, *words: str) -> None:

@@ -264,7 +264,7 @@ def test_png_compressed_colour_gives_the_raw_colour_frames(tmp_path):
 
 
 def test_claims_bags_but_not_realsense_recordings_or_folders(tmp_path):
-    # A RealSense recording is a ROS bag too: left to a RealSense source (not registered yet, so nobody's).
+    # A RealSense recording is a ROS bag too: the realsense source, registered first, takes it.
     ros1 = small_bag(tmp_path / "a.bag")
     ros2 = small_bag(tmp_path / "b", ros=2)
     realsense = small_bag(tmp_path / "rs.bag", colour_topics=("/device_0/sensor_1/Color_0/image/data",),
@@ -275,7 +275,7 @@ def test_claims_bags_but_not_realsense_recordings_or_folders(tmp_path):
                for p in (ros1, ros2, next(ros2.glob("*.db3")), tmp_path / "missing.bag", garbage, realsense,
                          tmp_path, TUM)}
     assert claimed == {ros1: "rosbag", ros2: "rosbag", next(ros2.glob("*.db3")): "rosbag",
-                       tmp_path / "missing.bag": "rosbag", garbage: "rosbag", realsense: None, tmp_path: None,
+                       tmp_path / "missing.bag": "rosbag", garbage: "rosbag", realsense: "realsense", tmp_path: None,
                        TUM: None}
 
 

@@ -110,7 +110,7 @@ added there too.
 
 from __future__ import annotations
 
-from . import eth3d, folder, icl, replica, rosbag, seven_scenes, threedmatch, tum
+from . import eth3d, folder, icl, realsense, replica, rosbag, seven_scenes, threedmatch, tum
 from .calibration import resolve_calibration
 from .groundtruth import GroundTruth, GtLoader
 from .listing import NOMINAL_FPS, FrameFiles, Layout
@@ -126,11 +126,10 @@ for _builtin in (tum.FORMAT, seven_scenes.FORMAT, threedmatch.FORMAT, replica.FO
                  folder.FORMAT):
     register_format(_builtin)
 del _builtin
-# Sources that are not folders (`sources`), in claiming order (rosbags is imported when a file is opened).
-# `realsense` is not registered yet: librealsense's pipeline playback drops framesets nondeterministically
-# (14 of 15 in 2 of 7 runs of the same recording), so a recording would not play every frame; registered first
-# once it reads through the sensor-level API, since RealSense recordings are ROS bags too (rosbag leaves
-# bags with /device_0/ topics to it).
+# Sources that are not folders (`sources`), in claiming order. RealSense first: its recordings are ROS bags,
+# and it claims a .db3/.bag only when the file holds a RealSense device's topics, leaving any other bag to the
+# generic ROS-bag source (pyrealsense2 and rosbags are imported when a file is opened).
+register_source(realsense.SOURCE)
 register_source(rosbag.SOURCE)
 
 #: Names of the built-in formats, in detection order (`format_names()` also lists formats registered later).
