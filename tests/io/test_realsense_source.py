@@ -432,10 +432,11 @@ def _write_software_recording(path: Path, streams) -> None:
     del recorder
 
 
-def _write_depth_only(path: Path) -> None:
-    """A two-frame 64x48 recording with a depth stream and no colour stream."""
+def _write_depth_only(path: Path, *, colour_stream: bool = False) -> None:
+    """A two-frame 64x48 recording with a depth stream and no colour stream (or one without any image)."""
     depth = [(1000.0 * (1 + number / 30), np.full((48, 64), 1000, np.uint16)) for number in range(2)]
-    _write_software_recording(path, [("depth", (64, 48), 50.0, depth)])
+    colour = [("colour", (64, 48), 50.0, [])] if colour_stream else []
+    _write_software_recording(path, [("depth", (64, 48), 50.0, depth), *colour])
 
 
 def _assert_refused(result: subprocess.CompletedProcess, *words: str) -> None:
@@ -452,6 +453,17 @@ def test_a_recording_without_colour_is_refused(tmp_path):
     assert claiming_source(path).name == "realsense"
     result = _pow3rmap("run", path, "--out", tmp_path / "out")
     _assert_refused(result, str(path), "no colour stream", "Depth 64x48 z16", "needs a depth and a colour stream")
+    assert not (tmp_path / "out").exists()
+
+
+@requires_rs
+def test_a_recording_without_colour_images_is_refused(tmp_path):
+    # The colour stream is declared, but not one colour frame was recorded: no depth image has a partner.
+    path = tmp_path / "no_colour_images.db3"
+    _write_depth_only(path, colour_stream=True)
+    assert realsense_files.image_counts(path) == (2, 0)
+    result = _pow3rmap("run", path, "--out", tmp_path / "out")
+    _assert_refused(result, str(path), "recording holds 2 depth and 0 colour images; pow3rmap needs both")
     assert not (tmp_path / "out").exists()
 
 

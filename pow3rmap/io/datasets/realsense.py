@@ -131,6 +131,11 @@ def _open_recording(path: Path, options: SourceOptions) -> "RealSenseStream":
     device.as_playback().set_real_time(False)
     streams = video_streams(device)
     counts = image_counts(path)
+    recorded = {profile.stream_type() for _, _, profile in streams}
+    if counts is not None and not min(counts) and {rs.stream.depth, rs.stream.color} <= recorded:
+        # (a stream that is not there at all is the stream's rule: `RealSenseStream._streams`)
+        raise DatasetError(f"recording holds {counts[0]} depth and {counts[1]} colour images; pow3rmap needs both",
+                           path=path)
     total = min(counts) if counts is not None else 0
     frames = -(-total // options.stride)  # ceil: positions 0, stride, 2 stride... below total
     if options.max_frames is not None:
