@@ -438,6 +438,8 @@ class RealSenseStream(ResampledFrames):
             if self._closed:
                 return
             self._closed = True
+            if not self.live:  # the player stops reading first: no frame is handed to a sensor that stops
+                self.device.as_playback().pause()
             for sensor in self._started:
                 try:
                     sensor.stop()
@@ -471,23 +473,24 @@ class _Aligner:
     a block that puts the two frames together hands the frameset to the alignment."""
 
     def __init__(self, rs):
-        self._colour = None
-        self._frameset = rs.processing_block(self._compose)
+        colour = self._colour = []  # the block's function holds this list, not the aligner: no cycle through C++
+
+        def compose(depth, source) -> None:
+            source.frame_ready(source.allocate_composite_frame([depth, colour[0]]))
+
+        self._frameset = rs.processing_block(compose)
         self._framesets = rs.frame_queue(1)
         self._frameset.start(self._framesets)
         self._align = rs.align(rs.stream.color)
 
-    def _compose(self, depth, source) -> None:
-        source.frame_ready(source.allocate_composite_frame([depth, self._colour]))
-
     def __call__(self, depth, colour):
         """The aligned frameset: the colour frame and the depth re-projected into the colour camera."""
-        self._colour = colour
+        self._colour.append(colour)
         try:
             self._frameset.invoke(depth)
             frameset = self._framesets.wait_for_frame().as_frameset()
         finally:
-            self._colour = None
+            self._colour.clear()
         return self._align.process(frameset)
 
 
