@@ -199,6 +199,13 @@ def prepared_source(kind: str, tmp_path: Path) -> tuple[list[str], int]:
 
         write_bag(tmp_path / "seq.bag", open_sequence(sample), ros=1)
         return [str(tmp_path / "seq.bag")], 0
+    if kind == "realsense":  # a recording written by librealsense's software device and recorder
+        pytest.importorskip("pyrealsense2", reason="the realsense extra (pyrealsense2) writes and plays the recording")
+        from pow3rmap.io.datasets import open_sequence
+        from pow3rmap.io.datasets.realsense_record import write_recording
+
+        write_recording(tmp_path / "seq.db3", open_sequence(sample))
+        return [str(tmp_path / "seq.db3")], 0
     if kind == "resume":  # a first session on the sample, then the bounced sample resumes its map
         from pow3rmap.testing import BUNDLED_SAMPLE
 
@@ -210,7 +217,7 @@ def prepared_source(kind: str, tmp_path: Path) -> tuple[list[str], int]:
 
 
 @needs_chromium
-@pytest.mark.parametrize("kind", ["folder", "rosbag", "resume"])
+@pytest.mark.parametrize("kind", ["folder", "rosbag", "realsense", "resume"])
 def test_the_page_shows_the_map_while_the_run_goes_on(kind, tmp_path, browser):
     from pow3rmap.viewer.live import LiveViewer
 
