@@ -1,4 +1,5 @@
-"""Shared test harness (as kornia.testing): device × dtype parametrisations and data locations.
+"""Shared test harness (as kornia.testing): device × dtype parametrisations, data locations and a counter of
+host reads (`count_host_reads`).
 
 Lives in the package so every test module, and downstream tests, import the same definitions. pytest is
 imported only when a parametrisation (``CUDA``, ``DEVICES``, ``DTYPES``) is first used, so importing this
@@ -7,7 +8,11 @@ module (for the data locations) does not need the test extra.
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import functools
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -36,3 +41,58 @@ BUNDLED_SAMPLE = Path(__file__).resolve().parent / "data" / "sample_icl_livingro
 SHARED = Path(os.environ.get("POW3RMAP_SHARED") or REPO.parent / "shared")
 SHARED_DATA = SHARED / "data"
 SHARED_FIXTURES = SHARED / "fixtures"
+
+
+# Tensor methods that bring a value to the host: on a GPU each one waits for the device (a sync).
+HOST_READ_METHODS = ("item", "tolist", "cpu", "numpy", "__bool__", "__float__", "__int__", "__index__", "nonzero")
+# torch functions that read the device inside: nonzero (its output size is data-dependent; nonzero_static is not
+# counted, it does not sync), and the linalg calls that raise on a failed factorisation, which must read its info flag
+# (their *_ex variants do not).
+HOST_READ_FUNCTIONS = ("nonzero", "inverse", "linalg.solve", "linalg.inv", "linalg.cholesky", "linalg.lu_factor",
+                       "linalg.eigh", "linalg.eigvalsh", "linalg.svd")
+
+
+@contextlib.contextmanager
+def count_host_reads() -> Iterator[collections.Counter]:
+    """Count the calls that would read a device value on the host, while the block runs; works on the CPU.
+
+    Yields a `collections.Counter` filled as the block runs, keyed by what was called: the Tensor method
+    names of ``HOST_READ_METHODS`` (``"item"``, ``"__bool__"`` for ``if t:``, ``"numpy"``, which
+    ``np.asarray(t)`` calls, ...) and ``"torch.<name>"`` for the functions of ``HOST_READ_FUNCTIONS``
+    (``"torch.linalg.solve"``, ...). ``counts.total()`` is the number of reads. On the CPU none of them
+    waits for anything, but each marks a place that syncs on a GPU, so a CPU test can hold code to a
+    budget of syncs. The methods are patched on ``torch.Tensor`` and the functions on their torch module
+    for the duration of the block, in every thread, and restored afterwards, however the block ends.
+
+    Not seen: reads inside torch's C++ code with no Python call (boolean-mask indexing ``x[mask]``,
+    ``torch.masked_select``, ``torch.unique``, one-argument ``torch.where``, ``repeat_interleave`` without
+    ``output_size``), ``.to("cpu")`` and ``copy_`` into host tensors, and functions bound by name before
+    the block (``from torch.linalg import solve``).
+    """
+    counts: collections.Counter = collections.Counter()
+    patched: list[tuple[object, str, object, bool]] = []
+
+    def patch(owner: object, attr: str, key: str) -> None:
+        original = getattr(owner, attr)
+
+        @functools.wraps(original)
+        def counted(*args, **kwargs):
+            counts[key] += 1
+            return original(*args, **kwargs)
+
+        patched.append((owner, attr, original, attr in vars(owner)))
+        setattr(owner, attr, counted)
+
+    try:
+        for name in HOST_READ_METHODS:
+            patch(torch.Tensor, name, name)
+        for dotted in HOST_READ_FUNCTIONS:
+            *path, attr = dotted.split(".")
+            patch(functools.reduce(getattr, path, torch), attr, f"torch.{dotted}")
+        yield counts
+    finally:
+        for owner, attr, original, own in reversed(patched):
+            if own:
+                setattr(owner, attr, original)
+            else:  # inherited (from torch._C.TensorBase): removing the wrapper uncovers it again
+                delattr(owner, attr)
