@@ -12,8 +12,11 @@ frames use this one, which implements the paper's rules exactly:
   source normal and the target normal is < ``normal_angle_deg``; residual n_tᵀ(T·p − q), Huber;
 - Gauss-Newton on SE(3) with LEFT updates T ← Exp(δ)·T, coarse to fine.
 
-The loop never reads a device value: the 6×6 systems are solved on the device (a singular one gives
-a non-finite step, caught at the end), costs are kept as device tensors; the verdict needs one read.
+The loop never reads a device value: each 6×6 system is solved on the device by ``torch.linalg.solve_ex``
+(the LU of ``torch.linalg.solve``, whose error check would wait for the device every iteration); a
+singular or non-finite step is replaced by no step and counted on the device. The pose, the finest
+level's costs, the inlier count and that count travel back together: one host read per call, after the
+last iteration. The iteration counts are fixed (no convergence test, which would need a read).
 """
 
 from __future__ import annotations
@@ -116,6 +119,8 @@ def icp_point_to_plane(source: VertexPyramid, target: VertexPyramid, T_init: np.
     device = source.vertices[0].device
     T = torch.as_tensor(np.asarray(T_init, dtype=np.float64), device=device)
     cos_max = math.cos(math.radians(normal_angle_deg))
+    damping = 1e-12 * torch.eye(6, dtype=torch.float64, device=device)
+    singular = torch.zeros((), dtype=torch.int64, device=device)  # steps refused, counted without a read
     finest_costs, finest_inliers = [], None
     for level, n_iter in zip(reversed(range(source.levels)), iterations):
         Vs, Ns = source.vertices[level], source.normals[level]
@@ -130,19 +135,30 @@ def icp_point_to_plane(source: VertexPyramid, target: VertexPyramid, T_init: np.
             J = torch.cat([n_t, torch.linalg.cross(torch.nan_to_num(p), n_t, dim=-1), r[:, None]], -1)  # [∂r/∂τ, ∂r/∂ω, r]
             G = ((J * w[:, None]).T @ J).double()  # one float32 Gram (BLAS), 7×7: [H, g; gᵀ, Σwr²]
             H, g = G[:6, :6], G[:6, 6]
-            delta = -torch.linalg.solve(H + 1e-12 * torch.eye(6, dtype=H.dtype, device=device), g)
+            step, info = torch.linalg.solve_ex(H + damping, g)  # no check, no sync: info is read at the end
+            good = (info == 0) & torch.isfinite(step).all()
+            singular += (~good).long()
+            delta = torch.where(good, -step, torch.zeros_like(step))  # a refused step leaves T where it was
             T = SE3.exp(delta).matrix() @ T
             if level == 0:
                 count = w_valid.sum()
                 finest_costs.append(torch.sqrt((r * r * w_valid).sum() / count.clamp_min(1)))
                 finest_inliers = count
-    T_np = T.cpu().numpy()  # the one read of the device
-    costs = torch.stack(finest_costs).tolist() if finest_costs else []
-    inlier_fraction = float(finest_inliers) / max(int(source.valid_counts[0]), 1) if finest_inliers is not None else 0.0
+    n_costs = len(finest_costs)
+    inliers = finest_inliers if finest_inliers is not None else torch.zeros((), device=device)
+    packed = torch.cat([T.reshape(16), torch.stack(finest_costs).double() if finest_costs else T.new_zeros(0),
+                        torch.stack([inliers.double(), source.valid_counts[0].double(), singular.double()])])
+    values = packed.tolist()  # the one read of the device
+    T_np = np.array(values[:16], dtype=np.float64).reshape(4, 4)
+    costs = values[16:16 + n_costs]
+    n_inliers, n_valid, n_singular = values[16 + n_costs:]
+    inlier_fraction = n_inliers / max(n_valid, 1) if finest_inliers is not None else 0.0
     rmse = costs[-1] if costs else math.nan
     reason = ""
-    if not np.all(np.isfinite(T_np)):
-        reason = "pose not finite (singular normal equations)"
+    if n_singular:
+        reason = f"singular normal equations in {int(n_singular)} of {sum(iterations[:source.levels])} steps"
+    elif not np.all(np.isfinite(T_np)):
+        reason = "pose not finite"
     elif len(costs) > 1 and costs[-1] > cost_floor and costs[-1] > costs[0] * (1.0 + max_cost_rise):
         reason = f"finest-level cost rose from {costs[0]:.4g} to {costs[-1]:.4g} m"
     elif inlier_fraction < min_inlier_fraction:

@@ -12,7 +12,7 @@ import torch
 from pow3rmap.backend.synthetic import intrinsics, room_depth
 from pow3rmap.geometry.camera import pixel_rays
 from pow3rmap.geometry.lie import SE3, Sim3
-from pow3rmap.testing import DEVICES
+from pow3rmap.testing import DEVICES, count_host_reads
 from pow3rmap.tracking.torch_icp import icp_point_to_plane, vertex_pyramid
 
 H, W = 96, 128
@@ -71,3 +71,50 @@ def test_the_normal_angle_gate_rejects_disagreeing_normals():
     strict = icp_point_to_plane(src, tgt, np.eye(4), **{**PAPER, "normal_angle_deg": 0.0})
     assert not strict.ok and "inliers" in strict.reason
     assert icp_point_to_plane(src, tgt, np.eye(4), **PAPER).inlier_fraction > 0.9
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_one_host_read_per_call_and_no_raising_solve(device):
+    # The budget of issue 19: the loop (13 Gauss-Newton steps here) reads nothing; the pose, costs and
+    # inlier count come back in one read at the end. torch.linalg.solve would read its info flag every
+    # step on a GPU (13 syncs), so the raising linalg calls must not appear at all.
+    zA, zB, K, _ = _pair([0.02, -0.01, 0.015, 0.01, -0.015, 0.02], device)
+    src, tgt = vertex_pyramid(zB, K, 3, 10.0), vertex_pyramid(zA, K, 3, 10.0)
+    with count_host_reads() as reads:
+        r = icp_point_to_plane(src, tgt, np.eye(4), **PAPER)
+    assert r.ok
+    assert reads.total() <= 1, dict(reads)
+    assert not [k for k in reads if k.startswith("torch.linalg")], dict(reads)
+
+
+def _refusing_solve_ex(refuse):
+    """torch.linalg.solve_ex as it answers a singular system (LAPACK info > 0, an infinite step) on the calls
+    numbered in ``refuse`` (0-based), the real one otherwise."""
+    real, calls = torch.linalg.solve_ex, []
+
+    def solve_ex(A, B, **kwargs):
+        calls.append(None)
+        if len(calls) - 1 in refuse:
+            return torch.full_like(B, math.inf), torch.ones((), dtype=torch.int32, device=A.device)
+        return real(A, B, **kwargs)
+
+    return solve_ex
+
+
+def test_singular_steps_are_refused_and_reported_not_raised(monkeypatch):
+    zA, zB, K, T_true = _pair([0.02, -0.01, 0.015, 0.01, -0.015, 0.02])
+    src, tgt = vertex_pyramid(zB, K, 3, 10.0), vertex_pyramid(zA, K, 3, 10.0)
+    T_init = np.eye(4)
+    T_init[:3, 3] = [0.01, 0.0, 0.0]
+    # Every step singular: no step is taken, so the pose is exactly the start, and the verdict says why.
+    monkeypatch.setattr(torch.linalg, "solve_ex", _refusing_solve_ex(range(13)))
+    r = icp_point_to_plane(src, tgt, T_init, **PAPER)
+    assert not r.ok and r.reason == "singular normal equations in 13 of 13 steps"
+    assert np.array_equal(r.T_target_source, T_init)
+    # One singular step (the 5th): the others still converge (within 1 mm and 0.05° of the truth, as
+    # above), the pose stays finite, and the frame is still refused, counted once.
+    monkeypatch.setattr(torch.linalg, "solve_ex", _refusing_solve_ex({4}))
+    r = icp_point_to_plane(src, tgt, T_init, **PAPER)
+    assert not r.ok and r.reason == "singular normal equations in 1 of 13 steps"
+    dt, dr = _errors(r.T_target_source, T_true)
+    assert dt < 1e-3 and dr < 0.05
