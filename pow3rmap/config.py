@@ -122,6 +122,9 @@ class IcpConfig:
             raise ConfigError(f"icp.model_keyframes must be >= 1, got {self.model_keyframes}")
         if self.huber <= 0 or self.gate <= 0 or self.depth_max <= 0:
             raise ConfigError("icp.huber, icp.gate and icp.depth_max must be > 0 (metres)")
+        if self.normal_filter < 0 or (self.normal_filter > 0 and self.normal_sigma <= 0):
+            raise ConfigError(f"icp.normal_filter must be >= 0 (pixels) and icp.normal_sigma > 0 (metres) when it is "
+                              f"on, got {self.normal_filter} and {self.normal_sigma}")
 
 
 @dataclass(frozen=True)

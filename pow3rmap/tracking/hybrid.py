@@ -24,7 +24,7 @@ from ..device import open3d_device
 from ..frames import Frame
 from ..mapping.keyframes import Keyframe
 from .icp import IcpResult, ProjectiveIcp
-from .torch_icp import icp_point_to_plane, vertex_pyramid
+from .torch_icp import bilateral_filter, icp_point_to_plane, vertex_pyramid
 
 
 class HybridIcp:
@@ -49,20 +49,37 @@ class HybridIcp:
             depth = torch.where((pm.C > 0) & torch.isfinite(z) & (z > 0), z, torch.zeros_like(z)).float()
             self._target = self._pyramid(depth, keyframe.K)
             self._target_of = pm
-        source = self._pyramid(torch.from_numpy(frame.depth), frame.K)
+        source = self._pyramid(frame.depth, frame.K)
         if self.icp is not None:
             return self.icp.align(source, self._target, T_init)
         c = self.cfg.icp
         return icp_point_to_plane(source, self._target, T_init, c.iterations, c.huber, c.gate,
                                   self.cfg.normal_angle_deg, c.max_cost_rise, c.cost_floor, c.min_inlier_fraction)
 
-    def _pyramid(self, depth: torch.Tensor, K: np.ndarray):
+    def _pyramid(self, depth: np.ndarray | torch.Tensor, K: np.ndarray):
+        """Pyramid of a depth map (H, W) metres: a frame's host array or a keyframe's tensor on the device."""
         if self.icp is not None:
-            return self.icp.pyramid(depth.cpu().numpy(), K)
+            return self.icp.pyramid(depth if isinstance(depth, np.ndarray) else depth.cpu().numpy(), K)
+        z = torch.as_tensor(depth).to(self.device)
         smooth = None
         if self.cfg.icp.normal_filter > 0:  # normals from bilateral-smoothed depth, as the sensor front end
-            d = depth.float().cpu().numpy()
-            smooth = torch.from_numpy(cv2.bilateralFilter(d, self.cfg.icp.normal_filter, self.cfg.icp.normal_sigma,
-                                                          self.cfg.icp.normal_filter / 2.0 + 0.5)).to(self.device)
-        return vertex_pyramid(depth.to(self.device), torch.as_tensor(K, device=self.device), len(self.cfg.icp.iterations),
+            smooth = smooth_depth(depth if z.device.type == "cpu" else z, self.cfg.icp.normal_filter,
+                                  self.cfg.icp.normal_sigma).to(self.device)
+        return vertex_pyramid(z, torch.as_tensor(K, device=self.device), len(self.cfg.icp.iterations),
                               self.cfg.icp.depth_max, normal_depth=smooth)
+
+
+def smooth_depth(depth: np.ndarray | torch.Tensor, diameter: int, sigma_depth: float) -> torch.Tensor:
+    """The normals' bilateral smoothing of a depth map (H, W) metres, on the device the depth is on.
+
+    ``sigma_space`` is diameter / 2 + 0.5 pixels. On the CPU (a host array or a CPU tensor) it is OpenCV's
+    ``cv2.bilateralFilter``, about 30× faster there than the same filter as torch ops; elsewhere it is
+    `torch_icp.bilateral_filter`, on the device, with no host copy. The two agree to micrometres
+    (tests/tracking/test_torch_icp.py), so a CPU run and a GPU run see the same normals.
+    """
+    sigma_space = diameter / 2.0 + 0.5
+    if isinstance(depth, torch.Tensor) and depth.device.type != "cpu":
+        return bilateral_filter(depth, diameter, sigma_depth, sigma_space)
+    host = depth if isinstance(depth, np.ndarray) else depth.numpy()  # a CPU tensor: shares its memory, no copy
+    return torch.from_numpy(cv2.bilateralFilter(np.ascontiguousarray(host, dtype=np.float32), diameter, sigma_depth,
+                                                sigma_space))

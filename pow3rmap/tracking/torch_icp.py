@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..geometry.camera import backproject_depth
 from ..geometry.lie import SE3
@@ -74,6 +75,39 @@ def vertex_pyramid(depth: Tensor, K: Tensor, levels: int, depth_max: float,
         Ks.append(K)
         counts.append((z > 0).sum())
     return VertexPyramid(vertices, normals, Ks, counts)
+
+
+def bilateral_filter(depth: Tensor, diameter: int, sigma_depth: float, sigma_space: float) -> Tensor:
+    """Edge-preserving smoothing of a depth map (H, W) metres on its own device -> (H, W) float32.
+
+    OpenCV's ``cv2.bilateralFilter`` for float images, written as torch ops: the window is the disc of
+    radius r = max(diameter // 2, 1) pixels; neighbour q of pixel p weighs
+    exp(−|q − p|² / 2σ_space²) · exp(−(z_q − z_p)² / 2σ_depth²) (σ_space in pixels, σ_depth in metres); the
+    image is mirrored at its border without repeating the edge pixel (OpenCV's BORDER_REFLECT_101); holes
+    (0) take part as depth 0, as in OpenCV, where their weight against a surface at z is exp(−z²/2σ_depth²),
+    nil at sensor depths. OpenCV tabulates the depth weight (4096 bins over the image's depth range,
+    interpolated linearly); this evaluates it, which differs by micrometres
+    (tests/tracking/test_torch_icp.py). Exponents are clamped at −80 (a weight of 2e-35 against the
+    centre's 1), which keeps float32 out of the subnormal range, slow on CPUs. All neighbours are stacked
+    as one (k, H, W) tensor so that a GPU runs a dozen kernels, whatever the window.
+    """
+    if depth.ndim != 2:
+        raise ValueError(f"bilateral_filter expects a depth map (H, W), got shape {tuple(depth.shape)}")
+    if sigma_depth <= 0 or sigma_space <= 0:
+        raise ValueError(f"bilateral_filter needs sigma_depth > 0 and sigma_space > 0, got {sigma_depth}, {sigma_space}")
+    r = max(int(diameter) // 2, 1)
+    H, W = depth.shape
+    if min(H, W) <= r:
+        raise ValueError(f"bilateral_filter: a {H}×{W} image is too small for a radius-{r} window")
+    z = depth.float()
+    padded = F.pad(z[None, None], (r, r, r, r), mode="reflect")[0, 0]  # reflect = OpenCV's BORDER_REFLECT_101
+    offsets = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1) if dy * dy + dx * dx <= r * r]
+    neighbours = torch.stack([padded[r + dy:r + dy + H, r + dx:r + dx + W] for dy, dx in offsets])  # (k, H, W)
+    log_space = torch.tensor([-0.5 * (dy * dy + dx * dx) / (sigma_space * sigma_space) for dy, dx in offsets],
+                             dtype=z.dtype, device=z.device)[:, None, None]
+    exponent = (neighbours - z).square_().mul_(-0.5 / (sigma_depth * sigma_depth)).add_(log_space)
+    weights = exponent.clamp_min_(-80.0).exp_()
+    return (weights * neighbours).sum(0) / weights.sum(0)  # the centre's weight is 1: never 0 / 0
 
 
 def _normals(V: Tensor, z: Tensor) -> Tensor:

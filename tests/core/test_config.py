@@ -47,6 +47,7 @@ def test_circular_base_is_an_error(tmp_path):
         ("data: {strid: 2}\n", "unknown key 'data.strid'; valid keys of 'data': format, calib, stride"),
         ("data: {stride: two}\n", "data.stride must be an integer"),
         ("data: {stride: 0}\n", "data.stride must be >= 1"),
+        ("hybrid: {icp: {normal_sigma: 0}}\n", "icp.normal_sigma > 0 (metres) when it is on, got 5 and 0"),
         ("model: {name: mast3r}\n", "model.name must be one of pow3r, sensor, oracle"),
         ("data: [1, 2]\n", "section 'data' must be a mapping"),
         ("data: {stride: [\n", "not valid YAML"),

@@ -16,6 +16,8 @@ from pow3rmap.io.trajectory import Trajectory, read_tum
 from pow3rmap.pipeline import Pipeline
 from pow3rmap.runner import rigid_part
 from pow3rmap.testing import SHARED_DATA
+from pow3rmap.tracking import hybrid as hybrid_module
+from pow3rmap.tracking.torch_icp import bilateral_filter
 
 TUM = SHARED_DATA / "tum_fr1_rpy_first30"
 needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason="../shared/data/tum_fr1_rpy_first30 is not present")
@@ -38,9 +40,17 @@ def _trajectory(pipeline, keyframes_only=False):
     return Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part(pipeline.poses()))
 
 
+@pytest.fixture(scope="module")
+def hybrid_run():
+    """The hybrid run of fr1/rpy with the defaults (torch kernel; OpenCV's bilateral filter on the CPU)."""
+    if not TUM.is_dir():
+        pytest.skip("../shared/data/tum_fr1_rpy_first30 is not present")
+    return _run("hybrid.enabled=true")
+
+
 @needs_tum
-def test_alternate_frames_are_tracked_by_icp_and_never_become_keyframes():
-    pipeline = _run("hybrid.enabled=true")
+def test_alternate_frames_are_tracked_by_icp_and_never_become_keyframes(hybrid_run):
+    pipeline = hybrid_run
     counts = pipeline.summary()["hybrid"]
     icp = {r.index for r in pipeline.results if r.by_icp}
     # 30 frames: frame 0 starts the map, frames 2, 4, ..., 28 are ICP frames (14), the rest network passes.
@@ -54,6 +64,23 @@ def test_alternate_frames_are_tracked_by_icp_and_never_become_keyframes():
     # Every frame, SE3: the ICP frames' error on Kinect depth with the paper's settings (measured 2.05 cm
     # with the torch kernel, 1.97 cm with Open3D's; the sensor front end with these settings: 2.8 cm).
     assert ape(gt, _trajectory(pipeline), align="se3", max_diff=0.02).rmse < 0.03
+
+
+@needs_tum
+def test_the_torch_bilateral_filter_gives_the_opencv_run_within_a_tenth_of_a_millimetre(hybrid_run, monkeypatch):
+    # On a GPU the normals' filter is the torch one (tracking/torch_icp.bilateral_filter), on the CPU OpenCV's;
+    # forced here onto the CPU, the whole hybrid run must stay with the OpenCV run. The filters differ by ~1 µm
+    # of depth, which moves the ICP frames by at most 0.013 mm and 0.0011° (measured; the network frames
+    # by 0.0001 mm, through their motion prior). Bounds 0.1 mm and 0.01° per frame.
+    monkeypatch.setattr(hybrid_module, "smooth_depth", lambda depth, diameter, sigma: bilateral_filter(
+        torch.as_tensor(depth), diameter, sigma, diameter / 2.0 + 0.5))
+    torch_run = _run("hybrid.enabled=true")
+    assert torch_run.summary()["hybrid"] == hybrid_run.summary()["hybrid"]
+    A, B = rigid_part(hybrid_run.poses()), rigid_part(torch_run.poses())
+    dt = np.linalg.norm(A[:, :3, 3] - B[:, :3, 3], axis=1)
+    cos = (np.einsum("nij,nij->n", A[:, :3, :3], B[:, :3, :3]) - 1.0) / 2.0  # trace(RaᵀRb) = Σ Ra∘Rb
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    assert dt.max() < 1e-4 and angle.max() < 0.01, (dt.max(), angle.max())
 
 
 @needs_tum

@@ -1,10 +1,12 @@
 """The hybrid mode's torch point-to-plane ICP: the paper's normals and gates, checked on exact depth.
 
-Scenes: the synthetic box room of `pow3rmap.backend.synthetic` (exact ray-cast depth, planes at 1-4 m).
+Scenes: the synthetic box room of `pow3rmap.backend.synthetic` (exact ray-cast depth, planes at 1-4 m); the
+bilateral filter of the normals on real sensor depth (the bundled ICL-NUIM sample, TUM fr1/rpy when present).
 """
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -12,8 +14,9 @@ import torch
 from pow3rmap.backend.synthetic import intrinsics, room_depth
 from pow3rmap.geometry.camera import pixel_rays
 from pow3rmap.geometry.lie import SE3, Sim3
-from pow3rmap.testing import DEVICES, count_host_reads
-from pow3rmap.tracking.torch_icp import icp_point_to_plane, vertex_pyramid
+from pow3rmap.io.datasets import open_sequence
+from pow3rmap.testing import BUNDLED_SAMPLE, CUDA, DEVICES, SHARED_DATA, count_host_reads
+from pow3rmap.tracking.torch_icp import bilateral_filter, icp_point_to_plane, vertex_pyramid
 
 H, W = 96, 128
 PAPER = dict(iterations=(6, 4, 3), huber=0.02, gate=0.10, normal_angle_deg=30.0, max_cost_rise=0.05,
@@ -118,3 +121,32 @@ def test_singular_steps_are_refused_and_reported_not_raised(monkeypatch):
     assert not r.ok and r.reason == "singular normal equations in 1 of 13 steps"
     dt, dr = _errors(r.T_target_source, T_true)
     assert dt < 1e-3 and dr < 0.05
+
+
+def _depth_frames():
+    frames = [open_sequence(BUNDLED_SAMPLE)[0].depth]  # ICL-NUIM (synthetic noise), always present
+    tum = SHARED_DATA / "tum_fr1_rpy_first30"
+    if tum.is_dir():  # raw Kinect depth with 25 % holes
+        frames.append(open_sequence(tum)[0].depth)
+    return frames
+
+
+def test_bilateral_filter_matches_opencv_on_sensor_depth():
+    # The normals' filter (5 px, σ 5 cm, σ_space 3 px) in torch against cv2.bilateralFilter, every pixel,
+    # holes and border included. The filter itself moves the depth by a median 0.4-1.2 mm on these frames.
+    # Bounds: OpenCV interpolates its depth weight in 4096 bins over the depth range (~0.7 mm bins at
+    # 2.8 m), an error of at most h²/8σ² ≈ 2e-5 of a weight, i.e. ~1 µm of depth, plus float32 rounding
+    # (0.24 µm ulp at 2-4 m). Measured: median 0.12 µm, max 1.2 µm (ICL, TUM, 7-Scenes). A square window,
+    # a replicated border or σ_space 2.5 px instead of 3 each differ by 1-23 mm somewhere.
+    for d in _depth_frames():
+        ref = cv2.bilateralFilter(d, 5, 0.05, 3.0)
+        err = np.abs(bilateral_filter(torch.from_numpy(d), 5, 0.05, 3.0).numpy() - ref)
+        assert np.median(err) < 1e-6 and err.max() < 1e-5, (np.median(err), err.max())
+
+
+@CUDA
+def test_bilateral_filter_on_the_device_agrees_with_the_cpu():
+    d = torch.from_numpy(_depth_frames()[-1])
+    # Same ops, other kernels (exp, summation order): float32 rounding, well below the 1 µm of OpenCV's.
+    err = (bilateral_filter(d.to("cuda"), 5, 0.05, 3.0).cpu() - bilateral_filter(d, 5, 0.05, 3.0)).abs()
+    assert err.max() < 1e-6
