@@ -86,7 +86,7 @@ def bilateral_filter(depth: Tensor, diameter: int, sigma_depth: float, sigma_spa
     image is mirrored at its border without repeating the edge pixel (OpenCV's BORDER_REFLECT_101); holes
     (0) take part as depth 0, as in OpenCV, where their weight against a surface at z is exp(−z²/2σ_depth²),
     nil at sensor depths. OpenCV tabulates the depth weight (4096 bins over the image's depth range,
-    interpolated linearly); this evaluates it, which differs by micrometres
+    interpolated linearly); this computes it exactly, a difference of micrometres
     (tests/tracking/test_torch_icp.py). Exponents are clamped at −80 (a weight of 2e-35 against the
     centre's 1), which keeps float32 out of the subnormal range, slow on CPUs. All neighbours are stacked
     as one (k, H, W) tensor so that a GPU runs a dozen kernels, whatever the window.
@@ -94,7 +94,8 @@ def bilateral_filter(depth: Tensor, diameter: int, sigma_depth: float, sigma_spa
     if depth.ndim != 2:
         raise ValueError(f"bilateral_filter expects a depth map (H, W), got shape {tuple(depth.shape)}")
     if sigma_depth <= 0 or sigma_space <= 0:
-        raise ValueError(f"bilateral_filter needs sigma_depth > 0 and sigma_space > 0, got {sigma_depth}, {sigma_space}")
+        raise ValueError(f"bilateral_filter needs sigma_depth > 0 and sigma_space > 0, "
+                         f"got {sigma_depth} and {sigma_space}")
     r = max(int(diameter) // 2, 1)
     H, W = depth.shape
     if min(H, W) <= r:
