@@ -1,4 +1,5 @@
-"""Shared test harness (as kornia.testing): device × dtype parametrisations and data locations.
+"""Shared test harness (as kornia.testing): device × dtype parametrisations, data locations and a counter of
+host reads (`count_host_reads`).
 
 Lives in the package so every test module, and downstream tests, import the same definitions. pytest is
 imported only when a parametrisation (``CUDA``, ``DEVICES``, ``DTYPES``) is first used, so importing this
@@ -7,9 +8,11 @@ module (for the data locations) does not need the test extra.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import functools
 import os
-import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -40,68 +43,66 @@ SHARED_DATA = SHARED / "data"
 SHARED_FIXTURES = SHARED / "fixtures"
 
 
-# Tensor methods that bring a device value to the host (a synchronisation on an accelerator), and the call
-# forms of nonzero that need one (its size is data-dependent; ``torch.nonzero(x, as_tuple=False)`` too).
-HOST_READS = ("item", "tolist", "cpu", "numpy", "__bool__", "__float__", "__int__", "__index__", "nonzero")
-
-
-class HostReads:
-    """Counts of host reads by method name (`count_host_reads`); ``total`` sums them, ``sites`` by call site."""
-
-    def __init__(self) -> None:
-        from collections import Counter
-
-        self.by_method: Counter = Counter()
-        self.sites: Counter = Counter()  # (method, "path:line function") of the nearest pow3rmap frame
-
-    @property
-    def total(self) -> int:
-        return sum(self.by_method.values())
-
-    def __repr__(self) -> str:
-        return f"HostReads({self.total}: {dict(self.by_method)})"
+# Tensor methods that bring a value to the host: on a GPU each one waits for the device (a sync).
+HOST_READ_METHODS = ("item", "tolist", "cpu", "numpy", "__bool__", "__float__", "__int__", "__index__", "nonzero")
+# torch functions that read the device inside: nonzero (its output size is data-dependent; nonzero_static is not
+# counted, it does not sync), and the linalg calls that raise on a failed factorisation, which must read its info flag
+# (their *_ex variants do not).
+HOST_READ_FUNCTIONS = ("nonzero", "inverse", "linalg.solve", "linalg.inv", "linalg.cholesky", "linalg.lu_factor",
+                       "linalg.eigh", "linalg.eigvalsh", "linalg.svd")
 
 
 @contextlib.contextmanager
-def count_host_reads(accelerator_policy: bool = True):
-    """Within the block, count the calls that read a tensor's value on the host (`HOST_READS`) made from
-    pow3rmap's code (calls from torch or other libraries' internals are not ours to budget).
+def count_host_reads(accelerator_policy: bool = True) -> Iterator[collections.Counter]:
+    """Count the calls that would read a device value on the host, while the block runs; works on the CPU.
 
-    With ``accelerator_policy`` the code runs as it would on a GPU although the tensors are on the CPU:
-    `pow3rmap.device.host_reads_are_free` answers False, so the counts are those a CUDA run makes. A ``.cpu()``
-    of a CPU tensor counts as on CUDA, where it is a transfer. Yields a `HostReads`.
+    Yields a `collections.Counter` filled as the block runs, keyed by what was called: the Tensor method
+    names of ``HOST_READ_METHODS`` (``"item"``, ``"__bool__"`` for ``if t:``, ``"numpy"``, which
+    ``np.asarray(t)`` calls, ...) and ``"torch.<name>"`` for the functions of ``HOST_READ_FUNCTIONS``
+    (``"torch.linalg.solve"``, ...). ``counts.total()`` is the number of reads. On the CPU none of them
+    waits for anything, but each marks a place that syncs on a GPU, so a CPU test can hold code to a
+    budget of syncs. The methods are patched on ``torch.Tensor`` and the functions on their torch module
+    for the duration of the block, in every thread, and restored afterwards, however the block ends.
+
+    Not seen: reads inside torch's C++ code with no Python call (boolean-mask indexing ``x[mask]``,
+    ``torch.masked_select``, ``torch.unique``, one-argument ``torch.where``, ``repeat_interleave`` without
+    ``output_size``), ``.to("cpu")`` and ``copy_`` into host tensors, and functions bound by name before
+    the block (``from torch.linalg import solve``).
+
+    With ``accelerator_policy`` (the default) the code also runs as it would on a GPU although its tensors are on
+    the CPU: `pow3rmap.device.host_reads_are_free` answers False, so code that reads freely on the CPU only (an
+    early return, a convergence test every iteration) takes its accelerator path, whose reads are then counted.
     """
-    import traceback
-    from unittest import mock
-
     from . import device as device_module
 
-    reads = HostReads()
-    busy = threading.local()  # a read inside a counted read (torch's own) is not counted again
-    package = str(Path(__file__).resolve().parent)
+    counts: collections.Counter = collections.Counter()
+    patched: list[tuple[object, str, object, bool]] = []
 
-    def wrap(name, original):
-        def counted(self, *args, **kwargs):
-            if getattr(busy, "on", False):
-                return original(self, *args, **kwargs)
-            frames = traceback.extract_stack(limit=8)[:-1]
-            ours = [f for f in frames if f.filename.startswith(package) and not f.filename.endswith("testing.py")]
-            if ours:
-                site = ours[-1]
-                reads.by_method[name] += 1
-                reads.sites[(name, f"{Path(site.filename).relative_to(package)}:{site.lineno} {site.name}")] += 1
-            busy.on = True
-            try:
-                return original(self, *args, **kwargs)
-            finally:
-                busy.on = False
-        return counted
+    def patch(owner: object, attr: str, key: str) -> None:
+        original = getattr(owner, attr)
 
-    patches = [mock.patch.object(torch.Tensor, name, wrap(name, getattr(torch.Tensor, name))) for name in HOST_READS]
-    patches.append(mock.patch.object(torch, "nonzero", wrap("nonzero", torch.nonzero)))
-    if accelerator_policy:
-        patches.append(mock.patch.object(device_module, "host_reads_are_free", lambda device: False))
-    with contextlib.ExitStack() as stack:
-        for patch in patches:
-            stack.enter_context(patch)
-        yield reads
+        @functools.wraps(original)
+        def counted(*args, **kwargs):
+            counts[key] += 1
+            return original(*args, **kwargs)
+
+        patched.append((owner, attr, original, attr in vars(owner)))
+        setattr(owner, attr, counted)
+
+    try:
+        for name in HOST_READ_METHODS:
+            patch(torch.Tensor, name, name)
+        for dotted in HOST_READ_FUNCTIONS:
+            *path, attr = dotted.split(".")
+            patch(functools.reduce(getattr, path, torch), attr, f"torch.{dotted}")
+        if accelerator_policy:
+            original_policy = device_module.host_reads_are_free
+            device_module.host_reads_are_free = lambda device: False
+            patched.append((device_module, "host_reads_are_free", original_policy, True))
+        yield counts
+    finally:
+        for owner, attr, original, own in reversed(patched):
+            if own:
+                setattr(owner, attr, original)
+            else:  # inherited (from torch._C.TensorBase): removing the wrapper uncovers it again
+                delattr(owner, attr)

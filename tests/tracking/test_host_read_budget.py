@@ -52,7 +52,7 @@ def _steady_state_reads(model: str, device: str = "cpu") -> tuple[list[int], lis
     for frame in frames[WARMUP:]:
         with count_host_reads() as reads:
             result = pipeline.step(frame)
-        (keyframes if result.keyframe else tracked).append(reads.total)
+        (keyframes if result.keyframe else tracked).append(reads.total())
         details.append((result.status, result.keyframe, reads))
     return tracked, keyframes, details
 
@@ -61,8 +61,8 @@ def _steady_state_reads(model: str, device: str = "cpu") -> tuple[list[int], lis
 def test_a_tracked_oracle_frame_reads_the_host_at_most_twice():
     tracked, keyframes, details = _steady_state_reads("oracle")
     assert len(tracked) >= 5, f"too few tracked frames to measure: {details}"
-    sites = [reads.sites for _, keyframe, reads in details if not keyframe and reads.total > READS_PER_TRACKED_FRAME]
-    assert max(tracked) <= READS_PER_TRACKED_FRAME, f"per tracked frame {tracked}; over budget: {sites}"
+    over = [dict(reads) for _, keyframe, reads in details if not keyframe and reads.total() > READS_PER_TRACKED_FRAME]
+    assert max(tracked) <= READS_PER_TRACKED_FRAME, f"per tracked frame {tracked}; over budget: {over}"
 
 
 @needs_tum
@@ -79,7 +79,7 @@ def test_the_network_tracking_path_reads_the_host_at_most_twice():
             prediction = frontend.scale(frontend.predict(frame, keyframe), frame)
             frontend.track(prediction, keyframe, np.eye(4), np.eye(4))
         counts.append(reads)
-    assert max(r.total for r in counts) <= READS_PER_TRACKED_FRAME, [r.sites for r in counts]
+    assert max(r.total() for r in counts) <= READS_PER_TRACKED_FRAME, [dict(r) for r in counts]
 
 
 @CUDA
