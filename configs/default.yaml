@@ -129,6 +129,8 @@ backend:
   edge_chunk: 64
   chunk_correspondences: null
   solve_cache_mb: 256
+  solve_on: auto
+  dense_solve_max_dim: 4096
 retrieval:
   enabled: true
   features: auto

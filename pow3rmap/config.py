@@ -413,14 +413,25 @@ class BackendConfig:
     solve_cache_mb: int = _doc(
         "A solve keeps its chunks' fixed planes (28 B per correspondence) between iterations up to this many MiB "
         "and rebuilds the rest each iteration (0 = always rebuild).", default=256)
+    solve_on: Literal["auto", "host", "device"] = _doc(
+        "Where each Gauss-Newton step's reduced (pose) system is assembled and factorised. host: SciPy assembly "
+        "and CHOLMOD (cholespy) in host memory; device: torch assembly on the keyframes' device, then a dense "
+        "Cholesky there (torch.linalg.cholesky_ex) up to backend.dense_solve_max_dim unknowns, else CHOLMOD "
+        "through cholespy on device tensors (its factorisation runs on the host, its triangular solves on the "
+        "device); auto = device on a GPU, host on the CPU (device on the CPU exists to test that path there).",
+        default="auto")
+    dense_solve_max_dim: int = _doc(
+        "The device path factorises densely while the reduced system has at most this many unknowns (7 per free "
+        "keyframe; 4096 = 585 keyframes, a 128 MiB float64 matrix); larger systems go to sparse CHOLMOD (0 = always "
+        "sparse).", default=4096)
 
     def __post_init__(self) -> None:
         if self.max_iter < 0 or (self.pixel_stride is not None and self.pixel_stride < 1) or self.edge_chunk < 1:
             raise ConfigError("backend.max_iter must be >= 0, backend.pixel_stride and backend.edge_chunk >= 1")
         if self.chunk_correspondences is not None and self.chunk_correspondences < 1:
             raise ConfigError("backend.chunk_correspondences must be >= 1 or null")
-        if self.solve_cache_mb < 0:
-            raise ConfigError("backend.solve_cache_mb must be >= 0")
+        if self.solve_cache_mb < 0 or self.dense_solve_max_dim < 0:
+            raise ConfigError("backend.solve_cache_mb and backend.dense_solve_max_dim must be >= 0")
         if self.cost_tol < 0:
             raise ConfigError("backend.cost_tol must be >= 0")
         if self.local_hops < 0 or self.redundant_hops < 0 or self.global_px <= 0 or self.redundant_px < 0:

@@ -27,10 +27,14 @@ Convergence: Gauss-Newton stops after ``max_iter`` steps, when a step changes th
 than ``cost_tol`` of its value, when the update is below ``step_tol``, or when a step raises the cost
 (that step is undone: the last iterate is returned).
 
-Solve: the block-sparse system goes to CHOLMOD through ``cholespy`` in float64 (measured faster than
-a dense Cholesky from 50 keyframes up, and than SciPy's SuperLU: ``pow3rmap/tools/bench_backend.py``). A
-system that does not factorise is the status ``singular`` (poses left at the last good iterate)
-and a warning, never an exception.
+Solve (``backend.solve_on``): on the host path (the CPU's default) the block-sparse system is assembled
+with SciPy and goes to CHOLMOD through ``cholespy`` in float64 (measured faster on the CPU than a dense
+Cholesky from 50 keyframes up, and than SciPy's SuperLU: ``pow3rmap/tools/bench_backend.py``). On the device
+path (a GPU's default) the same system is assembled with torch on the keyframes' device and factorised there
+by a dense Cholesky up to ``backend.dense_solve_max_dim`` unknowns, else by cholespy on device tensors
+(`_DeviceSystem`); the two paths agree to rounding (~1e-13 m on the synthetic graphs,
+``tests/backend/test_device_solve.py``). A system that does not factorise is the status ``singular``
+(poses left at the last good iterate) and a warning, never an exception.
 
 Precision: per-correspondence work in float32 (the pointmaps' precision), the 8×8 Gram matrices
 accumulated in float64, poses and the linear system in float64.
@@ -46,6 +50,7 @@ import scipy.sparse as sp
 import torch
 
 from ..config import BackendConfig
+from ..device import is_cuda
 from ..geometry.lie import Sim3
 from ..geometry.measurement_rows import entry_selection_matrix, write_weighted_jacobian
 from ..geometry.robust import huber_cost, huber_sqrt_weight
@@ -84,6 +89,9 @@ class KeyframeData:
         rays: (P, 3) float32 K⁻¹·[u, v, 1] of every pixel (all keyframes share K).
         K: (3, 3) float32 intrinsics at (H, W).
         H, W: pointmap size; P = H·W.
+        rows: (N,) int64 row of ``depth`` and ``confidence`` that holds each keyframe of the solve, when those
+            planes are a resident store with more rows than the solve's keyframes (`backend.AnchoredPlanes`);
+            None = row k is keyframe k.
     """
 
     depth: Tensor
@@ -92,6 +100,7 @@ class KeyframeData:
     K: Tensor
     H: int
     W: int
+    rows: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -137,8 +146,9 @@ class _Chunk:
         self.i, self.j = group.i, group.j
         pix_j, pix_i, q = group.padded(device)
         P = data.depth.shape[1]
-        flat_j = self.j[:, None] * P + pix_j  # into the flattened (N·P,) planes: no (E, P) row copies
-        flat_i = self.i[:, None] * P + pix_i
+        row_j, row_i = (self.j, self.i) if data.rows is None else (data.rows[self.j], data.rows[self.i])
+        flat_j = row_j[:, None] * P + pix_j  # into the flattened (rows·P,) planes: no (E, P) row copies
+        flat_i = row_i[:, None] * P + pix_i
         depth, conf = data.depth.reshape(-1), data.confidence.reshape(-1)
         z_j, z_i = depth[flat_j], depth[flat_i]
         w = q * conf[flat_i] * conf[flat_j]
@@ -156,19 +166,20 @@ class _Group:
 
     def __init__(self, edges: list[DirectedEdge], device: torch.device):
         self.edges = edges
-        self.lengths = torch.tensor([len(e) for e in edges], dtype=torch.int64)
-        self.E, self.L = len(edges), max(int(self.lengths.max()), 1)
-        self.count = int(self.lengths.sum())
-        self.i = torch.tensor([e.i for e in edges], device=device)
-        self.j = torch.tensor([e.j for e in edges], device=device)
+        lengths = [len(e) for e in edges]
+        self.E, self.L = len(edges), max(max(lengths), 1)
+        self.count = sum(lengths)
+        # One upload of the chunk's edge table per solve: (3, E) = i, j, length.
+        table = torch.tensor([[e.i for e in edges], [e.j for e in edges], lengths], dtype=torch.int64).to(device)
+        self.i, self.j, self.lengths = table[0], table[1], table[2]
 
     def padded(self, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
         """pix_j, pix_i (E, L) int64 and q (E, L) float32, zero on padding: one scatter of the concatenated
-        edges (no per-edge Python loop)."""
+        edges, its slots computed on the device (no per-edge Python loop, nothing per correspondence uploaded)."""
         E, L = self.E, self.L
         starts = torch.cumsum(self.lengths, 0) - self.lengths
-        row = torch.repeat_interleave(torch.arange(E), self.lengths)
-        slots = (row * L + torch.arange(self.count) - starts[row]).to(device)
+        row = torch.repeat_interleave(torch.arange(E, device=device), self.lengths, output_size=self.count)
+        slots = row * L + torch.arange(self.count, device=device) - starts[row]
         out = []
         for values, dtype in ((torch.cat([e.pix_j for e in self.edges]), torch.int64),
                               (torch.cat([e.pix_i for e in self.edges]), torch.int64),
@@ -356,6 +367,154 @@ def _sparse_cholesky_solve(H: sp.csr_matrix, g: np.ndarray) -> np.ndarray | None
     return x if np.isfinite(x).all() else None
 
 
+def solves_on_device(cfg: BackendConfig, device: torch.device) -> bool:
+    """Does a solve on ``device`` assemble and factorise its reduced system there (``backend.solve_on``)?"""
+    if cfg.solve_on == "auto":
+        return is_cuda(device)
+    return cfg.solve_on == "device"
+
+
+@dataclass(frozen=True)
+class _Step:
+    """One device-side Gauss-Newton step: delta (N, 7) float64 on the device (zero on fixed and held keyframes),
+    and what its single host read returned."""
+
+    delta: Tensor
+    ok: bool  # factorised, finite
+    norm: float  # ‖x‖ over the free unknowns
+    all_held: bool  # every free keyframe is unconstrained: nothing to solve
+
+
+class _DeviceSystem:
+    """The reduced (pose) normal equations H δ = g assembled with torch ops on the tensors' device and
+    solved there (the host path: `_assemble` + `_sparse_cholesky_solve`; same system, same rules).
+
+    Built once per solve, for its edge list (the order `_Problem.linearise` returns its blocks in, fixed
+    during a solve) and its fixed keyframes: where each edge's four 7×7 blocks and two gradient blocks go is
+    computed here once, and every iteration only scatters values. Fixed keyframes route their blocks to one
+    extra block row and column that is never read, so nothing is compacted on the host.
+
+    Keyframes that no valid residual touches (a zero diagonal block) are held: their rows and columns are
+    masked out and their diagonal set to 1, so δ = 0 for them and the other unknowns solve exactly the
+    system without them, as the host path's removal does; once held, a keyframe stays held for the solve.
+    ``fix_scale`` masks every σ the same way (`_without_scale`).
+
+    Dense (7n ≤ ``backend.dense_solve_max_dim``): the blocks go into a (7n, 7n) matrix by ``index_add_`` and
+    ``torch.linalg.cholesky_ex`` + ``cholesky_solve`` factorise and solve it on the device; its ``info`` flag
+    (and a finiteness test) turns a failure into the status ``singular``. Sparse: the block pattern (unique
+    block coordinates, each edge block's slot in it) is built once per solve and reused by every iteration;
+    the values go to CHOLMOD through cholespy as device COO tensors. cholespy offers no refactorisation: each
+    construction copies the matrix to the host and runs CHOLMOD's symbolic analysis and numeric factorisation
+    there again (then its triangular solves run on the device), so only the index structure is reused.
+    """
+
+    def __init__(self, i: Tensor, j: Tensor, N: int, fixed: list[int], cfg: BackendConfig, fix_scale: bool):
+        device = i.device
+        self.N, self.device = N, device
+        free = [k for k in range(N) if k not in set(fixed)]
+        self.free = torch.tensor(free, dtype=torch.int64, device=device)
+        n = self.n = len(free)
+        variable = torch.full((N,), n, dtype=torch.int64)  # fixed keyframes → the dummy block n
+        variable[free] = torch.arange(n)
+        variable = variable.to(device)
+        vi, vj = variable[i], variable[j]
+        self.vi, self.vj = vi, vj
+        rows, cols = torch.cat([vi, vj, vi, vj]), torch.cat([vi, vj, vj, vi])  # H_ii, H_jj, H_ij, H_ji per edge
+        self.sign = torch.cat([torch.ones(2 * i.numel()), -torch.ones(2 * i.numel())]).to(device, torch.float64)
+        self.scale_dims = torch.zeros(7 * n, dtype=torch.bool, device=device)
+        if fix_scale:
+            self.scale_dims[6::7] = True
+        self.held = torch.zeros(n, dtype=torch.bool, device=device)
+        self.dense = 7 * n <= cfg.dense_solve_max_dim
+        if self.dense:
+            self.dest = rows * (n + 1) + cols  # block of the (n+1)×(n+1) grid, row/column n = the dummy
+            return
+        # Sparse pattern: every edge block's key r·n + c, the dummy's blocks all mapped to the key n² (sorted
+        # last, dropped), and every diagonal block present (a held keyframe needs its unit diagonal).
+        dummy = (rows == n) | (cols == n)
+        keys = torch.where(dummy, torch.full_like(rows, n * n), rows * n + cols)
+        every = torch.cat([keys, torch.arange(n, device=device) * (n + 1), torch.full((1,), n * n, device=device)])
+        unique, inverse = torch.unique(every, sorted=True, return_inverse=True)  # one host sync per solve
+        self.slot = inverse[: keys.numel()]  # edge block → block slot (the last slot collects the dummy's)
+        self.blocks = unique.numel()  # including the dummy slot
+        br, bc = unique[:-1] // n, unique[:-1] % n
+        offs = torch.arange(7, device=device)
+        elem_r = (7 * br[:, None, None] + offs[None, :, None]).expand(-1, 7, 7).reshape(-1)
+        elem_c = (7 * bc[:, None, None] + offs[None, None, :]).expand(-1, 7, 7).reshape(-1)
+        self.elem_r, self.elem_c = elem_r, elem_c
+        self.coo = (elem_r.to(torch.int32), elem_c.to(torch.int32))
+        # The element of unknown d's diagonal, d = 0..7n-1 (blocks are sorted by key, so in increasing d).
+        self.diag_pos = torch.nonzero_static(elem_r == elem_c, size=7 * n)[:, 0]
+
+    def step(self, M: Tensor, v: Tensor, poses: Sim3, i: Tensor) -> _Step:
+        """Assemble at ``poses`` from the edges' M (D, 7, 7) and v (D, 7) and solve. The dense path reads the
+        host once (status, step norm, whether anything is left to solve); the sparse one also before cholespy,
+        which copies the matrix to the host anyway."""
+        n = self.n
+        A = poses[i].inv().adjoint()  # (D, 7, 7) = Adj(T_i⁻¹)
+        H_blk = A.transpose(1, 2) @ M @ A  # AᵀMA
+        g_blk = (A.transpose(1, 2) @ v[..., None])[..., 0]  # Aᵀv
+        values = H_blk.repeat(4, 1, 1) * self.sign[:, None, None]
+        g = torch.zeros(n + 1, 7, dtype=torch.float64, device=self.device)
+        g.index_add_(0, self.vj, g_blk).index_add_(0, self.vi, -g_blk)
+        g = g[:n].reshape(-1)
+        if self.dense:
+            grid = torch.zeros((n + 1) * (n + 1), 7, 7, dtype=torch.float64, device=self.device)
+            grid.index_add_(0, self.dest, values)
+            H = grid.view(n + 1, n + 1, 7, 7)[:n, :n].permute(0, 2, 1, 3).reshape(7 * n, 7 * n)
+            diagonal = H.diagonal()
+        else:
+            blocks = torch.zeros(self.blocks, 7, 7, dtype=torch.float64, device=self.device)
+            blocks.index_add_(0, self.slot, values)
+            H = blocks[:-1].reshape(-1)  # COO values at (elem_r, elem_c)
+            diagonal = H[self.diag_pos]
+        self.held |= diagonal.view(n, 7).sum(1) <= 0.0  # no valid residual touches the pose (NaN is not ≤ 0)
+        masked = self.held.repeat_interleave(7) | self.scale_dims  # unknowns with δ = 0
+        keep = (~masked).to(torch.float64)
+        finite = torch.isfinite(g).all() & torch.isfinite(H).all()
+        g = g * keep
+        if self.dense:
+            H.mul_(keep[:, None]).mul_(keep[None, :])
+            d = H.diagonal()
+            d.add_(1.0 - keep)
+            d.add_(DIAGONAL_LOADING * d.clamp(min=0.0))
+            L, info = torch.linalg.cholesky_ex(H)
+            x = torch.cholesky_solve(g[:, None], L)[:, 0]
+            ok = finite & (info == 0) & torch.isfinite(x).all()
+        else:
+            H = H * keep[self.elem_r] * keep[self.elem_c]
+            H[self.diag_pos] += 1.0 - keep
+            H[self.diag_pos] += DIAGONAL_LOADING * H[self.diag_pos].clamp(min=0.0)
+            x = torch.zeros_like(g)
+            ok = finite
+            if bool(finite):
+                x, factorised = _cholespy_solve(7 * n, self.coo, H, g)
+                ok = torch.tensor(factorised, device=self.device) & torch.isfinite(x).all()
+        flags = torch.stack([ok.to(torch.float64), torch.linalg.vector_norm(x),
+                             self.held.all().to(torch.float64)]).tolist()  # the step's one host read
+        delta = torch.zeros(self.N, 7, dtype=torch.float64, device=self.device)
+        delta.index_copy_(0, self.free, x.view(n, 7))
+        return _Step(delta, flags[0] == 1.0, flags[1], flags[2] == 1.0)
+
+    def held_keyframes(self) -> list[int]:
+        """The keyframes held during the solve (solve indices)."""
+        return [k for k, h in zip(self.free.tolist(), self.held.tolist()) if h]
+
+
+def _cholespy_solve(size: int, coo: tuple[Tensor, Tensor], values: Tensor, g: Tensor) -> tuple[Tensor, bool]:
+    """x with H·x = g for H given as COO (rows, cols int32; values float64) on any device, and whether H
+    factorised (cholespy raises ValueError for a matrix that is not positive definite)."""
+    from cholespy import CholeskySolverD, MatrixType  # a compiled extension: imported where used
+
+    x = torch.zeros_like(g)
+    try:
+        solver = CholeskySolverD(size, coo[0], coo[1], values.contiguous(), MatrixType.COO)
+    except ValueError:
+        return x, False
+    solver.solve(g.contiguous(), x)
+    return x, True
+
+
 @torch.no_grad()
 def median_pixel_error(edges: list[DirectedEdge], poses: Tensor, data: KeyframeData, cfg: BackendConfig) -> float:
     """Median reprojection error (pixels) of the edges' valid correspondences at ``poses`` (N, 8); 0 if none.
@@ -393,6 +552,7 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
     if not edges or len(fixed) == N:
         return GraphSolution(T.data, NO_EDGES if not edges else OK, 0, 0.0, 0.0, tuple(fixed), 0)
     problem = _Problem(edges, data, cfg)
+    on_device, system = solves_on_device(cfg, poses.device), None
     status, iterations, initial, previous, cost_known = OK, 0, None, None, False
     for _ in range(cfg.max_iter + 1):
         i, j, M, v, cost = problem.linearise(T)
@@ -409,6 +569,22 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
                 break
         if iterations == cfg.max_iter:
             break
+        if on_device:
+            if system is None:
+                system = _DeviceSystem(i, j, N, fixed, cfg, fix_scale)
+            step = system.step(M, v, T, i)
+            if step.all_held:
+                break
+            if not step.ok:
+                status = SINGULAR
+                log.warning("backend: the normal equations of %d keyframes did not factorise; poses kept", N)
+                break
+            previous = (T, cost)
+            T, cost_known = T.retr(step.delta), False
+            iterations += 1
+            if step.norm < cfg.step_tol:
+                break
+            continue
         while True:  # a pose that no valid residual touches is held fixed, not solved for
             free = [k for k in range(N) if k not in fixed]
             variable = np.full(N, -1, dtype=np.int64)
@@ -435,5 +611,7 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
         if float(np.linalg.norm(x)) < cfg.step_tol:
             break
     final = cost if cost_known else problem.cost(T)
+    if system is not None:
+        fixed = sorted(set(fixed) | set(system.held_keyframes()))
     return GraphSolution(T.data, status, iterations, initial if initial is not None else final, final,
                          tuple(fixed), problem.correspondences)
