@@ -51,7 +51,7 @@ from ..types import Pointmap
 from ..timing import StageTimer
 from ..tracking.protocols import PairSource
 from .confidence_map import ConfidenceMap
-from .edges import MatchWeights, grid_pixels, match_direction
+from .edges import MatchWeights, compact_directions, grid_pixels, matched_direction
 from .graph import CONSECUTIVE, LOOP, RELOC, DirectedEdge, Edge, FactorGraph, component_roots, gauge_keyframes
 from .solver import KeyframeData, median_pixel_error, solve_graph
 
@@ -150,7 +150,7 @@ class Backend:
         self._features: dict[int, object] = {}
         self._frozen = 0  # keyframes below this index came from a resumed map: no solve moves them
         self._adjacent: dict[int, set[int]] = {}  # every edge's keyframes (solve windows, redundancy)
-        self._anchored: dict[int, tuple[object, torch.Tensor, torch.Tensor]] = {}  # k → (pointmap, z, C) on device
+        self._anchored = AnchoredPlanes(anchor, device)  # the keyframes' anchored depths, resident on the device
         self.keyframe_ms: dict[int, float] = {}  # backend wall time each keyframe caused (edges, loops, solves)
         self.solves: list[SolveRecord] = []
         self._rays: torch.Tensor | None = None
@@ -347,12 +347,10 @@ class Backend:
             stride = self._pixel_stride
             H, W = kf_i.pointmap.C.shape
             grid = None if stride == 1 else grid_pixels(H, W, stride, kf_i.pointmap.C.device)
-            directions = []
-            for a, b, T, kf_a, kf_b in ((i, j, T_ij, kf_i, kf_j), (j, i, np.linalg.inv(T_ij), kf_j, kf_i)):
-                directions.append(match_direction(a, b, self.frontend.pair_pass(kf_a, kf_b, T, grid), kf_a.pointmap.C,
-                                                  kf_b.pointmap.C, self.weights, self.matching, stride,
-                                                  self._budget))
-            (fwd, f_fwd), (bwd, f_bwd) = directions
+            matched = [matched_direction(a, b, self.frontend.pair_pass(kf_a, kf_b, T, grid), kf_a.pointmap.C,
+                                         kf_b.pointmap.C, self.weights, self.matching, stride)
+                       for a, b, T, kf_a, kf_b in ((i, j, T_ij, kf_i, kf_j), (j, i, np.linalg.inv(T_ij), kf_j, kf_i))]
+            (fwd, f_fwd), (bwd, f_bwd) = compact_directions(matched, self._budget)  # one host read for both
             return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd), T_ij=T_ij if measured else None)
 
     def _candidate(self, c: int, k: int, kind: str, extra: dict | None = None, features_j=None,
@@ -460,23 +458,14 @@ class Backend:
         with self._lock:
             T = np.stack([kf.T_WC for kf in chosen])
         poses = Sim3.from_matrix(torch.as_tensor(T, dtype=torch.float64, device=self.device)).data
-        rows = [self._anchored_rows(k, kf) for k, kf in zip(ids, chosen)]
+        depth, confidence, rows = self._anchored.planes(list(zip(ids, chosen)))
+        first = chosen[0]
+        H, W = first.pointmap.C.shape
+        K = torch.as_tensor(first.K, dtype=torch.float64)
         if self._rays is None:  # every keyframe shares K: the pixel rays are computed once
-            H, W = chosen[0].pointmap.C.shape
-            self._rays = pixel_rays(H, W, torch.as_tensor(chosen[0].K, dtype=torch.float64)).float().to(self.device)
-        data = keyframe_data(chosen, anchor=self.anchor, device=self.device, rows=rows, rays=self._rays)
+            self._rays = pixel_rays(H, W, K).float().to(self.device)
+        data = KeyframeData(depth, confidence, self._rays, K.float().to(self.device), H, W, rows=rows)
         return poses, data, {k: r for r, k in enumerate(ids)}
-
-    def _anchored_rows(self, k: int, kf: Keyframe) -> tuple[torch.Tensor, torch.Tensor]:
-        """Keyframe k's anchored depth and confidence rows (P,), computed once per pointmap (a two-view
-        keyframe's pointmap is replaced while frames fuse into it) and kept on the device."""
-        pointmap = kf.pointmap
-        cached = self._anchored.get(k)
-        if cached is None or cached[0] is not pointmap:
-            z, C = anchored_rows(kf, self.anchor, self.device)
-            cached = (pointmap, z, C)
-            self._anchored[k] = cached
-        return cached[1], cached[2]
 
     def _solve(self, window: set[int] | None, trigger: int) -> None:
         """One solve over ``window`` (None = every keyframe): the edges touching it, their other keyframes
@@ -540,30 +529,113 @@ def _unanchored_components(ids: list[int], directed: list[DirectedEdge], fixed: 
     return sorted(set(roots.values()) - {roots[k] for k in fixed})
 
 
-def anchored_rows(kf: Keyframe, anchor: bool, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def sensor_depth(kf: Keyframe, device: torch.device) -> torch.Tensor | None:
+    """(P,) float32 the keyframe's sensor depth on ``device`` (0 = no data); None without a source frame."""
+    if kf.frame is None:
+        return None
+    return torch.from_numpy(kf.frame.depth).reshape(-1).to(device, torch.float32)
+
+
+def anchored_rows(kf: Keyframe, anchor: bool, device: torch.device,
+                  sensor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(P,) float32 ray-constrained depth (the sensor's where it has data, when ``anchor``; 0 = no point) and
-    (P,) float32 canonical confidence of one keyframe."""
+    (P,) float32 canonical confidence of one keyframe. ``sensor``: its `sensor_depth` when the caller holds it
+    on the device already (else it is uploaded here)."""
     z = kf.pointmap.X[..., 2].reshape(-1).to(device, torch.float32)
     C = kf.pointmap.C.reshape(-1).to(device, torch.float32)
     z = torch.where(torch.isfinite(z) & (C > 0), z, torch.zeros_like(z))
-    if anchor and kf.frame is not None:
-        sensor = torch.from_numpy(kf.frame.depth).reshape(-1).to(device, torch.float32)
-        z = torch.where(sensor > 0, sensor, z)
+    if anchor:
+        sensor = sensor if sensor is not None else sensor_depth(kf, device)
+        if sensor is not None:
+            z = torch.where(sensor > 0, sensor, z)
     return z, C
 
 
-def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device,
-                  rows: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
-                  rays: torch.Tensor | None = None) -> KeyframeData:
+def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device) -> KeyframeData:
     """The solve's view of the keyframes: ray-constrained depths (anchored to the sensor where it has
-    data, when ``anchor``) and canonical confidences (``rows``: those of `anchored_rows`, when the caller
-    has them already). The anchored copy never leaves the backend."""
-    if rows is None:
-        rows = [anchored_rows(kf, anchor, device) for kf in keyframes]
+    data, when ``anchor``) and canonical confidences, stacked (the backend keeps them resident instead:
+    `AnchoredPlanes`). The anchored copy never leaves the backend."""
+    rows = [anchored_rows(kf, anchor, device) for kf in keyframes]
     first = keyframes[0]
     H, W = first.pointmap.C.shape
     K = torch.as_tensor(first.K, dtype=torch.float64)
-    if rays is None:
-        rays = pixel_rays(H, W, K).float().to(device)
     return KeyframeData(torch.stack([z for z, _ in rows]), torch.stack([C for _, C in rows]),
-                        rays, K.float().to(device), H, W)
+                        pixel_rays(H, W, K).float().to(device), K.float().to(device), H, W)
+
+
+class AnchoredPlanes:
+    """Every keyframe's anchored depth and canonical confidence (`anchored_rows`), resident on the device in
+    two (capacity, P) float32 planes, so a solve reads them in place (`KeyframeData.rows`) instead of uploading
+    or stacking them.
+
+    A keyframe's row is built once per pointmap: a two-view keyframe's pointmap is replaced while frames fuse
+    into it, and its next snapshot writes it again. Rows are never overwritten: a rebuilt row goes to a fresh
+    slot, so a solve running on the worker thread (``backend.mode: thread``) keeps reading the rows of its own
+    snapshot, as it did from a private copy. When the planes are full, the live rows are copied into new planes
+    1.5× their number (the abandoned slots are dropped then), so the copies cost O(1) rows per row written.
+
+    Sensor depths are uploaded once per keyframe and kept on the device while that keyframe's pointmap still
+    changes (a re-anchoring then needs no upload); a snapshot that finds a keyframe's pointmap unchanged
+    drops its sensor copy (re-uploaded should it ever change again), so only the keyframes being fused hold
+    one (~1 at a time).
+    """
+
+    GROWTH = 1.5
+    MIN_CAPACITY = 16
+
+    def __init__(self, anchor: bool, device: torch.device):
+        self.anchor, self.device = anchor, device
+        self.depth: torch.Tensor | None = None  # (capacity, P) float32
+        self.confidence: torch.Tensor | None = None
+        self._used = 0  # slots written in the current planes
+        self._slot: dict[int, int] = {}  # keyframe → its row
+        self._source: dict[int, object] = {}  # keyframe → the pointmap its row was built from
+        self._sensor: dict[int, torch.Tensor | None] = {}  # keyframe → its sensor depth on the device
+        self._lock = threading.Lock()  # the front end's thread and the solve worker both take snapshots
+
+    def planes(self, keyframes: list[tuple[int, Keyframe]]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> depth, confidence (capacity, P) float32 and rows (n,) int64 (device): the row of each given
+        (index, keyframe), built or rebuilt first where its pointmap is new."""
+        with self._lock:
+            stale = []
+            for k, kf in keyframes:
+                if self._source.get(k) is kf.pointmap:
+                    self._sensor.pop(k, None)  # unchanged since its row was built: its pointmap has settled
+                else:
+                    stale.append((k, kf))
+            if stale:
+                self._write(stale)
+            rows = torch.tensor([self._slot[k] for k, _ in keyframes], dtype=torch.int64).to(self.device)
+            return self.depth, self.confidence, rows
+
+    def _write(self, stale: list[tuple[int, Keyframe]]) -> None:
+        built = []
+        for k, kf in stale:
+            if self.anchor and k not in self._sensor:
+                self._sensor[k] = sensor_depth(kf, self.device)
+            built.append(anchored_rows(kf, self.anchor, self.device, self._sensor.get(k)))
+        capacity = 0 if self.depth is None else self.depth.shape[0]
+        if self._used + len(built) > capacity:
+            self._grow({k for k, _ in stale}, len(built), built[0][0].numel())
+        start = self._used
+        self.depth[start:start + len(built)] = torch.stack([z for z, _ in built])
+        self.confidence[start:start + len(built)] = torch.stack([C for _, C in built])
+        for n, (k, kf) in enumerate(stale):
+            self._slot[k], self._source[k] = start + n, kf.pointmap
+        self._used = start + len(built)
+
+    def _grow(self, rebuilt: set[int], extra: int, P: int) -> None:
+        """New planes holding the live rows (those not about to be rebuilt), with room for ``extra`` more."""
+        live = [k for k in self._slot if k not in rebuilt]
+        capacity = max(self.MIN_CAPACITY, int(self.GROWTH * (len(live) + extra)) + 1)
+        depth = torch.zeros(capacity, P, dtype=torch.float32, device=self.device)
+        confidence = torch.zeros_like(depth)
+        if live:
+            old = torch.tensor([self._slot[k] for k in live], dtype=torch.int64).to(self.device)
+            depth[: len(live)] = self.depth.index_select(0, old)
+            confidence[: len(live)] = self.confidence.index_select(0, old)
+        for n, k in enumerate(live):
+            self._slot[k] = n
+        for k in rebuilt:
+            self._slot.pop(k, None)
+        self.depth, self.confidence, self._used = depth, confidence, len(live)

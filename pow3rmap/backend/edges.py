@@ -10,6 +10,7 @@ gate and both keyframes have a point there; the match fraction is the share of j
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 
 import torch
 
@@ -42,10 +43,33 @@ def grid_pixels(H: int, W: int, stride: int, device) -> Tensor:
     return (v[:, None] * W + u[None, :]).reshape(-1)
 
 
-def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canonical_C_j: Tensor,
-                    weights: MatchWeights, matching: MatchingConfig, stride: int = 1,
-                    budget: int | None = None) -> tuple[DirectedEdge, float]:
-    """The direction i ← j of an edge and its match fraction (0..1).
+@dataclass(frozen=True)
+class MatchedDirection:
+    """The direction i ← j matched on the device, before its correspondences are compacted.
+
+    Attributes:
+        i, j: keyframe indices.
+        keep: (M,) bool the correspondences that pass, over the matched pixels of j.
+        n: (M,) int64 the matched pixel of i of each.
+        Q: (M,) Q of each.
+        grid: (M,) int64 j's pixel of each (the stride grid), or None when M = P (every pixel, in order).
+        count: () int64 number kept; fraction: () float32 the match fraction (device scalars).
+    """
+
+    i: int
+    j: int
+    keep: Tensor
+    n: Tensor
+    Q: Tensor
+    grid: Tensor | None
+    count: Tensor
+    fraction: Tensor
+
+
+def matched_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canonical_C_j: Tensor,
+                      weights: MatchWeights, matching: MatchingConfig, stride: int = 1) -> MatchedDirection:
+    """The direction i ← j matched (projective matching, Q and its gate, both keyframes' points), all on the
+    pass's device with no host read; `compact_directions` turns it into a `DirectedEdge`.
 
     Args:
         i, j: keyframe indices.
@@ -53,14 +77,9 @@ def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canon
         canonical_C_i, canonical_C_j: (H, W) the keyframes' canonical confidences (0 = no point).
         weights: Q and its gate.
         matching: projective matching settings.
-        stride: keep the correspondences of every stride-th pixel row and column only.
-        budget: keep at most this many correspondences, evenly spaced over the kept pixels in raster order
-            (so spread over the image); None = all.
-
-    Returns:
-        (DirectedEdge with compacted correspondences, match fraction over j's pixels). With the projection
-        shortcut (sensor depth) and stride > 1 only the grid pixels are matched, and the fraction is measured
-        on them: an unbiased estimate of the whole image's from stride⁻² of the work.
+        stride: keep the correspondences of every stride-th pixel row and column only. With the projection
+            shortcut (sensor depth) and stride > 1 only the grid pixels are matched, and the fraction is
+            measured on them: an unbiased estimate of the whole image's from stride⁻² of the work.
     """
     H, W = pair.X_ii.shape[:2]
     P = H * W
@@ -89,13 +108,42 @@ def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canon
         fraction = passed.float().mean()
         n, Q, passed = kept(n), kept(Q), kept(passed)
     keep = passed & (kept(canonical_C_j.reshape(P)) > 0) & (canonical_C_i.reshape(P)[n] > 0)
-    idx = torch.nonzero(keep)[:, 0]  # one host sync per direction: edges are built once per keyframe
-    if budget is not None and idx.numel() > budget:
-        idx = idx[torch.arange(budget, device=idx.device) * idx.numel() // budget]  # evenly spaced, increasing
-    m = idx if grid is None else grid[idx]
-    # Stored narrow (10 bytes per correspondence): pixel indices fit int32, Q needs no more than fp16.
-    edge = DirectedEdge(i, j, m.to(torch.int32), n[idx].to(torch.int32), Q[idx].to(torch.float16))
-    return edge, float(fraction)
+    return MatchedDirection(i, j, keep, n, Q, grid, keep.sum(), fraction)
+
+
+def compact_directions(directions: list[MatchedDirection], budget: int | None = None
+                       ) -> list[tuple[DirectedEdge, float]]:
+    """Each matched direction's kept correspondences compacted into a `DirectedEdge` (at most ``budget``,
+    evenly spaced over the kept pixels in raster order, so spread over the image; None = all), with its
+    match fraction (0..1). One host read for all of them (the counts and fractions together), then a
+    compaction of known size each: no per-direction synchronisation."""
+    if not directions:
+        return []
+    scalars = torch.stack([t.double() for d in directions for t in (d.count, d.fraction)]).tolist()
+    out = []
+    for k, d in enumerate(directions):
+        count, fraction = int(scalars[2 * k]), scalars[2 * k + 1]
+        idx = torch.nonzero_static(d.keep, size=count)[:, 0]  # increasing, as nonzero
+        if budget is not None and count > budget:
+            idx = idx[torch.arange(budget, device=idx.device) * count // budget]  # evenly spaced, increasing
+        m = idx if d.grid is None else d.grid[idx]
+        # Stored narrow (10 bytes per correspondence): pixel indices fit int32, Q needs no more than fp16.
+        out.append((DirectedEdge(d.i, d.j, m.to(torch.int32), d.n[idx].to(torch.int32), d.Q[idx].to(torch.float16)),
+                    fraction))
+    return out
+
+
+def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canonical_C_j: Tensor,
+                    weights: MatchWeights, matching: MatchingConfig, stride: int = 1,
+                    budget: int | None = None) -> tuple[DirectedEdge, float]:
+    """The direction i ← j of an edge and its match fraction (0..1): `matched_direction` then
+    `compact_directions` (arguments as there).
+
+    Returns:
+        (DirectedEdge with compacted correspondences, match fraction over j's pixels).
+    """
+    return compact_directions([matched_direction(i, j, pair, canonical_C_i, canonical_C_j, weights, matching,
+                                                 stride)], budget)[0]
 
 
 def project_match(X_ii: Tensor, X_ji: Tensor, K: Tensor, max_distance: float) -> tuple[Tensor, Tensor]:

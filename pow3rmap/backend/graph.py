@@ -8,7 +8,7 @@ keyframe j, the pixel n of keyframe i that matched it and the calibrated confide
 
 where x̂ and ŷ are the keyframes' (anchored) ray-constrained pointmaps. Only correspondences that
 passed matching and the Q gate are kept (compacted), so memory is what the matches need: 10 bytes
-per correspondence (two int32 pixels and a float16 Q, as `edges.match_direction` stores them), no
+per correspondence (two int32 pixels and a float16 Q, as `edges.compact_directions` stores them), no
 fixed per-keyframe buffer.
 """
 

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from pow3rmap.backend.edges import MatchWeights, match_direction
+from pow3rmap.backend.edges import MatchWeights, compact_directions, match_direction, matched_direction
 from pow3rmap.types import PairPass
 from pow3rmap.config import MatchingConfig
 from pow3rmap.geometry.camera import backproject_depth
@@ -42,3 +42,28 @@ def test_projection_shortcut_matches_projective_matching_on_sensor_depth():
     common = a.keys() & b.keys()
     assert len(common) > 0.9 * len(b)
     assert np.mean([a[m] == b[m] for m in common]) > 0.999
+
+
+def test_both_directions_compacted_together_equal_the_one_at_a_time_compaction():
+    # The backend matches both directions of an edge on the device and reads their counts and fractions in one
+    # host read (`compact_directions`). The edges must be bit for bit what compacting each direction with its
+    # own nonzero and float() gives (the earlier code), with and without a budget and on a stride grid.
+    weights = MatchWeights(None, 1.5)
+    cfg = MatchingConfig()
+    forward, C_0, C_4 = _pair(0, 4, with_K=True)
+    backward, _, _ = _pair(4, 0, with_K=True)
+    for stride, budget in ((1, None), (1, 1000), (4, 300)):
+        matched = [matched_direction(0, 4, forward, C_0, C_4, weights, cfg, stride),
+                   matched_direction(4, 0, backward, C_4, C_0, weights, cfg, stride)]
+        together = compact_directions(matched, budget)
+        for d, (edge, fraction) in zip(matched, together):
+            idx = torch.nonzero(d.keep)[:, 0]
+            if budget is not None and idx.numel() > budget:
+                idx = idx[torch.arange(budget) * idx.numel() // budget]
+            m = idx if d.grid is None else d.grid[idx]
+            assert fraction == float(d.fraction) and 0.5 < fraction <= 1.0
+            assert (edge.i, edge.j) == (d.i, d.j) and len(edge) == idx.numel() > 0
+            assert torch.equal(edge.pix_j, m.to(torch.int32)) and torch.equal(edge.pix_i, d.n[idx].to(torch.int32))
+            assert torch.equal(edge.q, d.Q[idx].to(torch.float16))
+            assert budget is None or len(edge) == budget
+        assert match_direction(0, 4, forward, C_0, C_4, weights, cfg, stride, budget)[1] == together[0][1]
