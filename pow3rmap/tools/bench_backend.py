@@ -1,22 +1,32 @@
 #!/usr/bin/env python3
-"""Benchmark: the backend's global Sim(3) solve vs the number of keyframes and edges.
+"""Benchmark: the backend's global Sim(3) solve vs the number of keyframes and edges, on the host and device paths.
 
 Synthetic keyframe graphs (`pow3rmap.backend.synthetic`: a box room, consecutive edges plus random loop
 edges between keyframes up to a quarter lap apart) at the network resolution (default 384×512), with
 the correspondences of every ``--stride``-th pixel row and column per edge direction (the backend's
 ``pixel_stride``; the paper uses every pixel, which only a GPU affords at these graph sizes). For each
-size: the median wall time of one solve from perturbed poses (10 Gauss-Newton iterations at most),
-split into linearisation (per-correspondence work) and the linear solves, and peak RSS. Baselines run
-in the same process on the same normal equations: a dense float64 Cholesky of the full system
-(torch) and SciPy's SuperLU, against CHOLMOD through cholespy, which the solver uses.
+size and each way of solving the reduced system (``backend.solve_on``): ``host`` (SciPy assembly, CHOLMOD
+through cholespy: the CPU's default), ``device`` (torch assembly on ``--device``, a dense Cholesky there up to
+``backend.dense_solve_max_dim`` unknowns: a GPU's default) and ``device-sparse`` (torch assembly, cholespy on
+the device's tensors), in the same process on the same graph:
+
+- the median wall time of one solve from perturbed poses (10 Gauss-Newton iterations at most) and its ratio to
+  the host path's;
+- the median time of one iteration's linear system (assembly + factorisation + solve, from the same
+  linearisation) and its ratio to the host path's;
+- the solve's working memory (the rise of the process's peak RSS during one solve, its high-water mark reset
+  first through /proc/self/clear_refs; on CUDA, torch's peak allocation) and the process's peak RSS;
+- how far each path's poses are from the host path's (metres, radians).
+
+Once per size, the linearisation (per-correspondence work, shared by all paths) and, as baselines on the host
+path's matrix, CHOLMOD alone and SciPy's SuperLU.
 
 Memory: the stored edges (10 B per correspondence and direction, as the backend stores them) and the
-keyframe data are the graph's; the solve's working memory on top of them is measured as the rise of the
-process's peak RSS during one solve (the high-water mark is reset first through /proc/self/clear_refs;
-on CUDA, torch's peak allocation). It is set by ``--chunk`` (``backend.chunk_correspondences``), not by
-the graph: ``--memory-only`` measures just that, for several chunk sizes, at ``--stride 1``.
+keyframe data are the graph's; the solve's working memory on top of them is set by ``--chunk``
+(``backend.chunk_correspondences``), not by the graph: ``--memory-only`` measures just that, for several chunk
+sizes, at ``--stride 1``.
 
-    python -m pow3rmap.tools.bench_backend [--sizes 50 200 500] [--stride 8] [--repeats 3] [--device cpu]
+    python -m pow3rmap.tools.bench_backend [--keyframes 50,500] [--stride 8] [--repeats 3] [--device cpu]
     python -m pow3rmap.tools.bench_backend --sizes 500 --stride 1 --memory-only --chunks 65536 1048576 --max-iter 2
 """
 
@@ -36,7 +46,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
 
-from pow3rmap.backend.solver import _assemble, _Problem, _sparse_cholesky_solve, solve_graph
+from pow3rmap.backend.solver import _assemble, _DeviceSystem, _Problem, _sparse_cholesky_solve, solve_graph
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.config import BackendConfig
 from pow3rmap.device import is_cuda
@@ -97,44 +107,101 @@ def bench_memory(N: int, args) -> list[dict]:
     return rows
 
 
-def median_time(fn, repeats: int) -> float:
+PATHS = (("host", dict(solve_on="host")), ("device", dict(solve_on="device")),
+         ("device-sparse", dict(solve_on="device", dense_solve_max_dim=0)))
+
+
+def _synchronise(device: torch.device) -> None:
+    if is_cuda(device):
+        torch.cuda.synchronize()
+
+
+def median_time(fn, repeats: int, device: torch.device = torch.device("cpu")) -> float:
     times = []
     for _ in range(repeats):
+        _synchronise(device)
         t0 = time.perf_counter()
         fn()
+        _synchronise(device)
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def _pose_difference(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]:
+    """Largest camera-centre distance (m) and relative rotation angle (rad) between two pose sets."""
+    A, B = Sim3(a.cpu()), Sim3(b.cpu())
+    angle = (A.inv() * B).log()[:, 3:6].norm(dim=-1)
+    return float((A.translation - B.translation).norm(dim=-1).max()), float(angle.max())
 
 
 def bench_size(N: int, args) -> dict:
     device = torch.device(args.device)
     G = make_graph(N, H=args.height, W=args.width, loops=N // 4, seed=0, stride=args.stride, device=device)
-    cfg = BackendConfig(max_iter=10, step_tol=0.0, cost_tol=0.0)  # 10 iterations: comparable work per size
     P = perturb(G.poses, rotation=0.01, translation=0.02, log_scale=0.01, seed=1)
     directed = [e for e in G.edges if len(e) > 0]
     correspondences = sum(len(e) for e in directed)
+    base = dict(max_iter=10, step_tol=0.0, cost_tol=0.0)  # 10 iterations at most: comparable work per size
 
-    solution = solve_graph(P, G.data, directed, [0], cfg)  # warm-up, and the result reported
-    solve_s = median_time(lambda: solve_graph(P, G.data, directed, [0], cfg), args.repeats)
-
-    problem = _Problem(directed, G.data, cfg)
-    lin_s = median_time(lambda: problem.linearise(Sim3(P)), args.repeats)
-    i, j, M, v, _ = problem.linearise(Sim3(P))
+    problem = _Problem(directed, G.data, BackendConfig(**base))
+    T = Sim3(P)
+    lin_s = median_time(lambda: problem.linearise(T), args.repeats, device)
+    i, j, M, v, _ = problem.linearise(T)
     variable = np.arange(N) - 1  # keyframe 0 fixed
-    H, g = _assemble(i, j, M, v, Sim3(P), variable)
+    H, g = _assemble(i, j, M, v, T, variable)
     chol_s = median_time(lambda: _sparse_cholesky_solve(H, g), args.repeats)
     lu_s = median_time(lambda: spla.splu(H.tocsc()).solve(g), args.repeats)
-    Hd = torch.from_numpy(H.toarray())
-    gd = torch.from_numpy(g)[:, None]
-    dense_s = median_time(lambda: torch.cholesky_solve(gd, torch.linalg.cholesky(Hd)), args.repeats)
-    return dict(N=N, edges=len(G.pairs), directed=len(directed), corr=correspondences, solve_s=solve_s,
-                iterations=solution.iterations, lin_ms=lin_s * 1e3, chol_ms=chol_s * 1e3, lu_ms=lu_s * 1e3,
-                dense_ms=dense_s * 1e3, cost_ratio=solution.final_cost / solution.initial_cost, rss=peak_rss_mb())
+
+    # Per path: one solve measured for its working memory (also the warm-up and the result compared), then
+    # the timings in interleaved rounds (host, device, device-sparse, host, ...) so that a slower stretch of a
+    # shared machine falls on every path alike; medians over the rounds.
+    paths, solves, systems = [], [], []
+    for name, overrides in PATHS:
+        cfg = BackendConfig(**base, **overrides)
+        out = {}
+        working = solve_working_mb(lambda: out.setdefault("s", solve_graph(P, G.data, directed, [0], cfg)), device)
+        solution = out["s"]
+        solves.append(lambda cfg=cfg: solve_graph(P, G.data, directed, [0], cfg))
+        if overrides["solve_on"] == "host":
+            systems.append(lambda: _sparse_cholesky_solve(*_assemble(i, j, M, v, T, variable)))
+            kind = "host"
+        else:
+            system = _DeviceSystem(i, j, N, [0], cfg, fix_scale=False)
+            systems.append(lambda system=system: system.step(M, v, T, i))
+            kind = "dense" if system.dense else "sparse"
+        paths.append(dict(name=name, kind=kind, working_mb=working, iterations=solution.iterations,
+                          poses=solution.poses, status=solution.status or "ok",
+                          cost_ratio=solution.final_cost / solution.initial_cost, rss=peak_rss_mb()))
+    solve_times = [[] for _ in paths]
+    system_times = [[] for _ in paths]
+    for _ in range(args.repeats):
+        for n in range(len(paths)):
+            solve_times[n].append(median_time(solves[n], 1, device))
+            system_times[n].append(median_time(systems[n], 1, device))
+    for p, st, yt in zip(paths, solve_times, system_times):
+        p["solve_s"], p["system_ms"] = statistics.median(st), statistics.median(yt) * 1e3
+    host = paths[0]
+    for p in paths:
+        p["dt"], p["dr"] = _pose_difference(host["poses"], p["poses"])
+        p["solve_ratio"], p["system_ratio"] = p["solve_s"] / host["solve_s"], p["system_ms"] / host["system_ms"]
+    return dict(N=N, edges=len(G.pairs), directed=len(directed), corr=correspondences, lin_ms=lin_s * 1e3,
+                chol_ms=chol_s * 1e3, lu_ms=lu_s * 1e3, unknowns=7 * (N - 1), paths=paths)
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--keyframes wants comma-separated integers, got {text!r}") from None
+    if not sizes or min(sizes) < 2:
+        raise argparse.ArgumentTypeError("--keyframes wants sizes of at least 2 keyframes")
+    return sizes
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 200, 500])
+    ap.add_argument("--keyframes", type=_sizes, default=None, metavar="N,N,...",
+                    help="graph sizes in keyframes, comma-separated (default 50,200,500)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 200, 500], help="the same, space-separated")
     ap.add_argument("--stride", type=int, default=8, help="correspondence grid stride (backend.pixel_stride)")
     ap.add_argument("--height", type=int, default=384)
     ap.add_argument("--width", type=int, default=512)
@@ -147,6 +214,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-mb", type=int, default=BackendConfig().solve_cache_mb,
                     help="backend.solve_cache_mb for --memory-only")
     args = ap.parse_args(argv)
+    if args.keyframes is not None:
+        args.sizes = args.keyframes
     if args.memory_only and "MALLOC_MMAP_THRESHOLD_" not in os.environ and argv is None:
         # glibc then returns every freed block over 64 kB at once, so the resident set follows live memory
         # and the high-water mark measures the solve; the variable is read at process start, hence the re-exec.
@@ -164,19 +233,25 @@ def main(argv=None) -> int:
                       f"{r['cost_ratio']:>10.2e} {r['rss']:>12.0f}", flush=True)
         return 0
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}, "
-          f"{args.width}x{args.height}, correspondences on every {args.stride}th pixel row/column")
-    print(f"{'KF':>5} {'edges':>6} {'corr':>9} {'solve s':>8} {'it':>3} {'lin ms':>8} {'CHOLMOD ms':>10} "
-          f"{'SuperLU ms':>10} {'dense ms':>9} {'dense/CHOLMOD':>13} {'cost ratio':>10} {'peak RSS MB':>11}")
+          f"{args.width}x{args.height}, correspondences on every {args.stride}th pixel row/column, "
+          f"backend.dense_solve_max_dim {BackendConfig().dense_solve_max_dim}, medians of {args.repeats}")
     rows = []
     for N in args.sizes:
         r = bench_size(N, args)
         rows.append(r)
-        print(f"{r['N']:>5} {r['edges']:>6} {r['corr']:>9} {r['solve_s']:>8.2f} {r['iterations']:>3} {r['lin_ms']:>8.1f} "
-              f"{r['chol_ms']:>10.2f} {r['lu_ms']:>10.2f} {r['dense_ms']:>9.1f} {r['dense_ms'] / r['chol_ms']:>13.1f} "
-              f"{r['cost_ratio']:>10.2e} {r['rss']:>11.0f}", flush=True)
+        print(f"\n{r['N']} keyframes ({r['unknowns']} unknowns), {r['edges']} edges, {r['corr']} correspondences: "
+              f"linearise {r['lin_ms']:.1f} ms; on the host path's matrix CHOLMOD alone {r['chol_ms']:.2f} ms, "
+              f"SuperLU {r['lu_ms']:.2f} ms")
+        print(f"  {'path':<14} {'system':>6} {'solve s':>8} {'vs host':>7} {'it':>3} {'system ms/it':>12} "
+              f"{'vs host':>7} {'working MiB':>11} {'peak RSS MiB':>12} {'Δt m':>8} {'Δθ rad':>8} {'cost ratio':>10}")
+        for p in r["paths"]:
+            print(f"  {p['name']:<14} {p['kind']:>6} {p['solve_s']:>8.3f} {p['solve_ratio']:>6.2f}× {p['iterations']:>3} "
+                  f"{p['system_ms']:>12.2f} {p['system_ratio']:>6.2f}× {p['working_mb']:>11.0f} {p['rss']:>12.0f} "
+                  f"{p['dt']:>8.1e} {p['dr']:>8.1e} {p['cost_ratio']:>10.2e}" + ("" if p["status"] == "ok" else
+                                                                                 f"  ({p['status']})"), flush=True)
     if len(rows) > 1:
         per_corr = [r["lin_ms"] / r["corr"] * 1e6 for r in rows]
-        print("linearisation per correspondence (ns): " + ", ".join(f"{x:.0f}" for x in per_corr)
+        print("\nlinearisation per correspondence (ns): " + ", ".join(f"{x:.0f}" for x in per_corr)
               + "  (flat = cost linear in edges)")
     return 0
 
