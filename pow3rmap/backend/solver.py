@@ -399,7 +399,7 @@ class _DeviceSystem:
     system without them, as the host path's removal does; once held, a keyframe stays held for the solve.
     ``fix_scale`` masks every σ the same way (`_without_scale`).
 
-    Dense (7n ≤ ``backend.dense_solve_max_dim``): the blocks go into a (7n, 7n) matrix by ``index_add_`` and
+    Dense (7n ≤ ``backend.dense_solve_max_dim``): the blocks' entries go into a (7n, 7n) matrix by ``index_add_`` and
     ``torch.linalg.cholesky_ex`` + ``cholesky_solve`` factorise and solve it on the device; its ``info`` flag
     (and a finiteness test) turns a failure into the status ``singular``. Sparse: the block pattern (unique
     block coordinates, each edge block's slot in it) is built once per solve and reused by every iteration;
@@ -427,7 +427,13 @@ class _DeviceSystem:
         self.held = torch.zeros(n, dtype=torch.bool, device=device)
         self.dense = 7 * n <= cfg.dense_solve_max_dim
         if self.dense:
-            self.dest = rows * (n + 1) + cols  # block of the (n+1)×(n+1) grid, row/column n = the dummy
+            # Each edge block's 49 entries straight into the row-major (7n, 7n) matrix, the dummy's all into one
+            # trailing element that is never read: no block grid, no copy into the matrix's layout.
+            offs = torch.arange(7, device=device)
+            element = ((7 * rows[:, None, None] + offs[None, :, None]) * (7 * n)
+                       + 7 * cols[:, None, None] + offs[None, None, :])
+            dummy = ((rows == n) | (cols == n))[:, None, None]
+            self.element = torch.where(dummy, torch.full_like(element, 49 * n * n), element).reshape(-1)
             return
         # Sparse pattern: every edge block's key r·n + c, the dummy's blocks all mapped to the key n² (sorted
         # last, dropped), and every diagonal block present (a held keyframe needs its unit diagonal).
@@ -459,9 +465,9 @@ class _DeviceSystem:
         g.index_add_(0, self.vj, g_blk).index_add_(0, self.vi, -g_blk)
         g = g[:n].reshape(-1)
         if self.dense:
-            grid = torch.zeros((n + 1) * (n + 1), 7, 7, dtype=torch.float64, device=self.device)
-            grid.index_add_(0, self.dest, values)
-            H = grid.view(n + 1, n + 1, 7, 7)[:n, :n].permute(0, 2, 1, 3).reshape(7 * n, 7 * n)
+            flat = torch.zeros(49 * n * n + 1, dtype=torch.float64, device=self.device)
+            flat.index_add_(0, self.element, values.reshape(-1))
+            H = flat[:-1].view(7 * n, 7 * n)  # contiguous: the factorisation copies nothing
             diagonal = H.diagonal()
         else:
             blocks = torch.zeros(self.blocks, 7, 7, dtype=torch.float64, device=self.device)

@@ -15,7 +15,8 @@ the device's tensors), in the same process on the same graph:
 - the median time of one iteration's linear system (assembly + factorisation + solve, from the same
   linearisation) and its ratio to the host path's;
 - the solve's working memory (the rise of the process's peak RSS during one solve, its high-water mark reset
-  first through /proc/self/clear_refs; on CUDA, torch's peak allocation) and the process's peak RSS;
+  first through /proc/self/clear_refs, exact with ``--exact-memory``; on CUDA, torch's peak allocation) and the
+  process's peak RSS;
 - how far each path's poses are from the host path's (metres, radians).
 
 Once per size, the linearisation (per-correspondence work, shared by all paths) and, as baselines on the host
@@ -208,6 +209,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--memory-only", action="store_true", help="measure the solve's working memory per chunk size")
+    ap.add_argument("--exact-memory", action="store_true",
+                    help="make glibc return freed blocks over 64 kB at once (re-exec), so that the working-memory "
+                         "column is the solve's on the CPU (without it, a lower bound: the rise counts only what "
+                         "glibc's cache of freed blocks could not serve); every large allocation then costs an mmap")
     ap.add_argument("--chunks", type=int, nargs="+", default=[1 << 16, 1 << 20],
                     help="backend.chunk_correspondences values for --memory-only")
     ap.add_argument("--max-iter", type=int, default=2, help="Gauss-Newton iterations for --memory-only")
@@ -216,10 +221,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.keyframes is not None:
         args.sizes = args.keyframes
-    if args.memory_only and "MALLOC_MMAP_THRESHOLD_" not in os.environ and argv is None:
+    if (args.memory_only or args.exact_memory) and "MALLOC_MMAP_THRESHOLD_" not in os.environ and argv is None:
         # glibc then returns every freed block over 64 kB at once, so the resident set follows live memory
         # and the high-water mark measures the solve; the variable is read at process start, hence the re-exec.
-        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"})
+        # As a module (not the script path), so the re-exec imports the same pow3rmap as this process.
+        os.execve(sys.executable, [sys.executable, "-m", __spec__.name, *sys.argv[1:]],
+                  {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"})
     if args.memory_only:
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}, "
               f"{args.width}x{args.height}, correspondences on every {args.stride}th pixel row/column, "
@@ -234,7 +241,8 @@ def main(argv=None) -> int:
         return 0
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}, "
           f"{args.width}x{args.height}, correspondences on every {args.stride}th pixel row/column, "
-          f"backend.dense_solve_max_dim {BackendConfig().dense_solve_max_dim}, medians of {args.repeats}")
+          f"backend.dense_solve_max_dim {BackendConfig().dense_solve_max_dim}, medians of {args.repeats}, working "
+          f"memory {'exact' if 'MALLOC_MMAP_THRESHOLD_' in os.environ or is_cuda(torch.device(args.device)) else 'a lower bound (see --exact-memory)'}")
     rows = []
     for N in args.sizes:
         r = bench_size(N, args)
