@@ -225,7 +225,8 @@ def main(argv=None) -> int:
         # glibc then returns every freed block over 64 kB at once, so the resident set follows live memory
         # and the high-water mark measures the solve; the variable is read at process start, hence the re-exec.
         # As a module (not the script path), so the re-exec imports the same pow3rmap as this process.
-        os.execve(sys.executable, [sys.executable, "-m", __spec__.name, *sys.argv[1:]],
+        command = ["-m", __spec__.name] if __spec__ is not None else [sys.argv[0]]
+        os.execve(sys.executable, [sys.executable, *command, *sys.argv[1:]],
                   {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"})
     if args.memory_only:
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, device {args.device}, "
