@@ -28,6 +28,10 @@ TINY = SHARED_FIXTURES / "pow3r_reference" / "tiny_inject0_cls.pth"
 needs_tum = pytest.mark.skipif(not TUM.is_dir(), reason=f"shared data {TUM} is not there")
 
 READS_PER_TRACKED_FRAME = 2  # the issue's budget: the convergence test and the result
+# A frame that starts a keyframe with the backend's solve on the device (`backend.solve_on: device`, CUDA's
+# default): 12 measured on these frames (the solve's convergence and summary, the edges' counts, the keyframe's
+# relative pose); 16 leaves room for a second edge to the new keyframe, and catches a read per pixel or per edge.
+READS_PER_KEYFRAME = 16
 WARMUP = 3  # frames before the steady state: the first keyframe, the first tracked frames
 
 
@@ -36,7 +40,7 @@ def _pipeline(model: str, device: str):
     from pow3rmap.io.datasets import open_sequence
     from pow3rmap.pipeline import Pipeline
 
-    overrides = [f"model.name={model}", f"runtime.device={device}"]
+    overrides = [f"model.name={model}", f"runtime.device={device}", "backend.solve_on=device"]
     if model == "pow3r":
         overrides.append(f"model.checkpoint={TINY}")
     frames = [read.frame for read in open_sequence(TUM, max_frames=12).reads()]
@@ -63,6 +67,8 @@ def test_a_tracked_oracle_frame_reads_the_host_at_most_twice():
     assert len(tracked) >= 5, f"too few tracked frames to measure: {details}"
     over = [dict(reads) for _, keyframe, reads in details if not keyframe and reads.total() > READS_PER_TRACKED_FRAME]
     assert max(tracked) <= READS_PER_TRACKED_FRAME, f"per tracked frame {tracked}; over budget: {over}"
+    assert keyframes, f"no keyframe among the measured frames: {details}"
+    assert max(keyframes) <= READS_PER_KEYFRAME, [dict(r) for _, keyframe, r in details if keyframe]
 
 
 @needs_tum
