@@ -52,7 +52,7 @@ step tests 150 python3 -m pytest -q -p no:cacheprovider --continue-on-collection
 step syncs 60 python3 -m pytest -q -s -p no:cacheprovider --continue-on-collection-errors tests/tracking/test_host_read_budget.py -k cuda
 step network 150 python3 -m pow3rmap.tools.bench_network --device cuda --variants fp32,bf16,compiled --runs 10 \
   --warmup 3 --json "$RESULTS/network.json"
-step backend 90 python3 -m pow3rmap.tools.bench_backend --device cuda --sizes 50 500 --repeats 3
+step backend 90 python3 -m pow3rmap.tools.bench_backend --device cuda --keyframes 50,500 --repeats 3
 step pipeline 90 python3 -m pow3rmap.tools.bench_pipeline "$TUM" --stride 2 --device cuda --modes default,hybrid \
   --set runtime.profile=true "${RETRIEVAL[@]}" --json "$RESULTS/pipeline.json"
 

@@ -71,11 +71,16 @@ def rows(results: Path) -> list[tuple[str, str, str]]:
 
     out.append(("step backend", _status(results, "backend"), ""))
     backend = (results / "backend.log").read_text().splitlines() if (results / "backend.log").is_file() else []
+    keyframes = None  # bench_backend prints "N keyframes (…):" and then one line per solve path
     for line in backend:
+        header = re.match(r"\s*(\d+) keyframes", line)
+        if header:
+            keyframes = header.group(1)
+            continue
         fields = line.split()
-        if fields and fields[0] in ("50", "500") and len(fields) > 3:
-            out.append((f"backend solve, {fields[0]} keyframes", line.strip(),
-                        "<= 100 ms at 500" if fields[0] == "500" else ""))
+        if keyframes and len(fields) > 3 and fields[0] != "path" and re.match(r"[\d.]+$", fields[2] if len(fields) > 2 else ""):
+            out.append((f"backend solve, {keyframes} keyframes, {fields[0]}", " ".join(fields[1:]),
+                        "<= 100 ms at 500" if keyframes == "500" else ""))
 
     out.append(("step pipeline", _status(results, "pipeline"), ""))
     pipeline = _json(results / "pipeline.json") or {}
