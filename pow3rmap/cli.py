@@ -17,6 +17,7 @@ import sys
 from typing import Sequence
 
 from . import __version__
+from .device import DEVICE_NAMES
 from .errors import Pow3rmapError, Terminated
 
 log = logging.getLogger("pow3rmap")
@@ -61,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(run)
     run.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
     run.add_argument("--max-frames", type=int, metavar="N", help="stop after N processed frames")
-    run.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device (default auto)")
+    run.add_argument("--device", choices=DEVICE_NAMES, help="compute device (default auto)")
     run.add_argument("--profile", action="store_true",
                      help="wait for the device at every stage boundary, so that summary.json's stage_ms times each "
                      "stage's own GPU work (runtime.profile; costs the host/device overlap; CPU times are exact anyway)")
@@ -220,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
     fit.add_argument("--calib", metavar="YAML", help="calibration file (for every SEQ)")
     fit.add_argument("--checkpoint", metavar="PTH", help="Pow3R checkpoint for --features tokens")
-    fit.add_argument("--device", choices=("auto", "cpu", "cuda"), help="compute device for tokens (default auto)")
+    fit.add_argument("--device", choices=DEVICE_NAMES, help="compute device for tokens (default auto)")
     fit.add_argument("--seed", type=int, default=0, help="seed of the PCA subsample and k-means (0)")
     _add_config_args(fit)
     fit.set_defaults(handler=_cmd_fit_codebook)

@@ -21,6 +21,7 @@ from typing import Any, Literal, Mapping, Sequence
 import yaml
 
 from .errors import ConfigError
+from .device import DeviceName
 
 
 def _doc(text: str, **kwargs: Any) -> Any:
@@ -604,7 +605,7 @@ class ViewerConfig:
 class RuntimeConfig:
     """Where and how the computation runs."""
 
-    device: Literal["auto", "cpu", "cuda"] = _doc("Compute device; auto = CUDA when present, else CPU.", default="auto")
+    device: DeviceName = _doc("Compute device; auto = CUDA when present, else CPU.", default="auto")
     threads: int | None = _doc("CPU threads for torch; null = torch's default.", default=None)
     deterministic: bool = _doc(
         "`run` gives byte-identical outputs run to run on the CPU (wall times aside): Open3D's kernels run on one "

@@ -1,5 +1,8 @@
 """Device resolution: the one module that names CUDA.
 
+torch is imported inside the functions that need it, so the configuration and the CLI, which take their
+device names from here, start without it.
+
 Everything else receives a `torch.device` and allocates on it, so the same code runs on CPU and GPU.
 """
 
@@ -8,10 +11,16 @@ from __future__ import annotations
 import os
 import threading
 from contextlib import contextmanager
-
-import torch
+from typing import Literal, get_args
 
 from .errors import DeviceError
+
+
+#: The device names a user may give (``--device``, ``runtime.device``); ``cuda:N`` is accepted as well.
+DeviceName = Literal["auto", "cpu", "cuda"]
+DEVICE_NAMES: tuple[str, ...] = get_args(DeviceName)
+#: The accelerator's device name, for code that parametrises over devices (`pow3rmap.testing.DEVICES`).
+ACCELERATOR = "cuda"
 
 
 def resolve_device(name: str = "auto") -> torch.device:
@@ -23,6 +32,8 @@ def resolve_device(name: str = "auto") -> torch.device:
     Raises:
         DeviceError: CUDA asked for but not available, or an unknown name.
     """
+    import torch
+
     if name == "auto":
         return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
     if name == "cpu":
@@ -46,9 +57,26 @@ def host_reads_are_free(device: torch.device) -> bool:
     return device.type == "cpu"
 
 
+def reset_peak_memory(device: torch.device) -> None:
+    """Start counting the peak of the device's allocations afresh (`peak_memory_bytes`); nothing on the CPU."""
+    import torch
+
+    if is_cuda(device):
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def peak_memory_bytes(device: torch.device) -> int | None:
+    """The device's peak allocation since `reset_peak_memory`, in bytes; None on the CPU (no allocator count)."""
+    import torch
+
+    return int(torch.cuda.max_memory_allocated(device)) if is_cuda(device) else None
+
+
 def synchronize(device: torch.device) -> None:
     """Wait until the work queued on ``device`` has run (CUDA kernels are asynchronous); on the CPU every op has
     finished when it returns, so there is nothing to wait for. `StageTimer` calls it under ``runtime.profile``."""
+    import torch
+
     if is_cuda(device):
         torch.cuda.synchronize(device)
 
@@ -71,6 +99,8 @@ def tf32_matmuls(device: torch.device):
     cuDNN convolutions are left alone: PyTorch already allows TF32 there by default.
     """
     global _tf32_holders, _tf32_before
+    import torch
+
     if not is_cuda(device):
         yield
         return

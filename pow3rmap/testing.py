@@ -17,6 +17,8 @@ from pathlib import Path
 
 import torch
 
+from .device import ACCELERATOR
+
 F64, F32 = torch.float64, torch.float32
 
 
@@ -29,7 +31,7 @@ def __getattr__(name: str):
     cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available on this machine")
     values = {
         "CUDA": cuda,
-        "DEVICES": [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=cuda)],
+        "DEVICES": [pytest.param("cpu", id="cpu"), pytest.param(ACCELERATOR, id=ACCELERATOR, marks=cuda)],
         "DTYPES": [pytest.param(F64, id="f64"), pytest.param(F32, id="f32")],
     }
     globals().update(values)  # later lookups find them without calling this again

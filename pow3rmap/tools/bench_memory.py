@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from pow3rmap.config import load_config
-from pow3rmap.device import resolve_device
+from pow3rmap.device import peak_memory_bytes, reset_peak_memory, resolve_device
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
 
@@ -106,8 +106,7 @@ def main() -> int:
     device = resolve_device(args.device)
     seq = open_sequence(args.seq, format=cfg.data.format, calib=cfg.data.calib, stride=cfg.data.stride,
                         max_frames=cfg.data.max_frames)
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(device)
+    reset_peak_memory(device)
     pipeline = Pipeline(cfg, device)
     for i in range(len(seq)):
         pipeline.step(seq[i])
@@ -141,8 +140,9 @@ def main() -> int:
     worst = pointmap * (1 + mos / kfs) + args.edges_per_kf * 2 * h * w * 10
     print(f"worst case at {args.edges_per_kf:g} full-density edges per keyframe: {worst / 2**20:.2f} MiB per keyframe, "
           f"{int((BUDGET - weights) // worst)} keyframes in 8 GiB beside the weights")
-    if dev == "cuda":
-        print(f"peak CUDA allocation of the run: {torch.cuda.max_memory_allocated(device) / GIB:.2f} GiB")
+    peak = peak_memory_bytes(device)
+    if peak is not None:
+        print(f"peak {dev} allocation of the run: {peak / GIB:.2f} GiB")
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     return 0
 
