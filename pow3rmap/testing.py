@@ -108,3 +108,24 @@ def count_host_reads(accelerator_policy: bool = True) -> Iterator[collections.Co
                 setattr(owner, attr, original)
             else:  # inherited (from torch._C.TensorBase): removing the wrapper uncovers it again
                 delattr(owner, attr)
+
+
+def synthetic_frames(n: int = 2, h: int = 64, w: int = 96, seed: int = 0, focal: float = 0.8,
+                     noise: float = 10.0) -> list:
+    """``n`` smooth random RGB-D `Frame`s of (h, w): textured images with Gaussian noise of std ``noise`` (of 255),
+    depth 1–3 m with 20 % holes, and a 640×480-like K of focal ``focal``·w, centred (values are only plausible)."""
+    import numpy as np
+
+    from .frames import Frame
+
+    rng = np.random.default_rng(seed)
+    K = np.array([[focal * w, 0, (w - 1) / 2], [0, focal * w, (h - 1) / 2], [0, 0, 1]])
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    frames = []
+    for i in range(n):
+        rgb = np.stack([np.sin(6 * xx + i + c) * np.cos(5 * yy - c) for c in range(3)], -1) * 100 + 128
+        rgb = (rgb + rng.normal(0, noise, rgb.shape)).clip(0, 255).astype(np.uint8)
+        depth = (1.5 + 0.5 * np.sin(3 * xx + i) + yy).astype(np.float32)
+        depth[rng.random((h, w)) < 0.2] = 0
+        frames.append(Frame(index=i, timestamp=float(i), rgb=rgb, depth=depth, K=K))
+    return frames

@@ -48,7 +48,7 @@ from pow3rmap.device import is_cuda, resolve_device, synchronize
 from pow3rmap.frames import Frame
 from pow3rmap.models.pow3r import RELEASE_DEFINITION, Pow3R, make_priors
 from pow3rmap.models.pow3r_predictor import Pow3rPredictor, network_dtypes
-from pow3rmap.testing import SHARED_FIXTURES
+from pow3rmap.testing import SHARED_FIXTURES, synthetic_frames
 
 UPSTREAM_TIMING = SHARED_FIXTURES / "pow3r_reference" / "timing_cpu_real_config.json"
 
@@ -72,19 +72,8 @@ PASSES = ("track", "pair")
 
 
 def make_frames(h: int, w: int, n: int = 2, seed: int = 0) -> list[Frame]:
-    """Smooth random RGB-D frames: images with texture and noise, depth 1–3 m with 20 % holes, and a
-    640×480-like K (focal 0.82 of the width) scaled to (h, w)."""
-    rng = np.random.default_rng(seed)
-    K = np.array([[0.82 * w, 0, (w - 1) / 2], [0, 0.82 * w, (h - 1) / 2], [0, 0, 1]])
-    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
-    frames = []
-    for i in range(n):
-        rgb = np.stack([np.sin(6 * xx + i + c) * np.cos(5 * yy - c) for c in range(3)], -1) * 100 + 128
-        rgb = (rgb + rng.normal(0, 25, rgb.shape)).clip(0, 255).astype(np.uint8)
-        depth = (1.5 + 0.5 * np.sin(3 * xx + i) + yy).astype(np.float32)
-        depth[rng.random((h, w)) < 0.2] = 0
-        frames.append(Frame(index=i, timestamp=float(i), rgb=rgb, depth=depth, K=K))
-    return frames
+    """`pow3rmap.testing.synthetic_frames` with a 640×480-like K (focal 0.82 of the width) and noisy images."""
+    return synthetic_frames(n, h, w, seed, focal=0.82, noise=25.0)
 
 
 class PeakRSS:

@@ -9,11 +9,10 @@ import torch
 
 from pow3rmap.config import ModelConfig
 from pow3rmap.device import tf32_matmuls
-from pow3rmap.frames import Frame
 from pow3rmap.models.pow3r import Pow3R
 from pow3rmap.models.pow3r_predictor import Pow3rPredictor, network_dtypes
 from pow3rmap.testing import CUDA as needs_cuda
-from pow3rmap.testing import DEVICES
+from pow3rmap.testing import DEVICES, synthetic_frames
 
 CPU, CUDA = torch.device("cpu"), torch.device("cuda")  # a device object needs no GPU: only its type is read
 BF16, FP16, FP32 = torch.bfloat16, torch.float16, torch.float32
@@ -29,17 +28,7 @@ ONE_BLOCK_DEF = (
 
 def _frames(n=2, h=64, w=96, seed=0):
     """Smooth random RGB-D frames with a 640×480-like K scaled to w (values only need to be plausible)."""
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
-    K = np.array([[0.8 * w, 0, (w - 1) / 2], [0, 0.8 * w, (h - 1) / 2], [0, 0, 1]])
-    frames = []
-    for i in range(n):
-        rgb = np.stack([np.sin(6 * xx + i + c) * np.cos(5 * yy - c) for c in range(3)], -1) * 100 + 128
-        rgb = (rgb + rng.normal(0, 10, rgb.shape)).clip(0, 255).astype(np.uint8)
-        depth = (1.5 + 0.5 * np.sin(3 * xx + i) + yy).astype(np.float32)
-        depth[rng.random((h, w)) < 0.2] = 0
-        frames.append(Frame(index=i, timestamp=float(i), rgb=rgb, depth=depth, K=K))
-    return frames
+    return synthetic_frames(n, h, w, seed, focal=0.8, noise=10.0)
 
 
 @pytest.mark.parametrize(
