@@ -32,8 +32,9 @@ class Frame:
     pose_gt: np.ndarray | None = None
     name: str = ""
 
-    # The frame's images on a device, uploaded once (`on`): every consumer of a frame shares them.
-    _uploads: dict = field(default_factory=dict, repr=False, compare=False)
+    # The frame's images on a device, uploaded once (`on`): every consumer of a frame shares them. Not an init
+    # field, so `dataclasses.replace(frame, depth=...)` starts a new cache instead of sharing the old uploads.
+    _uploads: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
