@@ -580,8 +580,8 @@ class ViewerConfig:
     max_rate_hz: float = _doc(
         "At most this many page updates a second (camera, path, new keyframes together). Each update makes the page "
         "draw for a moment, so the rate, not the map's size, sets what an open page costs; measured in "
-        "docs/performance.md (a page drawn in software on the run's own 2 CPU cores: 1 Hz about 0.6 of a core, "
-        "5 Hz over a core).",
+        "docs/performance.md (a page drawn in software on the run's own 2 CPU cores: 0.6-1.0 of a core at 1 Hz, "
+        "1.65 cores at 5 Hz).",
         default=2.0,
     )
     points_per_keyframe: int = _doc(
