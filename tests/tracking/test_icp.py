@@ -1,5 +1,6 @@
 """Point-to-plane ICP on projective association: known motions on real frames, failures as statuses."""
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -67,14 +68,14 @@ def test_pipeline_counts_lost_frames_and_keeps_going(frames):
     pipeline = Pipeline(cfg, torch.device("cpu"))
     pipeline.step(frames[0])
     wall = Frame(index=1, timestamp=1 / 30, rgb=frames[1].rgb, depth=np.full_like(frames[1].depth, 0.5), K=frames[1].K)
-    first, second = pipeline.step(wall), pipeline.step(Frame(**{**wall.__dict__, "index": 2}))
+    first, second = pipeline.step(wall), pipeline.step(dataclasses.replace(wall, index=2))
     assert first.status == LOST and not first.keyframe
     assert second.status == LOST and second.keyframe  # re-anchored after 2 lost frames in a row
     assert pipeline.lost_frames == 2
     assert np.all(np.isfinite(first.T_WC))
     # Now the keyframe is the wall itself: a single plane against a single plane is degenerate (the
     # normal equations are singular), which must come back as a status, not an exception.
-    third = pipeline.step(Frame(**{**wall.__dict__, "index": 3}))
+    third = pipeline.step(dataclasses.replace(wall, index=3))
     assert third.status == LOST and "singular" in third.reason
     assert pipeline.lost_frames == 3
 
