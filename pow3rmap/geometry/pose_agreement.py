@@ -45,3 +45,21 @@ def disagreement_px(points: np.ndarray, K: np.ndarray, T_a: np.ndarray, T_b: np.
         z = np.maximum(P[:, 2], 1e-6)
         uv.append(np.stack([K[0, 0] * P[:, 0] / z + K[0, 2], K[1, 1] * P[:, 1] / z + K[1, 2]], -1))
     return float(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))
+
+
+def view_overlap(points: np.ndarray, T_c_view: np.ndarray, K: np.ndarray, shape: tuple[int, int],
+                 near: float = 0.1) -> np.ndarray:
+    """(M,) fraction of a view's ``points`` (N, 3, its camera frame) that each of M cameras sees: in front of
+    it (beyond ``near`` metres) and inside its (H, W) image, with the view → camera poses ``T_c_view``
+    (M, 4, 4) and those cameras' intrinsics ``K`` (3, 3). No depth test: the poses may be off by more than the
+    surfaces are apart, which is what the candidates are verified for."""
+    if len(points) == 0:
+        return np.zeros(len(T_c_view))
+    P = np.einsum("mij,nj->mni", T_c_view[:, :3, :3], points) + T_c_view[:, None, :3, 3]
+    z = P[..., 2]
+    safe = np.where(z > near, z, 1.0)
+    u = K[0, 0] * P[..., 0] / safe + K[0, 2]
+    v = K[1, 1] * P[..., 1] / safe + K[1, 2]
+    H, W = shape
+    inside = (z > near) & (u >= -0.5) & (u < W - 0.5) & (v >= -0.5) & (v < H - 0.5)
+    return inside.mean(axis=1)
