@@ -34,6 +34,18 @@ feature_pose:
   min_inliers: 20
   unverified_min_overlap: 0.5
   max_features: 1000
+geometry_pose:
+  enabled: true
+  voxel: 0.05
+  depth_max: 4.0
+  inlier_voxels: 1.5
+  min_inliers: 100
+  min_fitness: 0.3
+  ransac_iterations: 5000
+  weak_ratio: 0.01
+  min_texture: 100
+  nearby: 3
+  nearby_min_overlap: 0.3
 sites:
   scale: true
   scale_min_pixels: 50
@@ -145,6 +157,7 @@ reloc:
   enabled: true
   min_match_fraction: 0.3
   strict: true
+  recover_keyframes: 3
 runtime:
   device: auto
   threads: null

@@ -196,6 +196,42 @@ class FeaturePoseConfig:
 
 
 @dataclass(frozen=True)
+class GeometryPoseConfig:
+    """Sensor front end: a pose from the depth's geometry alone (FPFH features, RANSAC), used where the colour
+    gives the feature pose too little support (feature check, loop verification, relocalisation), and the
+    test of whether a frame's geometry constrains ICP at all (docs/sensor_tracking.md)."""
+
+    enabled: bool = _doc("Use geometric registration where SIFT has too little support.", default=True)
+    voxel: float = _doc("Voxel size the depth is down-sampled to before normals and FPFH (metres); FPFH's radius "
+                        "is 5 voxels.", default=0.05)
+    depth_max: float = _doc("Depth beyond this is left out of the geometric features (metres).", default=4.0)
+    inlier_voxels: float = _doc("RANSAC inlier distance, in voxels.", default=1.5)
+    min_inliers: int = _doc("Fewest RANSAC inliers (down-sampled points) for a geometric pose.", default=100)
+    min_fitness: float = _doc("Smallest fraction of the frame's down-sampled points that the geometric pose "
+                              "places within the inlier distance of the other frame's (0..1).", default=0.3)
+    ransac_iterations: int = _doc("RANSAC iterations at most (it stops earlier at 0.999 confidence).",
+                                  default=5000)
+    weak_ratio: float = _doc(
+        "A pose direction is unconstrained when its eigenvalue of the point-to-plane normal matrix (points "
+        "centred, rotations scaled by their spread) is below this fraction of the largest. One plane leaves 3, "
+        "two planes 1.", default=0.01)
+    min_texture: int = _doc(
+        "A keyframe with fewer SIFT features than this has too little texture for retrieval: its loop "
+        "candidates, and a lost frame's relocalisation candidates, come from the poses (nearby keyframes whose "
+        "view overlaps) and are verified geometrically.", default=100)
+    nearby: int = _doc("Candidates taken from the poses for such a keyframe or lost frame.", default=3)
+    nearby_min_overlap: float = _doc(
+        "Fraction of a keyframe's points (at the current poses) that must fall inside a candidate's view.",
+        default=0.3)
+
+    def __post_init__(self) -> None:
+        if self.voxel <= 0 or self.depth_max <= 0 or self.inlier_voxels <= 0 or self.min_inliers < 3:
+            raise ConfigError("geometry_pose.voxel, depth_max and inlier_voxels must be > 0, min_inliers >= 3")
+        if not 0 <= self.min_fitness <= 1 or not 0 < self.weak_ratio < 1 or not 0 <= self.nearby_min_overlap <= 1:
+            raise ConfigError("geometry_pose.min_fitness and nearby_min_overlap must be in [0, 1], weak_ratio in (0, 1)")
+
+
+@dataclass(frozen=True)
 class HybridConfig:
     """The hybrid variant (paper Sec. III-G): every ``every``-th processed frame is tracked by point-to-plane
     ICP of its sensor depth against the current keyframe's canonical pointmap instead of a network pass.
@@ -518,6 +554,9 @@ class RelocConfig:
     enabled: bool = _doc("Try to relocalise lost frames against the keyframe database.", default=True)
     min_match_fraction: float = _doc("Every (strict) candidate must clear this match fraction.", default=0.3)
     strict: bool = _doc("true = every retrieved candidate must pass; false = at least one (ETH3D).", default=True)
+    recover_keyframes: int = _doc(
+        "A relocalised frame is also matched with this many of the keyframes made just before the loss, so the "
+        "backend corrects what they drifted (0 = only the retrieved ones).", default=3)
 
 
 @dataclass(frozen=True)
@@ -630,6 +669,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
     feature_pose: FeaturePoseConfig = field(default_factory=FeaturePoseConfig)
+    geometry_pose: GeometryPoseConfig = field(default_factory=GeometryPoseConfig)
     sites: SitesConfig = field(default_factory=SitesConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

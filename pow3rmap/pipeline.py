@@ -19,6 +19,7 @@ corrections and loop closures move all frames: `Pipeline.poses` recomposes them.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from collections.abc import Iterable, Iterator
@@ -85,6 +86,8 @@ class StepResult:
         tracked_against: the keyframe the frame was tracked against (−1: not tracked).
         T_tracked: (4, 4) the tracker's pose relative to it (differs from T_ref for new keyframes).
         by_icp: True for a hybrid-mode frame tracked by ICP instead of a network pass.
+        verified: False when the tracker kept a pose that nothing checked (geometry that constrains it only
+            partly, and no feature support); written as unverified.
     """
 
     index: int
@@ -99,6 +102,7 @@ class StepResult:
     tracked_against: int = -1
     T_tracked: np.ndarray = field(default_factory=lambda: np.eye(4))
     by_icp: bool = False  # a hybrid-mode ICP frame
+    verified: bool = True
 
     def pose_relative_to(self, keyframe: int) -> np.ndarray | None:
         """The pose relative to ``keyframe`` from tracking alone (no backend correction), or None."""
@@ -166,6 +170,10 @@ class Pipeline:
         self._uncounted: list = []  # () device counts of the pointmaps added since `map_points` was last read
         self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
         self._consecutive_lost = 0
+        # The lost frames since the last tracked one (result position, frame, prediction): tracked again
+        # against the keyframe a relocalisation makes (`_retrack_lost`). Bounded: a re-anchoring ends them.
+        self._lost_recent: list[tuple[int, Frame, object]] = []
+        self.retracked_frames = 0
         self.resumed_keyframes = 0  # keyframes loaded from a finished run's map (`resume_from`)
         self.relocalised_at: int | None = None  # the frame that placed a resumed session against that map
         self._resume_left = 0  # frames that may still try to relocalise against it
@@ -173,7 +181,7 @@ class Pipeline:
         self.retrieval = make_retrieval(cfg.retrieval, self.predictor, device) if needs_retrieval else None
         self.backend = (Backend(cfg.backend, self.frontend, self.map, self.retrieval, device, matching=cfg.matching,
                                 reloc=cfg.reloc, min_gap=cfg.retrieval.min_gap, anchor=cfg.sites.anchor,
-                                sync=self.timer.sync)
+                                sync=self.timer.sync, geometry=cfg.geometry_pose)
                         if cfg.backend.enabled else None)
         self.hybrid = HybridIcp(cfg.hybrid, device) if cfg.hybrid.enabled else None
         self.hybrid_counts = {"icp_frames": 0, "icp_fallbacks": 0, "network_frames": 0}
@@ -296,7 +304,7 @@ class Pipeline:
 
     def summary(self) -> dict:
         """Backend and relocalisation counters for summary.json."""
-        out = {"relocalisations": self.relocalisations}
+        out = {"relocalisations": self.relocalisations, "retracked_frames": self.retracked_frames}
         out.update(self.frontend.summary())
         if self.hybrid is not None:
             out["hybrid"] = dict(self.hybrid_counts)
@@ -334,15 +342,17 @@ class Pipeline:
         T_WC = self._keyframe_pose(reference) @ track.T_kf
         with self.timer("decide"):
             new_keyframe = self.frontend.is_new_keyframe(track)
+        self._lost_recent.clear()
         if new_keyframe:
             k = self._add_keyframe(frame, T_WC, prediction)
             return (StepResult(frame.index, frame.timestamp, T_WC, TRACKED, True, track.score, reference=k,
-                               tracked_against=reference, T_tracked=track.T_kf.copy()), (k, None, True))
+                               tracked_against=reference, T_tracked=track.T_kf.copy(), verified=track.verified),
+                    (k, None, True))
         with self.timer("map"):
             self.frontend.update_keyframe(keyframe, track)
             self._T_kf_prev = track.T_kf
             self._maybe_add_map_only(frame, prediction, track)
-        return self._tracked(frame, T_WC, track.score, reference, track.T_kf), None
+        return self._tracked(frame, T_WC, track.score, reference, track.T_kf, verified=track.verified), None
 
     # -- helpers --------------------------------------------------------------------------------
 
@@ -383,10 +393,11 @@ class Pipeline:
 
     @staticmethod
     def _tracked(frame: Frame, T_WC: np.ndarray, score: float, reference: int, T_kf: np.ndarray,
-                 by_icp: bool = False) -> StepResult:
+                 by_icp: bool = False, verified: bool = True) -> StepResult:
         """The result of a frame tracked against keyframe ``reference`` that did not become a keyframe."""
         return StepResult(frame.index, frame.timestamp, T_WC, TRACKED, False, score, reference=reference,
-                          T_ref=T_kf.copy(), tracked_against=reference, T_tracked=T_kf.copy(), by_icp=by_icp)
+                          T_ref=T_kf.copy(), tracked_against=reference, T_tracked=T_kf.copy(), by_icp=by_icp,
+                          verified=verified)
 
     def _track(self, prediction, keyframe: Keyframe):
         """Track from the motion prior; the front end may also try the last frame's pose (ICP converges only
@@ -476,13 +487,15 @@ class Pipeline:
             log.warning("frame %d: tracking lost (%s); %d lost so far", frame.index, reason, self.lost_frames)
         if self.backend is not None:
             with self.timer("reloc"):
-                reloc = self.backend.relocalise(frame, self.frontend.frame_features(prediction), strict)
+                reloc = self.backend.relocalise(frame, self.frontend.frame_features(prediction), strict,
+                                                T_WC_guess=T_WC if reinit else None)
             if reloc is not None:
                 # Continue from the relocalised pose, not the stale pre-loss one (docs/design.md §Known upstream bugs).
                 self.relocalisations += 1
                 log.info("frame %d: relocalised against keyframe %d", frame.index, reloc.edges[0].i)
                 k = self._add_keyframe(frame, reloc.T_WC, prediction, reloc=reloc)
                 self._consecutive_lost = 0
+                self._retrack_lost(k)
                 return (StepResult(frame.index, frame.timestamp, reloc.T_WC, RELOCALISED, True, score, reason,
                                    reference=k), (k, reloc, True))
         if reinit and self._consecutive_lost >= self.cfg.keyframes.reinit_after_lost:
@@ -491,6 +504,26 @@ class Pipeline:
                         frame.index, self._consecutive_lost)
             k = self._add_keyframe(frame, T_WC)
             self._consecutive_lost = 0
+            self._lost_recent.clear()
             return StepResult(frame.index, frame.timestamp, T_WC, LOST, True, score, reason, reference=k), (k, None, False)
+        if prediction is not None and not self.frontend.two_view:
+            self._lost_recent.append((len(self.results), frame, prediction))
         return (StepResult(frame.index, frame.timestamp, T_WC, LOST, False, score, reason, reference=reference,
                            T_ref=T_ref), None)
+
+    def _retrack_lost(self, k: int) -> None:
+        """Track the frames lost just before a relocalisation again, against the keyframe k it made (they are
+        a few frames from it): a frame that ICP now places with the keyframe criterion's overlap, verified, is
+        written as tracked relative to k instead of at its stale pre-loss pose. Two-view predictions are passes
+        against the old keyframe, so only the sensor front end's pyramids are tracked again."""
+        keyframe = self.map.keyframes[k]
+        for position, frame, prediction in self._lost_recent:
+            track = self.frontend.track(prediction, keyframe, np.eye(4), np.eye(4))
+            if not (track.ok and track.verified and track.score >= self.cfg.keyframes.min_overlap):
+                continue
+            T_WC = self._keyframe_pose(k) @ track.T_kf
+            self.results[position] = dataclasses.replace(
+                self._tracked(frame, T_WC, track.score, k, track.T_kf), reason="tracked again after relocalisation")
+            self.lost_frames -= 1
+            self.retracked_frames += 1
+        self._lost_recent.clear()

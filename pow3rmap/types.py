@@ -85,6 +85,8 @@ class Track:
         X_kk: (H, W, 3) float32 the keyframe pixels' prediction of this pass, in keyframe coordinates, which
             Eq. 2 fuses into the keyframe (two-view tracking; None for ICP, which adds nothing).
         C_kk: (H, W) float32 its confidence (None with X_kk).
+        verified: False when the tracker kept a pose that nothing checked (geometry that constrains it only
+            partly, and no feature support): the frame is written as unverified.
     """
 
     T_kf: np.ndarray
@@ -93,3 +95,4 @@ class Track:
     score: float
     X_kk: Tensor | None = None
     C_kk: Tensor | None = None
+    verified: bool = True

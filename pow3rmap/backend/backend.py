@@ -22,7 +22,13 @@ e.g. at low frame rates) the edge is added as any loop edge.
 Relocalisation (a lost frame): the frame queries the database without being inserted; it becomes a
 keyframe only if every candidate (``reloc.strict``) clears ``reloc.min_match_fraction``; its pose
 starts from the first candidate's, moved by the relative pose the pass (or the feature RANSAC of the
-sensor front end) gives, and a solve follows. Tracking continues from the relocalised keyframe.
+sensor front end) gives, and a solve follows. Tracking continues from the relocalised keyframe. The
+relocalised frame is also matched with the ``reloc.recover_keyframes`` keyframes made just before the loss:
+they may have drifted on the way into it, and those edges let the solve correct them.
+
+Without texture (the front end's `low_texture`: too few SIFT features for retrieval) candidates come from
+the poses instead: the keyframes whose view holds most of the new keyframe's points at the current poses
+(a lost frame: at its last tracked pose), verified by the front end's geometric registration.
 
 Modes: ``single`` runs the solve inside `add_keyframe` (deterministic); ``thread`` runs it on one
 background thread, so the front end goes on tracking. Edges are always built on the caller's thread
@@ -42,11 +48,11 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..config import BackendConfig, MatchingConfig, RelocConfig
+from ..config import BackendConfig, GeometryPoseConfig, MatchingConfig, RelocConfig
 from ..frames import Frame
 from ..geometry.camera import pixel_rays
 from ..geometry.lie import Sim3
-from ..geometry.pose_agreement import disagreement_px
+from ..geometry.pose_agreement import disagreement_px, sample_points, view_overlap
 from ..mapping.keyframes import Keyframe, KeyframeMap
 from ..types import Pointmap
 from ..timing import StageTimer
@@ -76,6 +82,7 @@ class BackendStats:
     redundant_candidates: int = 0
     loop_no_pose: int = 0  # candidates without a relative pose (too little feature support, or ICP failed)
     loop_low_fraction: int = 0  # candidates whose edge's match fraction is below backend.min_match_fraction
+    recovery_edges: int = 0  # a relocalised frame's edges to the keyframes made just before the loss
     local_solves: int = 0
     global_solves: int = 0
     last_cost: float = float("nan")
@@ -120,12 +127,14 @@ class Backend:
 
     def __init__(self, cfg: BackendConfig, frontend: PairSource, keyframes: KeyframeMap, retrieval, device: torch.device,
                  *, matching: MatchingConfig, reloc: RelocConfig, min_gap: int, anchor: bool,
-                 sync: Callable[[], None] | None = None):
+                 sync: Callable[[], None] | None = None, geometry: GeometryPoseConfig | None = None):
         """``cfg`` is the ``backend`` section; edges are matched with ``matching``, lost frames relocalised by
         ``reloc``; loop candidates are at least ``min_gap`` keyframes old (``retrieval.min_gap``); ``anchor``
         is the depth-anchoring site (``sites.anchor``); ``sync`` waits for the device at the boundaries of the
-        timer's parts (`StageTimer`, ``runtime.profile``)."""
+        timer's parts (`StageTimer`, ``runtime.profile``); ``geometry``: how many candidates the poses give a
+        keyframe without texture (``geometry_pose``)."""
         self.cfg = cfg
+        self.geometry = geometry if geometry is not None else GeometryPoseConfig()
         self.matching, self.reloc, self.min_gap, self.anchor = matching, reloc, min_gap, anchor
         self.frontend = frontend
         self.map = keyframes
@@ -205,42 +214,83 @@ class Backend:
                 self._remember(k, self.retrieval.describe(kf.frame, known=kf.features))
         self._frozen = max(self._frozen, k + 1)
 
-    def relocalise(self, frame: Frame, features=None, strict: bool | None = None) -> Relocalisation | None:
+    def relocalise(self, frame: Frame, features=None, strict: bool | None = None,
+                   T_WC_guess: np.ndarray | None = None) -> Relocalisation | None:
         """Try to place a lost frame against the map; None when retrieval or the matches say no.
         ``features``: the frame's SIFT when tracking computed it already; ``strict``: every candidate must pass
-        (None: ``reloc.strict``), else at least one."""
+        (None: ``reloc.strict``), else at least one; ``T_WC_guess``: (4, 4) where the frame was last tracked,
+        for the candidates of a frame without texture (None: retrieval only, e.g. a resumed session)."""
         strict = self.reloc.strict if strict is None else strict
         if self.retrieval is None or not self.reloc.enabled or not self.map:
             return None
         self.wait()
         self.stats.reloc_attempts += 1
         full, features = features, self.retrieval.describe(frame, known=features)
-        hits = self.retrieval.query(features)  # retrieval.k candidates above retrieval.min_score
+        hits = [c for c, _score in self.retrieval.query(features)]  # retrieval.k candidates above min_score
+        if not hits and T_WC_guess is not None and self.frontend.low_texture(full if full is not None else features):
+            hits = self._nearby(frame.depth, frame.K, T_WC_guess, exclude=set())
+            strict = False  # candidates from a pose that may be off: one that verifies is enough
         if not hits:
             return None
-        n = len(self.map)
         pointmap = self.frontend.fresh_pointmap(frame)
-        first = self.map.keyframes[hits[0][0]]
-        probe = Keyframe(frame.index, frame.timestamp, first.T_WC.copy(), frame.K.copy(), pointmap, frame, full)
-        T_first_new = self._relative_pose(first, probe, hits[0][0], features)
-        if T_first_new is None:
-            return None
-        probe.T_WC = first.T_WC @ T_first_new
-        edges = []
-        for c, _score in hits:
-            known = T_first_new if c == hits[0][0] else None  # the first candidate's pose is already known
-            cand = self._candidate(c, n, RELOC, extra={n: probe}, features_j=features, T_ck=known)
-            ok = cand.edge is not None and cand.fraction >= self.reloc.min_match_fraction
-            if ok:
-                edges.append(cand.edge)
-            elif strict:
-                log.info("frame %d: relocalisation against keyframe %d refused (match fraction %.2f)",
-                         frame.index, c, cand.fraction)
-                return None
+        probe = Keyframe(frame.index, frame.timestamp, np.eye(4), frame.K.copy(), pointmap, frame, full)
+        edges = self._reloc_edges(probe, hits, features, strict)
         if not edges:
             return None
         self.stats.reloc_successes += 1
-        return Relocalisation(n, probe.T_WC, pointmap, edges, features)
+        return Relocalisation(len(self.map), probe.T_WC, pointmap, edges, features)
+
+    def _reloc_edges(self, probe: Keyframe, hits: list[int], features, strict: bool) -> list[Edge]:
+        """Edges of a lost frame (``probe``, posed here from the first candidate that gives a relative pose)
+        to its candidates ``hits``, then to the keyframes made just before the loss; [] when refused."""
+        n = len(self.map)
+        first, T_first_new = None, None
+        for c in hits if not strict else hits[:1]:
+            probe.T_WC = self.map.keyframes[c].T_WC.copy()
+            T_first_new = self._relative_pose(self.map.keyframes[c], probe, c, features)
+            if T_first_new is not None:
+                first = c
+                break
+        if first is None:
+            return []
+        probe.T_WC = self.map.keyframes[first].T_WC @ T_first_new
+        edges = []
+        for c in hits:
+            known = T_first_new if c == first else None  # the first candidate's pose is already known
+            cand = self._candidate(c, n, RELOC, extra={n: probe}, features_j=features, T_ck=known)
+            if cand.edge is not None and cand.fraction >= self.reloc.min_match_fraction:
+                edges.append(cand.edge)
+            elif strict:
+                log.info("relocalisation of frame %d against keyframe %d refused (match fraction %.2f)",
+                         probe.frame_index, c, cand.fraction)
+                return []
+        if not edges:
+            return []
+        recent = [c for c in range(n - 1, max(n - 1 - self.reloc.recover_keyframes, -1), -1)
+                  if c >= self._frozen and c not in hits]
+        for c in recent:  # the keyframes made on the way into the loss, which may carry its drift
+            cand = self._candidate(c, n, RELOC, extra={n: probe}, features_j=features)
+            if cand.edge is not None and cand.fraction >= self.reloc.min_match_fraction:
+                edges.append(cand.edge)
+                self.stats.recovery_edges += 1
+        return edges
+
+    def _nearby(self, depth: np.ndarray, K: np.ndarray, T_WC: np.ndarray, exclude: set[int]) -> list[int]:
+        """Keyframes (not in ``exclude``, nor from a resumed map) whose view holds at least
+        ``geometry_pose.nearby_min_overlap`` of a view's points (``depth`` (H, W) metres with ``K``, at world
+        pose ``T_WC``) at the current poses, most overlapping first, ``geometry_pose.nearby`` at most."""
+        geometry = self.geometry
+        pts = sample_points(depth, K, POSE_CHECK_STRIDE)
+        if not len(pts):
+            return []
+        ids = [c for c in range(self._frozen, len(self.map)) if c not in exclude]
+        if not ids:
+            return []
+        with self._lock:
+            T_c_view = np.linalg.inv(np.stack([self.map.keyframes[c].T_WC for c in ids])) @ T_WC
+        overlap = view_overlap(pts, T_c_view, self.map.keyframes[ids[0]].K, depth.shape)
+        order = np.argsort(-overlap, kind="stable")
+        return [ids[i] for i in order[:geometry.nearby] if overlap[i] >= geometry.nearby_min_overlap]
 
     def wait(self) -> None:
         """Block until no solve is pending or running (thread mode); re-raise a worker failure."""
@@ -312,10 +362,12 @@ class Backend:
         hops = self.cfg.redundant_hops
         near = self._within({k}, hops) if hops and self.frontend.needs_initial_pose else set()
         with self.timer("query"):
-            hits = self.retrieval.query(features, exclude=too_recent)
+            hits = [c for c, _score in self.retrieval.query(features, exclude=too_recent)]
             self._remember(k, features)
+            if self.frontend.low_texture(kf.features if kf.features is not None else features):
+                hits += self._nearby(kf.frame.depth, kf.K, self.pose(k), exclude=too_recent | set(hits))
         accepted = []
-        for c, _score in hits:
+        for c in hits:
             if self.graph.has_edge(c, k):
                 continue
             self.stats.loop_candidates += 1

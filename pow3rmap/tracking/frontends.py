@@ -12,8 +12,8 @@ from collections import deque
 import numpy as np
 import torch
 
-from ..config import (Config, FeaturePoseConfig, IcpConfig, KeyframeConfig, MatchingConfig, SitesConfig,
-                      TrackingConfig)
+from ..config import (Config, FeaturePoseConfig, GeometryPoseConfig, IcpConfig, KeyframeConfig, MatchingConfig,
+                      SitesConfig, TrackingConfig)
 from ..device import open3d_device
 from ..geometry.umeyama import umeyama
 from ..errors import TrajectoryError
@@ -23,6 +23,7 @@ from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
 from ..mapping.keyframes import Keyframe
 from ..models.base import Predictor
 from ..retrieval.relative_pose import relative_pose
+from .geometry_pose import GeometryFeatures, describe_geometry, geometric_pose
 from .icp import ProjectiveIcp
 from .pointmap_tracker import PointmapTracker
 from .protocols import FrontEnd
@@ -49,14 +50,16 @@ class IcpFrontEnd:
     correspondences = 1024  # per edge direction (7 DoF each)
 
     def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframes: KeyframeConfig,
-                 device: torch.device, predictor: Predictor):
+                 device: torch.device, predictor: Predictor, geometry: GeometryPoseConfig | None = None):
         self.icp_cfg, self.feature_pose, self.keyframes = icp, feature_pose, keyframes
+        self.geometry = geometry if geometry is not None else GeometryPoseConfig()
         self.predictor = predictor
         self.icp = ProjectiveIcp(icp, open3d_device(device))
-        self.tracker = SensorTracker(self.icp, feature_pose, keyframes.min_overlap)
+        self.tracker = SensorTracker(self.icp, feature_pose, keyframes.min_overlap, self.geometry)
         self._keyframe: SensorFrame | None = None
         self._recent: deque[Keyframe] = deque(maxlen=icp.model_keyframes)  # the local model's keyframes
         self._pyramids: dict[int, object] = {}  # a few keyframes' pyramids (loop candidates recur), by id(frame)
+        self._geometries: dict[int, tuple[Frame, GeometryFeatures]] = {}  # the same for geometric features
 
     def fresh_pointmap(self, frame: Frame) -> Pointmap:
         return self.predictor.keyframe_pointmap(frame)
@@ -98,20 +101,47 @@ class IcpFrontEnd:
         return PairPass(pm_i.X, pm_i.C, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
 
     def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c, features_k) -> np.ndarray | None:
-        """T_ck from feature matches + depth (PnP RANSAC), refined by ICP; None when either fails.
+        """T_ck from feature matches + depth (PnP RANSAC), refined by ICP; None when either fails. Where either
+        keyframe has too little texture (`low_texture`), the guess comes from the geometry (FPFH RANSAC).
 
         The keyframes' own SIFT (``feature_pose.max_features``, kept with the keyframe) are matched when they
         exist: the retrieval's 300 strongest leave too few inliers between views far apart, which is where
         loop closure matters."""
         features_c = kf_c.features if kf_c.features is not None else features_c
         features_k = kf_k.features if kf_k.features is not None else features_k
-        if features_c is None or features_k is None:
-            return None
-        guess = relative_pose(features_c, kf_c.frame, features_k, kf_k.frame, min_inliers=self.feature_pose.min_inliers)
+        guess = None
+        if features_c is not None and features_k is not None:
+            sift = relative_pose(features_c, kf_c.frame, features_k, kf_k.frame,
+                                 min_inliers=self.feature_pose.min_inliers)
+            guess = None if sift is None else sift.T_ab
+        textureless = features_c is None or features_k is None or self.low_texture(features_c) or \
+            self.low_texture(features_k)
+        if guess is None and self.geometry.enabled and textureless:  # too little texture: the geometry alone
+            pose = geometric_pose(self._geometric(kf_c.frame), self._geometric(kf_k.frame), self.geometry)
+            guess = None if pose is None else pose.T_ab
         if guess is None:
             return None
-        r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess.T_ab)
+        r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess)
         return r.T_target_source if r.ok else None
+
+    def low_texture(self, features) -> bool:
+        """Does a keyframe or lost frame with these SIFT features have too little texture for retrieval (fewer
+        than ``geometry_pose.min_texture``)? Then the backend takes its candidates from the poses. False when
+        the features were not computed (``feature_pose.when: never``) or geometric registration is off."""
+        return self.geometry.enabled and features is not None and len(features) < self.geometry.min_texture
+
+    def _geometric(self, frame: Frame) -> GeometryFeatures:
+        """The frame's geometric features: the current keyframe's when computed, else cached like pyramids."""
+        if self._keyframe is not None and frame is self._keyframe.frame:
+            return self._keyframe.geometric(self.geometry)
+        key = id(frame)
+        entry = self._geometries.pop(key, None)
+        if entry is None or entry[0] is not frame:
+            entry = (frame, describe_geometry(frame, self.geometry))
+        self._geometries[key] = entry
+        while len(self._geometries) > 4 * PYRAMID_CACHE:
+            self._geometries.pop(next(iter(self._geometries)))
+        return entry[1]
 
     def _pyramid(self, frame: Frame):
         """The current keyframe's pyramid when ``frame`` is its frame (loop candidates are verified against
@@ -142,8 +172,8 @@ class IcpFrontEnd:
             if not self._recent or self._recent[-1] is not keyframe:
                 self._recent.append(keyframe)
             model = (list(self._recent), keyframe)
-        r = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
-        return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction)
+        r, verified = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
+        return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction, verified=verified)
 
     def is_new_keyframe(self, track: Track) -> bool:
         return track.score < self.keyframes.min_overlap
@@ -247,6 +277,10 @@ class PointmapFrontEnd:
         """None: retrieval describes two-view keyframes itself (tokens or SIFT)."""
         return None
 
+    def low_texture(self, features) -> bool:
+        """False: a two-view pass relates views without texture, and retrieval on its tokens decides."""
+        return False
+
     def frame_features(self, prediction):
         return None
 
@@ -278,4 +312,4 @@ def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> Fr
     runs two-view passes, else ICP."""
     if predictor.two_view:
         return PointmapFrontEnd(cfg.sites, cfg.keyframes, cfg.tracking, cfg.matching, predictor)
-    return IcpFrontEnd(cfg.icp, cfg.feature_pose, cfg.keyframes, device, predictor)
+    return IcpFrontEnd(cfg.icp, cfg.feature_pose, cfg.keyframes, device, predictor, cfg.geometry_pose)

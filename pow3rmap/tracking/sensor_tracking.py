@@ -22,6 +22,12 @@ Per frame (``feature_pose.when: suspect``, the default):
    disagree is never tracked silently.
 
 ``always`` checks every frame, ``lost`` only lost frames, ``never`` not at all (ICP alone, as before).
+
+Where SIFT has too little support (no texture), the check's pose comes from the geometry instead
+(`geometry_pose`: FPFH + RANSAC, refined by ICP), so a textureless frame is checked like any other. A frame
+whose geometry leaves pose directions unconstrained (one plane, two planes: the eigenvalues of the
+point-to-plane normal matrix) is always checked; when neither colour nor geometry can pose it, its ICP pose
+is kept but marked unverified (counted and warned), never passed off as tracked.
 """
 
 from __future__ import annotations
@@ -30,14 +36,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import FeaturePoseConfig
+import logging
+
+from ..config import FeaturePoseConfig, GeometryPoseConfig
 from ..frames import Frame
 from ..geometry.pose_agreement import disagreement_px, sample_points
 from ..mapping.keyframes import Keyframe
 from ..retrieval.features import LocalFeatures, extract_sift
 from ..retrieval.relative_pose import relative_pose
+from .geometry_pose import (Conditioning, GeometryFeatures, describe_geometry, geometric_pose,
+                            pyramid_conditioning)
 from .icp import DepthPyramid, IcpResult, ProjectiveIcp
 from .local_model import local_model_depth
+
+log = logging.getLogger(__name__)
 
 # Every 8th pixel of the frame's depth (~3000 points at 512×384) measures the disagreement of two poses.
 AGREEMENT_STRIDE = 8
@@ -45,16 +57,31 @@ AGREEMENT_STRIDE = 8
 
 @dataclass
 class SensorFrame:
-    """The sensor front end's per-frame "prediction": the frame, its ICP pyramid, its SIFT once computed."""
+    """The sensor front end's per-frame "prediction": the frame, its ICP pyramid, and (once computed) its
+    SIFT, its geometric features and the conditioning of its geometry."""
 
     frame: Frame
     pyramid: DepthPyramid
     features: LocalFeatures | None = None
+    geometry: GeometryFeatures | None = None
+    conditioning: Conditioning | None = None
 
     def sift(self, max_features: int) -> LocalFeatures:
         if self.features is None:
             self.features = extract_sift(self.frame, max_features)
         return self.features
+
+    def geometric(self, cfg: GeometryPoseConfig) -> GeometryFeatures:
+        if self.geometry is None:
+            self.geometry = describe_geometry(self.frame, cfg)
+        return self.geometry
+
+    def conditioned(self, weak_ratio: float) -> Conditioning:
+        """The conditioning of the frame's coarsest pyramid level (ICP's first and widest basin)."""
+        if self.conditioning is None:
+            p = self.pyramid
+            self.conditioning = pyramid_conditioning(p.vertices[-1], p.normals[-1], weak_ratio)
+        return self.conditioning
 
 
 @dataclass
@@ -68,6 +95,9 @@ class TrackingCounts:
     not_enough_support: int = 0  # too few feature matches or inliers: ICP alone decided
     unverified_lost: int = 0  # of those, lost: ICP's overlap too small to trust without a check
     icp_retries: int = 0  # second ICP from the last frame's pose
+    geometric_poses: int = 0  # feature checks posed from the geometry (SIFT had too little support)
+    degenerate: int = 0  # frames whose geometry leaves pose directions unconstrained (one or two planes)
+    degenerate_unverified: int = 0  # of those, no pose from colour or geometry: written as unverified
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -76,18 +106,21 @@ class TrackingCounts:
 class SensorTracker:
     """Frame → keyframe ICP with the feature check of the module docstring."""
 
-    def __init__(self, icp: ProjectiveIcp, cfg: FeaturePoseConfig, min_overlap: float):
+    def __init__(self, icp: ProjectiveIcp, cfg: FeaturePoseConfig, min_overlap: float,
+                 geometry: GeometryPoseConfig | None = None):
         self.icp = icp
         self.cfg = cfg
+        self.geometry = geometry if geometry is not None else GeometryPoseConfig()
         self.min_overlap = min_overlap
         self.counts = TrackingCounts()
 
     def track(self, source: SensorFrame, target: SensorFrame, T_init: np.ndarray, T_prev: np.ndarray,
-              model: tuple[list[Keyframe], Keyframe] | None = None) -> IcpResult:
+              model: tuple[list[Keyframe], Keyframe] | None = None) -> tuple[IcpResult, bool]:
         """T_target_source of frame ``source`` against keyframe ``target`` from the motion prior ``T_init``
         and the last frame's pose ``T_prev`` (both (4, 4), source → target): the ICP result that stands
-        (``ok`` False: lost, with its reason). ``model``: (keyframes, current keyframe) to render a local model
-        from (``icp.target: local_model``) for the first alignment."""
+        (``ok`` False: lost, with its reason), and whether its pose is verified (False: the geometry leaves
+        directions unconstrained and neither colour nor geometry could check it). ``model``: (keyframes,
+        current keyframe) to render a local model from (``icp.target: local_model``) for the first alignment."""
         r = self._align_model(source, target, T_init, *model) if model else None
         if r is None or not r.ok:
             r = self.icp.align(source.pyramid, target.pyramid, T_init)
@@ -96,27 +129,36 @@ class SensorTracker:
             retry = self.icp.align(source.pyramid, target.pyramid, T_prev)
             if retry.ok and (not r.ok or retry.inlier_fraction > r.inlier_fraction):
                 r = retry
-        if not self._wants_features(r):
-            return r
+        degenerate = self._degenerate(source)
+        if not self._wants_features(r) and not degenerate:
+            return r, True
+        if self.cfg.when == "never":
+            return (self._unverified(source, r), False) if r.ok else (r, True)
         self.counts.feature_checks += 1
-        feature = relative_pose(target.sift(self.cfg.max_features), target.frame, source.sift(self.cfg.max_features),
-                                source.frame, min_inliers=self.cfg.min_inliers)
-        if feature is None:
+        T_feature = self._feature_pose(source, target)
+        if T_feature is None:
             self.counts.not_enough_support += 1
             if r.ok and r.inlier_fraction < self.cfg.unverified_min_overlap:
                 self.counts.unverified_lost += 1
                 why = (f"not enough feature support to verify ICP at {r.inlier_fraction:.0%} overlap "
                        f"(< feature_pose.unverified_min_overlap {self.cfg.unverified_min_overlap:g})")
-                r = IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
-            return r
+                return IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why), True
+            if degenerate:
+                return self._unverified(source, r), False
+            return r, True
+        return self._checked(source, target, r, T_feature), True
+
+    def _checked(self, source: SensorFrame, target: SensorFrame, r: IcpResult, T_feature: np.ndarray) -> IcpResult:
+        """ICP's result against an independent pose ``T_feature``: it stands when they agree, else ICP restarts
+        from the feature pose, else the frame is lost."""
         points = sample_points(source.frame.depth, source.frame.K, AGREEMENT_STRIDE)
         K = target.frame.K
-        apart = disagreement_px(points, K, r.T_target_source, feature.T_ab)
+        apart = disagreement_px(points, K, r.T_target_source, T_feature)
         if r.ok and apart <= self.cfg.agree_px:
             self.counts.agreed += 1
             return r
-        restart = self.icp.align(source.pyramid, target.pyramid, feature.T_ab)
-        apart_restart = disagreement_px(points, K, restart.T_target_source, feature.T_ab)
+        restart = self.icp.align(source.pyramid, target.pyramid, T_feature)
+        apart_restart = disagreement_px(points, K, restart.T_target_source, T_feature)
         if restart.ok and apart_restart <= self.cfg.agree_px:
             self.counts.restarted += 1
             return restart
@@ -126,6 +168,41 @@ class SensorTracker:
         why = (f"ICP and feature poses disagree by {min(apart, apart_restart):.0f} px "
                f"(> feature_pose.agree_px {self.cfg.agree_px:g})")
         return IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
+
+    def _feature_pose(self, source: SensorFrame, target: SensorFrame) -> np.ndarray | None:
+        """(4, 4) T_target_source independent of ICP's start: from SIFT when the colour supports one, else from
+        the geometry (FPFH RANSAC refined by ICP), else None."""
+        feature = relative_pose(target.sift(self.cfg.max_features), target.frame, source.sift(self.cfg.max_features),
+                                source.frame, min_inliers=self.cfg.min_inliers)
+        if feature is not None:
+            return feature.T_ab
+        if not self.geometry.enabled:
+            return None
+        pose = geometric_pose(target.geometric(self.geometry), source.geometric(self.geometry), self.geometry)
+        if pose is None:
+            return None
+        refined = self.icp.align(source.pyramid, target.pyramid, pose.T_ab)
+        if not refined.ok:
+            return None
+        self.counts.geometric_poses += 1
+        return refined.T_target_source
+
+    def _degenerate(self, source: SensorFrame) -> bool:
+        """Does the frame's geometry leave pose directions to the prior (counted once per frame)?"""
+        if not self.geometry.enabled or not source.conditioned(self.geometry.weak_ratio).degenerate:
+            return False
+        self.counts.degenerate += 1
+        return True
+
+    def _unverified(self, source: SensorFrame, r: IcpResult) -> IcpResult:
+        """Count and warn about a degenerate frame that nothing but ICP posed; its ICP result stands."""
+        self.counts.degenerate_unverified += 1
+        n = self.counts.degenerate_unverified
+        if n == 1 or n % 50 == 0:
+            log.warning("frame %d: its geometry is %s and no feature pose checks it; its pose is marked "
+                        "unverified (%d so far)", source.frame.index,
+                        source.conditioned(self.geometry.weak_ratio).describe(), n)
+        return r
 
     def _align_model(self, source: SensorFrame, target: SensorFrame, T_init: np.ndarray, keyframes: list[Keyframe],
                      current: Keyframe) -> IcpResult:

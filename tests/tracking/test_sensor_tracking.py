@@ -77,9 +77,12 @@ def test_a_gap_the_features_cannot_verify_is_lost_never_tracked_wrongly():
     keep = list(range(0, 8)) + list(range(16, 30))
     pipeline, results = _run(seq, keep)
     tracking = pipeline.summary()["tracking"]
-    assert tracking["not_enough_support"] >= 1 and tracking["unverified_lost"] >= 1
+    # SIFT has too little support on the blurred frame, so the check's pose comes from the geometry (FPFH
+    # RANSAC refined by ICP); ICP from the motion prior disagrees with it by 59 px (measured) and neither ICP
+    # restart agrees: the frame is lost, never tracked on ICP's word alone.
+    assert tracking["geometric_poses"] >= 1
     assert results[keep.index(16)].status == LOST
-    assert "not enough feature support" in results[keep.index(16)].reason
+    assert "disagree" in results[keep.index(16)].reason
     assert max(_tracking_errors_m(pipeline, results, seq, keep).values()) < 0.05
 
 
@@ -134,18 +137,22 @@ def _depth_in_a_patch(frame):
 
 @needs_tum
 @pytest.mark.parametrize("spoil", [_textureless, _depth_in_a_patch], ids=["no-texture", "depth-in-a-patch"])
-def test_a_frame_without_feature_support_falls_back_to_icp_or_is_lost(spoil):
-    # A frame with one grey level (no SIFT), or with depth in a 40×40 patch only (matches cannot be lifted):
-    # the feature path reports "not enough support", ICP decides, it is counted, and nothing raises.
+def test_a_frame_without_feature_support_is_checked_by_its_geometry_or_left_to_icp(spoil):
+    # A frame with one grey level (no SIFT): its full depth still has structure, so the check's pose comes from
+    # the geometry (FPFH RANSAC + ICP) and agrees with ICP. With depth in a 40×40 patch only, neither SIFT
+    # matches can be lifted nor is there geometry to register: "not enough support", ICP decides, it is
+    # counted, and nothing raises.
     seq = open_sequence(TUM)
     pipeline = Pipeline(load_config(None, ["feature_pose.when=always"]), CPU)
     pipeline.step(seq[0])
     result = pipeline.step(spoil(seq[1]))
     assert result.status in (TRACKED, LOST)
     tracking = pipeline.summary()["tracking"]
-    assert tracking["feature_checks"] == 1 and tracking["not_enough_support"] == 1
-    if spoil is _textureless:  # the same view with full depth: ICP alone tracks it
-        assert result.status == TRACKED
+    assert tracking["feature_checks"] == 1
+    if spoil is _textureless:
+        assert tracking["geometric_poses"] == 1 and tracking["agreed"] == 1 and result.status == TRACKED
+    else:
+        assert tracking["not_enough_support"] == 1 and tracking["geometric_poses"] == 0
 
 
 def test_pose_disagreement_is_the_pixel_shift_of_the_points():
