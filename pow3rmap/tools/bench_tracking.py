@@ -16,6 +16,14 @@ what the feature check did (checks, ICP restarts from the feature pose, frames r
 and ATE (keyframes Sim3, all frames SE3, final poses). Markdown table on stdout, ``--json`` for every number.
 
     python -m pow3rmap.tools.bench_tracking ../shared/data/7scenes_redkitchen_first500 --strides 1 2 8 16
+
+``--stress`` runs the stress cases of `pow3rmap.eval.stress` instead (the kitchen in flat grey at strides 1, 8
+and 16, its 40 frames of fastest rotation at strides 2 and 4, an 8-frame gap inside them, and ``--icl`` clean
+ICL-NUIM frames scored against Open3D's reconstruction of them), each beside Open3D's dense SLAM: lost frames,
+frames more than 5 cm off, loop edges, relocalisations, SE3 ATE of the posed frames, FPS.
+
+    python -m pow3rmap.tools.bench_tracking ../shared/data/7scenes_redkitchen_first500 --stress \
+        --icl ../shared/data/icl_nuim_livingroom1_clean_first100
 """
 
 from __future__ import annotations
@@ -46,6 +54,62 @@ def row(stride: int, name: str, r: dict, gt, o3d_fps: float) -> dict:
     }
 
 
+def stress_cases(kitchen: str, icl: str | None) -> list:
+    """The stress cases of `pow3rmap.eval.stress` built from the kitchen (and ICL-NUIM, when given)."""
+    import dataclasses
+
+    from pow3rmap.eval import stress
+    from pow3rmap.io.datasets import open_sequence
+    from pow3rmap.io.trajectory import read_open3d_log_matrices
+
+    seq = open_sequence(kitchen)
+    cases = [stress.grey_case(seq, s) for s in (1, 8, 16)]
+    cases += [stress.fastest_case(seq, s) for s in (2, 4)] + [stress.gap_case(seq, gap=8)]
+    if icl:
+        calib = Path(__file__).resolve().parents[2] / "configs" / "calib" / "augmented_icl_nuim.yaml"
+        iseq = open_sequence(icl, format="icl", calib=calib)
+        _, poses = read_open3d_log_matrices(Path(icl) / "trajectory_open3d_estimated_211.log")
+        frames = [dataclasses.replace(iseq[i], pose_gt=poses[iseq[i].index]) for i in range(len(iseq))]
+        cases.append(stress.StressCase("ICL clean", frames, "scored against Open3D's reconstruction"))
+    return cases
+
+
+def run_stress(cases, sets: list[str], device, with_open3d: bool) -> list[dict]:
+    """Each case through pow3rmap (one Open3D thread, as `pow3rmap run`) and Open3D's dense SLAM."""
+    from pow3rmap.device import deterministic_open3d
+    from pow3rmap.eval import stress
+    from pow3rmap.pipeline import LOST
+    from pow3rmap.runner import rigid_part
+
+    rows = []
+    for case in cases:
+        with deterministic_open3d(True):
+            r = run(case.frames, load_config(overrides=sets), device)
+        statuses = r["statuses"]
+        posed = [i for i, st in enumerate(statuses) if st != LOST]
+        sc = stress.score(case, case.stamps[posed], [r["poses"][i] for i in posed])
+        rows.append({"case": case.name, "what": case.what, "run": "pow3rmap", "frames": sc.frames,
+                     "lost": r["lost"], "off": sc.off, "loop_edges": r["summary"].get("loop_edges", 0),
+                     "relocalisations": r["relocalisations"], "ate_se3": sc.ate_se3, "worst": sc.worst,
+                     "fps": len(r["times"]) / sum(r["times"]), "tracking": r["tracking"]})
+        if with_open3d:
+            T, times = run_open3d_slam(case.frames, device)
+            so = stress.score(case, case.stamps, list(rigid_part(list(T))))
+            rows.append({"case": case.name, "run": "Open3D dense SLAM", "frames": so.frames, "off": so.off,
+                         "ate_se3": so.ate_se3, "worst": so.worst, "fps": len(times) / sum(times)})
+    return rows
+
+
+def print_stress(rows: list[dict]) -> None:
+    print("| case | run | frames | lost | > 5 cm off | loop edges | relocalised | SE3 ATE (cm) | worst (cm) | FPS |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        ours = r["run"] == "pow3rmap"
+        print(f"| {r['case']} | {r['run']} | {r['frames']} | {r['lost'] if ours else '–'} | {r['off']} | "
+              f"{r['loop_edges'] if ours else '–'} | {r['relocalisations'] if ours else '–'} | "
+              f"{cm(r['ate_se3'])} | {cm(r['worst'])} | {r['fps']:.1f} |")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("seq")
@@ -57,9 +121,21 @@ def main(argv=None) -> int:
                    help="one more run per stride with these overrides")
     p.add_argument("--no-open3d", action="store_true")
     p.add_argument("--json", help="write every number to this file")
+    p.add_argument("--stress", action="store_true", help="run the stress cases built from SEQ (the kitchen)")
+    p.add_argument("--icl", help="with --stress: the clean ICL-NUIM frames as one more case")
     args = p.parse_args(argv)
 
     device = resolve_device(args.device)
+    if args.stress:
+        warm_up_solver(device)
+        rows = run_stress(stress_cases(args.seq, args.icl), args.set, device, not args.no_open3d)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"{args.seq}, device {device}; peak RSS {peak:.0f} MiB")
+        print_stress(rows)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"rows": rows, "peak_rss_mib": peak}, indent=2) + "\n",
+                                       encoding="utf-8")
+        return 0
     variants = [("default", []), ("ICP only", ["feature_pose.when=never"])]
     variants += [(name, sets.split(",")) for name, sets in args.variant]
     rows = []
