@@ -3,7 +3,8 @@
 `Trajectory` holds time-stamped camera-to-world poses ``T_WC`` (metres, Hamilton quaternions
 stored x, y, z, w; see `pow3rmap.geometry`). Supported files:
 
-- TUM RGB-D: one pose per line, ``timestamp tx ty tz qx qy qz qw`` (`read_tum`, `write_tum`).
+- TUM RGB-D: one pose per line, ``timestamp tx ty tz qx qy qz qw`` (`read_tum`, `write_tum`; `write_tum` can
+  write chosen poses as ``# <mark> <row>`` comments, which readers skip).
 - Open3D / Redwood ``.log``: per pose a header line of three integers followed by the 4 rows of
   the camera-to-world matrix (`read_open3d_log`, `read_open3d_log_matrices`).
 - Index-stamped TUM, as in ICL-NUIM's ``*.gt.freiburg``: ``index tx ty tz qx qy qz qw``
@@ -185,18 +186,27 @@ def read_index_trajectory(path: str | Path, fps: float) -> Trajectory:
     return _trajectory_from_rows(path, lines, values, stamps=index / fps)
 
 
-def write_tum(path: str | Path, traj: Trajectory) -> None:
+def write_tum(path: str | Path, traj: Trajectory, marks: list[str] | None = None) -> None:
     """Write `traj` as a TUM file, atomically (temp file in the same folder, then `os.replace`).
 
     Every number is written with the shortest decimal text that parses back to the same double,
     so ``read_tum(write_tum(t))`` reproduces stamps and poses bit for bit (quaternions up to the
     reader's renormalisation, ~1 ulp). Stamps are written without an exponent, as other TUM
     tools expect.
+
+    ``marks``: (N,) one word per pose, or ``""``. A marked pose is written in its place as the comment
+    ``# <mark> <its row>``, so TUM readers (ours, evo's) skip it and a person still sees it. Without
+    marks (or with none set) the file is the plain one.
     """
+    if marks is not None and len(marks) != len(traj):
+        raise ValueError(f"marks must have one entry per pose ({len(traj)}), got {len(marks)}")
+    if marks is not None and any(m and m.split() != [m] for m in marks):
+        raise ValueError("a mark is one word, without spaces or line breaks")
     rows = [TUM_HEADER]
-    for stamp, p, q in zip(traj.stamps, traj.positions, traj.quats_xyzw):
-        numbers = [_format_stamp(stamp)] + [repr(float(v)) for v in (*p, *q)]
-        rows.append(" ".join(numbers))
+    for n, (stamp, p, q) in enumerate(zip(traj.stamps, traj.positions, traj.quats_xyzw)):
+        row = " ".join([_format_stamp(stamp)] + [repr(float(v)) for v in (*p, *q)])
+        mark = marks[n] if marks is not None else ""
+        rows.append(f"# {mark} {row}" if mark else row)
     _atomic_write_text(Path(path), "\n".join(rows) + "\n")
 
 

@@ -116,6 +116,42 @@ def test_tum_round_trip_tricky_stamps(tmp_path):
     np.testing.assert_array_equal(back.positions, traj.positions)
 
 
+def test_marked_poses_are_comments_that_evo_and_read_tum_skip(tmp_path):
+    from evo.tools import file_interface
+
+    traj = _random_trajectory(6, seed=4)
+    marks = ["", "lost", "lost", "", "unverified", ""]
+    path = tmp_path / "marked.txt"
+    write_tum(path, traj, marks)
+    lines = path.read_text().splitlines()
+    write_tum(tmp_path / "plain.txt", traj)
+    plain = (tmp_path / "plain.txt").read_text().splitlines()
+    # Every pose keeps its line, in order (a header, then 6 rows); a marked one as '# <mark> <the same row>'.
+    assert len(lines) == 1 + 6
+    assert [ln == f"# {m} {row}" if m else ln == row for ln, m, row in zip(lines[1:], marks, plain[1:])] == [True] * 6
+    posed = np.flatnonzero([m == "" for m in marks])  # rows 0, 3 and 5
+    evo = file_interface.read_tum_trajectory_file(str(path))  # a reader other than ours
+    assert evo.num_poses == 3  # the three unmarked poses
+    assert evo.timestamps.tobytes() == traj.stamps[posed].tobytes()  # the same doubles, to the bit
+    np.testing.assert_array_equal(evo.positions_xyz, traj.positions[posed])
+    np.testing.assert_allclose(np.roll(evo.orientations_quat_wxyz, -1, axis=1), traj.quats_xyzw[posed], atol=1e-12)
+    back = read_tum(path)
+    assert back.stamps.tobytes() == traj.stamps[posed].tobytes()
+    np.testing.assert_array_equal(back.positions, traj.positions[posed])
+
+
+def test_no_marks_set_writes_the_plain_file_and_bad_marks_are_refused(tmp_path):
+    traj = _random_trajectory(4, seed=5)
+    write_tum(tmp_path / "plain.txt", traj)
+    write_tum(tmp_path / "empty_marks.txt", traj, [""] * 4)
+    assert (tmp_path / "plain.txt").read_bytes() == (tmp_path / "empty_marks.txt").read_bytes()
+    with pytest.raises(ValueError, match="one entry per pose"):
+        write_tum(tmp_path / "x.txt", traj, ["lost"])
+    with pytest.raises(ValueError, match="one word"):
+        write_tum(tmp_path / "x.txt", traj, ["", "lost\n1 2 3", "", ""])
+    assert not (tmp_path / "x.txt").exists()
+
+
 def test_write_tum_replaces_existing_file_and_reports_bad_folder(tmp_path):
     path = tmp_path / "t.txt"
     path.write_text("old content\n")
