@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from .backend.backend import Backend
+from .backend.graph import component_roots
 from .config import Config
 from .device import synchronize
 from .errors import ConfigError, DatasetError, Pow3rmapError
@@ -52,6 +53,12 @@ RELOCALISED = "relocalised"  # lost, then placed against the map by retrieval; a
 # A frame the skip policy passed over (not in `Pipeline.results`).
 SKIPPED = "skipped"  # unreadable, or too little valid depth
 NO_GT = "no ground truth"  # the predictor needs a ground-truth pose and the frame has none
+
+# Why a processed frame's pose is not written as a posed row of trajectory.txt (`Pipeline.frame_marks`).
+MARK_LOST = "lost"  # status LOST: the pose is the last tracked one
+MARK_UNVERIFIED = "unverified"  # `StepResult.verified` is False
+MARK_DISCONNECTED = "disconnected"  # its keyframe's part of the factor graph is not joined to keyframe 0
+FRAME_MARKS = (MARK_LOST, MARK_UNVERIFIED, MARK_DISCONNECTED)  # in order of precedence
 
 MIN_VALID_DEPTH_PIXELS = 1000  # below this a frame cannot be tracked by ICP: skipped, counted
 
@@ -85,6 +92,8 @@ class StepResult:
         tracked_against: the keyframe the frame was tracked against (−1: not tracked).
         T_tracked: (4, 4) the tracker's pose relative to it (differs from T_ref for new keyframes).
         by_icp: True for a hybrid-mode frame tracked by ICP instead of a network pass.
+        verified: False when the tracker could not verify the pose (e.g. geometry that constrains it only
+            partly and no feature support); such a frame is marked ``unverified`` (`Pipeline.frame_marks`).
     """
 
     index: int
@@ -99,6 +108,7 @@ class StepResult:
     tracked_against: int = -1
     T_tracked: np.ndarray = field(default_factory=lambda: np.eye(4))
     by_icp: bool = False  # a hybrid-mode ICP frame
+    verified: bool = True  # the tracker verified the pose
 
     def pose_relative_to(self, keyframe: int) -> np.ndarray | None:
         """The pose relative to ``keyframe`` from tracking alone (no backend correction), or None."""
@@ -288,6 +298,25 @@ class Pipeline:
     def poses(self) -> list[np.ndarray]:
         """(4, 4) float64 T_WC of every processed frame, recomposed from the keyframes' current poses."""
         return [self._keyframe_pose(r.reference) @ r.T_ref for r in self.results]
+
+    def frame_marks(self) -> list[str]:
+        """One entry per `results`: ``""`` for a posed frame, else why its pose is not one, by precedence
+        ``lost`` (status LOST) > ``unverified`` (`StepResult.verified` False) > ``disconnected`` (its reference
+        keyframe is in a part of the backend's factor graph that no edge joins to keyframe 0; a resumed map's
+        keyframes count as joined to it; without a backend nothing is disconnected)."""
+        joined = self._joined_keyframes()
+        return [MARK_LOST if r.status == LOST else MARK_UNVERIFIED if not r.verified
+                else "" if joined is None or r.reference in joined else MARK_DISCONNECTED for r in self.results]
+
+    def _joined_keyframes(self) -> set[int] | None:
+        """Keyframes joined to keyframe 0 by a path of factor-graph edges (or to a resumed map's keyframes,
+        which hold their first session's poses); None without a backend (no graph: nothing to judge)."""
+        if self.backend is None:
+            return None
+        n = len(self.map)
+        edges = [e for e in self.backend.graph.edges if e.i < n and e.j < n]  # an Edge has .i and .j as needed
+        roots = component_roots(range(n), edges)  # the root is the lowest keyframe of its part
+        return {k for k, root in roots.items() if root < max(1, self.resumed_keyframes)}
 
     @property
     def keyframe_edges(self) -> int:

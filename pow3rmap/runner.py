@@ -3,7 +3,8 @@
 Outputs (all in the output folder, written into a staging folder first and moved in only when
 complete, so a folder never holds half-written files):
 
-- ``trajectory.txt``  TUM format, one line per processed frame (dataset time stamps)
+- ``trajectory.txt``  TUM format, one line per processed frame (dataset time stamps); a frame whose pose
+                      nothing verified is a ``# <mark> <row>`` comment (`Pipeline.frame_marks`)
 - ``keyframes.txt``   TUM format, keyframes only
 - ``pointcloud.ply``  coloured raw union of the map's entries, averaged per voxel
 - ``mesh.ply``        TSDF fusion of the same entries (``tsdf.mesh_at_end``, default on; ``--no-mesh``)
@@ -186,6 +187,7 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
         "keyframes": len(pipeline.map),
         "keyframe_edges": pipeline.keyframe_edges,
         "lost_frames": pipeline.lost_frames,
+        **mark_summary(pipeline.frame_marks()),
         "skipped_frames": pipeline.skipped_frames,
         "dropped_frames": reader.dropped if reader is not None else 0,
         "frames_without_gt": pipeline.frames_without_gt,
@@ -230,7 +232,8 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
     try:
         res = pipeline.results
         write_tum(staging / "trajectory.txt",
-                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part(pipeline.poses())))
+                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part(pipeline.poses())),
+                  marks=pipeline.frame_marks())  # marked frames are comments: TUM readers skip them
         kfs = list(pipeline.map)
         write_tum(staging / "keyframes.txt",
                   Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs])))
@@ -269,6 +272,15 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return mesh_error
+
+
+def mark_summary(marks: list[str]) -> dict:
+    """summary.json's ``posed_frames`` (the rows of trajectory.txt that are not comments) and ``frame_marks``
+    (how many frames have each mark) for the (N,) marks of `Pipeline.frame_marks`."""
+    from .pipeline import FRAME_MARKS
+
+    return {"posed_frames": sum(not m for m in marks),
+            "frame_marks": {word: sum(m == word for m in marks) for word in FRAME_MARKS}}
 
 
 def _resumable_map(path: Path, cfg: Config, image_size: tuple[int, int]):
