@@ -24,9 +24,12 @@ def _run(*args, check=True):
     return proc
 
 
-def _positions(path: Path) -> np.ndarray:
+def _posed_rows(path: Path, first_frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) kitchen frame numbers and (N, 3) positions of a run's posed rows (comments, i.e. marked frames,
+    skipped); a 7-Scenes folder is stamped position / 30 s, and its first frame is ``first_frame``."""
     rows = [ln.split() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-    return np.array([[float(v) for v in r[1:4]] for r in rows])
+    frames = np.array([first_frame + round(float(r[0]) * 30) for r in rows])
+    return frames, np.array([[float(v) for v in r[1:4]] for r in rows])
 
 
 def _second_half(tmp_path: Path) -> Path:
@@ -55,11 +58,17 @@ def test_the_second_half_of_the_kitchen_continues_the_first_halfs_map(tmp_path):
     # One rigid alignment of both sessions to the ground truth: the second session is in the first's world
     # frame. A single 500-frame run reads ~3 cm; resumed, the second half 4.6 cm at stride 1 (measured). 8 cm
     # bounds it with room for other CPUs; a second session in its own frame would be metres off.
-    est = np.concatenate([_positions(first / "trajectory.txt"), _positions(second / "trajectory.txt")])
-    gt = np.array([np.loadtxt(KITCHEN / f"frame-{i:06d}.pose.txt")[:3, 3] for i in range(0, 500, 2)])
+    # The frames of the second session before it relocalised are lost, written as comments: only posed rows
+    # are compared, each with the GT of its own frame (all 125 of the first session, at most 10 fewer of the
+    # second's).
+    (f1, p1), (f2, p2) = _posed_rows(first / "trajectory.txt", 0), _posed_rows(second / "trajectory.txt", 250)
+    assert len(f1) == 125 and 125 - 10 <= len(f2) <= 125
+    assert len(f2) == s2["posed_frames"]
+    est = np.concatenate([p1, p2])
+    gt = np.array([np.loadtxt(KITCHEN / f"frame-{i:06d}.pose.txt")[:3, 3] for i in np.concatenate([f1, f2])])
     R, t, _ = umeyama(est, gt, with_scale=False)
     err = np.linalg.norm(est @ R.T + t - gt, axis=1)
-    assert np.sqrt(np.mean(err[125:] ** 2)) < 0.08
+    assert np.sqrt(np.mean(err[len(f1):] ** 2)) < 0.08
     assert np.sqrt(np.mean(err ** 2)) < 0.08
 
 
@@ -102,3 +111,8 @@ def test_a_session_elsewhere_stops_or_starts_a_new_map(tmp_path):
          "resume.on_fail=new_map", "--out", tmp_path / "new")
     s = json.loads((tmp_path / "new" / "summary.json").read_text())
     assert s["relocalised_at"] is None and s["keyframes"] > s["resumed_keyframes"] and s["frames"] == 8
+    # No frame is posed: the 4 of the window are lost (the 4th starts the new map at a guessed pose, with no
+    # edge to the resumed map), and the 4 tracked from it are in a part of the graph joined to nothing placed.
+    assert s["posed_frames"] == 0 and s["frame_marks"] == {"lost": 4, "unverified": 0, "disconnected": 4}
+    lines = (tmp_path / "new" / "trajectory.txt").read_text().splitlines()[1:]
+    assert [ln.split()[1] for ln in lines] == ["lost"] * 4 + ["disconnected"] * 4
