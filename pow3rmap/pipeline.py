@@ -138,6 +138,17 @@ class FrameOutcome:
     new_keyframe: Keyframe | None = None
 
 
+def _mark(result: StepResult, joined: set[int] | None) -> str:
+    """`Pipeline.frame_marks`'s word for one result; ``joined``: the keyframes joined to keyframe 0 (None: all)."""
+    if result.status == LOST:
+        return MARK_LOST
+    if not result.verified:
+        return MARK_UNVERIFIED
+    if joined is not None and result.reference not in joined:
+        return MARK_DISCONNECTED
+    return ""
+
+
 def check_ground_truth(frames, predictor: Predictor) -> int:
     """How many frames a predictor that needs ground truth (the oracle) must pass over (one warning), or an
     error before anything runs when the GT covers none of them; 0 for other predictors."""
@@ -305,8 +316,7 @@ class Pipeline:
         keyframe is in a part of the backend's factor graph that no edge joins to keyframe 0; a resumed map's
         keyframes count as joined to it; without a backend nothing is disconnected)."""
         joined = self._joined_keyframes()
-        return [MARK_LOST if r.status == LOST else MARK_UNVERIFIED if not r.verified
-                else "" if joined is None or r.reference in joined else MARK_DISCONNECTED for r in self.results]
+        return [_mark(r, joined) for r in self.results]
 
     def _joined_keyframes(self) -> set[int] | None:
         """Keyframes joined to keyframe 0 by a path of factor-graph edges (or to a resumed map's keyframes,
