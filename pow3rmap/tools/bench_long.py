@@ -62,7 +62,7 @@ def run(frames, cfg, device) -> dict:
         "kf_stamps": np.array([k.timestamp for k in pipeline.map]),
         "kf_poses": rigid_part([k.T_WC for k in pipeline.map]),
         "keyframes": len(pipeline.map), "lost": pipeline.lost_frames, "relocalisations": pipeline.relocalisations,
-        "statuses": [r.status for r in pipeline.results],
+        "marks": pipeline.frame_marks(),  # '' for the frames trajectory.txt writes as posed
         "solves": [s.__dict__ for s in backend.solves] if backend else [],
     }
 

@@ -78,15 +78,13 @@ def run_stress(cases, sets: list[str], device, with_open3d: bool) -> list[dict]:
     """Each case through pow3rmap (one Open3D thread, as `pow3rmap run`) and Open3D's dense SLAM."""
     from pow3rmap.device import deterministic_open3d
     from pow3rmap.eval import stress
-    from pow3rmap.pipeline import LOST
     from pow3rmap.runner import rigid_part
 
     rows = []
     for case in cases:
         with deterministic_open3d(True):
             r = run(case.frames, load_config(overrides=sets), device)
-        statuses = r["statuses"]
-        posed = [i for i, st in enumerate(statuses) if st != LOST]
+        posed = [i for i, mark in enumerate(r["marks"]) if not mark]  # what trajectory.txt writes as posed
         sc = stress.score(case, case.stamps[posed], [r["poses"][i] for i in posed])
         rows.append({"case": case.name, "what": case.what, "run": "pow3rmap", "frames": sc.frames,
                      "lost": r["lost"], "off": sc.off, "loop_edges": r["summary"].get("loop_edges", 0),

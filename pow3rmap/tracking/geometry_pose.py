@@ -146,9 +146,10 @@ def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseCo
 
 def pyramid_conditioning(vertices, normals, weak_ratio: float) -> Conditioning:
     """`conditioning` of one level of an ICP depth pyramid: ``vertices`` and ``normals`` are Open3D
-    (H, W, 3) images (NaN where invalid), e.g. the coarsest level, whose few thousand points cost ~1 ms."""
-    p = vertices.as_tensor().cpu().numpy().reshape(-1, 3)
-    n = normals.as_tensor().cpu().numpy().reshape(-1, 3)
+    (H, W, 3) images (NaN where invalid), e.g. the coarsest level; every 2nd pixel of it (~2500 points at
+    512×384) costs ~0.5 ms, against ~2 ms for all, and sees the same planes."""
+    p = vertices.as_tensor().cpu().numpy()[::2, ::2].reshape(-1, 3)
+    n = normals.as_tensor().cpu().numpy()[::2, ::2].reshape(-1, 3)
     return conditioning(p, n, weak_ratio)
 
 

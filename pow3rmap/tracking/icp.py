@@ -102,15 +102,18 @@ class ProjectiveIcp:
         c = self.cfg
         return DepthPyramid(depth, K, len(c.iterations), c.depth_max, self.device, c.normal_filter, c.normal_sigma)
 
-    def align(self, source: DepthPyramid, target: DepthPyramid, init_T_target_source: np.ndarray) -> IcpResult:
-        """Estimate T_target_source, starting from ``init_T_target_source`` (4, 4)."""
+    def align(self, source: DepthPyramid, target: DepthPyramid, init_T_target_source: np.ndarray,
+              coarse_factor: int = 1) -> IcpResult:
+        """Estimate T_target_source, starting from ``init_T_target_source`` (4, 4); ``coarse_factor`` multiplies
+        the coarsest level's iterations (a start that no motion model predicted is further from the pose)."""
         import open3d as o3d
 
         T = o3d.core.Tensor(np.asarray(init_T_target_source, dtype=np.float64), device=self.device)
         finest_costs: list[float] = []
         fitness = 0.0
+        iterations = (self.cfg.iterations[0] * coarse_factor, *self.cfg.iterations[1:])
         # iterations are configured coarse→fine: level L-1 first.
-        for level, n_iter in zip(reversed(range(source.levels)), self.cfg.iterations):
+        for level, n_iter in zip(reversed(range(source.levels)), iterations):
             for _ in range(n_iter):
                 r = self._step(source, target, level, T)
                 if r is None:

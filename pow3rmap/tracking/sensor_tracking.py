@@ -53,6 +53,9 @@ log = logging.getLogger(__name__)
 
 # Every 8th pixel of the frame's depth (~3000 points at 512×384) measures the disagreement of two poses.
 AGREEMENT_STRIDE = 8
+# Coarsest-level iterations × this for a start without a velocity: 10 iterations stop 2.9 cm short of ICP's own
+# minimum at 2.8°/frame (kitchen, stride 4), 20 reach it (docs/sensor_tracking.md §Fast rotation).
+WIDE_START = 2
 
 
 @dataclass
@@ -123,7 +126,10 @@ class SensorTracker:
         current keyframe) to render a local model from (``icp.target: local_model``) for the first alignment."""
         r = self._align_model(source, target, T_init, *model) if model else None
         if r is None or not r.ok:
-            r = self.icp.align(source.pyramid, target.pyramid, T_init)
+            # Without a velocity (a track's first frame, after a keyframe whose motion is unknown) the start is
+            # the last pose itself: the coarsest level gets WIDE_START times its iterations to get there.
+            wide = WIDE_START if np.array_equal(T_init, T_prev) else 1
+            r = self.icp.align(source.pyramid, target.pyramid, T_init, coarse_factor=wide)
         if self._suspect(r) and not np.array_equal(T_init, T_prev):
             self.counts.icp_retries += 1
             retry = self.icp.align(source.pyramid, target.pyramid, T_prev)
@@ -143,7 +149,7 @@ class SensorTracker:
                 why = (f"not enough feature support to verify ICP at {r.inlier_fraction:.0%} overlap "
                        f"(< feature_pose.unverified_min_overlap {self.cfg.unverified_min_overlap:g})")
                 return IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why), True
-            if degenerate:
+            if degenerate and r.ok:
                 return self._unverified(source, r), False
             return r, True
         return self._checked(source, target, r, T_feature), True

@@ -103,3 +103,26 @@ def test_view_overlap_is_the_fraction_of_points_inside_the_other_view():
     behind[:3, :3] = np.diag([-1.0, 1.0, -1.0])  # looking the other way
     overlap = view_overlap(points, np.stack([same, turned, behind]), K, (80, 100))
     assert overlap == pytest.approx([1.0, 0.5, 0.0])
+
+
+def test_a_textureless_wall_is_tracked_but_marked_unverified():
+    # Grey colour on a plane: SIFT finds nothing, the geometry refuses (3 unconstrained directions), so ICP's
+    # pose (which slides freely along the wall) is kept but counted and marked, never written as tracked.
+    import torch
+
+    from pow3rmap.config import load_config
+    from pow3rmap.pipeline import TRACKED, Pipeline
+
+    seq, _ = _sample()
+    rng = np.random.default_rng(0)
+    # A wall 2 m away with 3 mm of sensor noise (an exact plane makes Open3D's normal equations singular: lost).
+    wall = [dataclasses.replace(seq[i], rgb=np.full_like(seq[i].rgb, 128),
+                                depth=(2.0 + rng.normal(0, 0.003, seq[i].depth.shape)).astype(np.float32))
+            for i in range(3)]
+    pipeline = Pipeline(load_config(None, []), torch.device("cpu"))
+    results = [pipeline.step(f) for f in wall]
+    pipeline.finish()
+    tracking = pipeline.summary()["tracking"]
+    assert [r.status for r in results[1:]] == [TRACKED, TRACKED] and not any(r.verified for r in results[1:])
+    assert tracking["degenerate"] == 2 and tracking["degenerate_unverified"] == 2
+    assert pipeline.frame_marks()[1:] == ["unverified", "unverified"]

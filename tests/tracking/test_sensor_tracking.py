@@ -176,3 +176,60 @@ def test_the_local_model_keeps_the_nearest_point_per_pixel():
     assert depth[2, 2] == pytest.approx(1.0)
     assert depth[2, 0] == pytest.approx(2.0)
     assert int((depth > 0).sum()) == 2
+
+
+# -- the frames around a loss -------------------------------------------------------------------------------
+
+
+@needs_tum
+def test_frames_lost_just_before_a_relocalisation_are_tracked_again_against_it(monkeypatch):
+    # Frames 0-29, then frames 4 and 3 again (a jump back ~40°). Relocalisation is refused once, so the copy of
+    # frame 4 stays lost; the copy of frame 3 relocalises. Frame 4 is one frame from it: tracked again against
+    # the new keyframe, it is written as tracked, at the pose of its first pass (same image, same place).
+    seq = open_sequence(TUM)
+    pipeline = Pipeline(load_config(None, []), CPU)
+    real, calls = pipeline.backend.relocalise, []
+
+    def refuse_once(*args, **kwargs):
+        calls.append(1)
+        return None if len(calls) == 1 else real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline.backend, "relocalise", refuse_once)
+    results = [pipeline.step(seq[i]) for i in list(range(30)) + [4, 3]]
+    pipeline.finish()
+    assert results[31].status == RELOCALISED
+    again = pipeline.results[30]
+    assert again.status == TRACKED and again.reason == "tracked again after relocalisation"
+    # lost_frames counts the relocalised frame (a loss that relocalisation ended), no longer frame 4's copy.
+    assert pipeline.retracked_frames == 1 and pipeline.lost_frames == 1
+    assert pipeline.frame_marks()[30] == ""  # written as a posed row
+    poses = pipeline.poses()
+    # Measured 0.2-2.3 cm for relocalised revisits of this clip; 4 cm: twice the front end's per-frame accuracy.
+    assert float(np.linalg.norm((np.linalg.inv(poses[4]) @ poses[30])[:3, 3])) < 0.04
+
+
+@needs_kitchen
+def test_a_relocalised_frame_is_also_joined_to_the_keyframes_made_before_the_loss(monkeypatch):
+    # Kitchen frames 0-59 (slow motion, a few keyframes); frame 60 is made lost, and retrieval is made to offer
+    # only keyframe 0. The relocalised keyframe is then also matched with the keyframes made just before the
+    # loss (reloc.recover_keyframes), which see the same place: those edges let the solve correct their drift.
+    seq = open_sequence(KITCHEN)
+    pipeline = Pipeline(load_config(None, []), CPU)
+    for i in range(60):
+        pipeline.step(seq[i])
+    before = len(pipeline.map)
+    assert before >= 2
+    real_track = pipeline.frontend.track
+
+    def lost_once(prediction, keyframe, T_init, T_prev):
+        t = real_track(prediction, keyframe, T_init, T_prev)
+        return dataclasses.replace(t, ok=False, reason="forced")
+
+    monkeypatch.setattr(pipeline.frontend, "track", lost_once)
+    monkeypatch.setattr(pipeline.retrieval, "query", lambda features, k=None, min_score=None, exclude=(): [(0, 1.0)])
+    result = pipeline.step(seq[60])
+    pipeline.finish()
+    assert result.status == RELOCALISED
+    summary = pipeline.summary()["backend"]
+    assert summary["recovery_edges"] >= 1
+    assert pipeline.backend.graph.has_edge(before - 1, before)  # the keyframe tracking was lost against

@@ -18,7 +18,7 @@ from pow3rmap.device import deterministic_open3d
 from pow3rmap.eval import stress
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import read_open3d_log_matrices
-from pow3rmap.pipeline import LOST, Pipeline
+from pow3rmap.pipeline import Pipeline
 from pow3rmap.runner import rigid_part
 from pow3rmap.testing import REPO, SHARED_DATA
 
@@ -41,7 +41,7 @@ def _run(case: stress.StressCase, *sets):
             pipeline.step(frame)
         pipeline.finish()
     poses = rigid_part(pipeline.poses())
-    posed = [i for i, r in enumerate(pipeline.results) if r.status != LOST]
+    posed = [i for i, mark in enumerate(pipeline.frame_marks()) if not mark]  # trajectory.txt's posed rows
     score = stress.score(case, case.stamps[posed], [poses[i] for i in posed])
     return pipeline, score
 
@@ -79,12 +79,14 @@ def test_the_kitchen_without_texture_is_tracked_and_closes_loops_from_geometry(k
 @needs_kitchen
 @pytest.mark.parametrize("stride", [2, 4])
 def test_the_fastest_rotation_at_a_lower_frame_rate_is_tracked(kitchen, stride):
-    # 27° in 40 frames (0.7°/frame at 30 Hz; 1.4° and 2.8° per frame at strides 2 and 4). Measured: 4.1 / 5.3 cm
-    # SE3 ATE, worst frame 6.7 / 10.9 cm, nothing lost (Open3D's dense SLAM: 3.3 / 16.6 cm). The bound: the
-    # 10 cm the ground truth itself swings in this window, plus 2-3 cm.
+    # 27° in 40 frames (0.7°/frame at 30 Hz; 1.4° and 2.8° per frame at strides 2 and 4). Measured: 4.1 / 3.9 cm
+    # SE3 ATE, worst frame 6.7 / 5.9 cm, nothing lost (Open3D's dense SLAM: 3.3 / 16.6 cm). At stride 4 the
+    # track's first frame has no velocity: with the coarsest level's usual 10 iterations ICP stopped 2.9 cm short
+    # and the motion model doubled it (5.3 cm, worst 10.9 cm). The bounds: the kitchen's ~3 cm floor and the
+    # ground truth's own swing in this window (Open3D's frames are up to 6 cm off at stride 2), plus 2-3 cm.
     pipeline, score = _run(stress.fastest_case(kitchen, stride))
     assert pipeline.lost_frames == 0
-    assert score.ate_se3 < 0.07 and score.worst < 0.13
+    assert score.ate_se3 < 0.055 and score.worst < 0.09
 
 
 @needs_kitchen
