@@ -66,7 +66,7 @@ def test_the_stress_cases_are_what_they_say(kitchen):
 def test_the_kitchen_without_texture_is_tracked_and_closes_loops_from_geometry(kitchen, stride, ate_cm):
     # Flat grey colour: SIFT finds nothing, so the feature check, loop verification and relocalisation must
     # use the geometry. Before geometric registration: 6.7 / 25.9 / 25.3 cm, no loop edge, 12 frames lost at
-    # stride 16. Measured now: 3.09 / 3.26 / 3.22 cm with 48 / 40 / 31 loop edges and no lost frame. The bounds
+    # stride 16. Measured now: 3.21 / 3.05 / 3.26 cm with 47 / 36 / 27 loop edges and no lost frame. The bounds
     # are the textured kitchen's ~3 cm floor plus 1-1.5 cm.
     pipeline, score = _run(stress.grey_case(kitchen, stride))
     summary = pipeline.summary()
