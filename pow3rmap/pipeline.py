@@ -323,6 +323,12 @@ class Pipeline:
         joined = self._joined_keyframes()
         return [_mark(r, joined) for r in self.results]
 
+    def keyframe_marks(self) -> list[str]:
+        """One entry per keyframe: ``disconnected`` for a keyframe in a part of the factor graph no edge joins to
+        keyframe 0 (re-anchored at a guessed pose after a loss), else ``""`` (keyframes.txt's marks)."""
+        joined = self._joined_keyframes()
+        return ["" if joined is None or k in joined else MARK_DISCONNECTED for k in range(len(self.map))]
+
     def _joined_keyframes(self) -> set[int] | None:
         """Keyframes joined to keyframe 0 by a path of factor-graph edges (or to a resumed map's keyframes,
         which hold their first session's poses); None without a backend (no graph: nothing to judge)."""

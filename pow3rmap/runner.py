@@ -5,7 +5,7 @@ complete, so a folder never holds half-written files):
 
 - ``trajectory.txt``  TUM format, one line per processed frame (dataset time stamps); a frame whose pose
                       nothing verified is a ``# <mark> <row>`` comment (`Pipeline.frame_marks`)
-- ``keyframes.txt``   TUM format, keyframes only
+- ``keyframes.txt``   TUM format, keyframes only (one that no edge joins to the map is a ``# disconnected`` comment)
 - ``pointcloud.ply``  coloured raw union of the map's entries, averaged per voxel
 - ``mesh.ply``        TSDF fusion of the same entries (``tsdf.mesh_at_end``, default on; ``--no-mesh``)
 - ``surface.ply``     the mesh's vertices as a coloured cloud: points sampled on the fused surface
@@ -236,7 +236,8 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
                   marks=pipeline.frame_marks())  # marked frames are comments: TUM readers skip them
         kfs = list(pipeline.map)
         write_tum(staging / "keyframes.txt",
-                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs])))
+                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs])),
+                  marks=pipeline.keyframe_marks())  # a keyframe no edge joins to the map: a comment too
         t0 = time.perf_counter()
         snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
         snapshot.save(staging / "map.npz")

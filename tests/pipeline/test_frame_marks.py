@@ -127,3 +127,7 @@ def test_a_run_writes_lost_frames_as_comments_that_evo_skips(tmp_path):
     ours = read_tum(out / "trajectory.txt")
     assert evo.num_poses == len(ours) == 8
     assert evo.timestamps.tolist() == ours.stamps.tolist() == stamps[:8]
+    # keyframes.txt: the re-anchored keyframe (and any after it) sits at a guessed pose: a comment there too.
+    kf_lines = (out / "keyframes.txt").read_text().splitlines()[1:]
+    assert len(kf_lines) == summary["keyframes"] and kf_lines[-1].startswith("# disconnected ")
+    assert len(read_tum(out / "keyframes.txt")) == sum(not ln.startswith("#") for ln in kf_lines) >= 1
