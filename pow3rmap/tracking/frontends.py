@@ -58,7 +58,7 @@ class IcpFrontEnd:
         self.tracker = SensorTracker(self.icp, feature_pose, keyframes.min_overlap, self.geometry)
         self._keyframe: SensorFrame | None = None
         self._recent: deque[Keyframe] = deque(maxlen=icp.model_keyframes)  # the local model's keyframes
-        self._pyramids: dict[int, object] = {}  # a few keyframes' pyramids (loop candidates recur), by id(frame)
+        self._pyramids: dict[int, tuple[Frame, object]] = {}  # a few keyframes' pyramids (loop candidates recur)
         self._geometries: dict[int, tuple[Frame, GeometryFeatures]] = {}  # the same for geometric features
 
     def fresh_pointmap(self, frame: Frame) -> Pointmap:
@@ -131,31 +131,18 @@ class IcpFrontEnd:
         return self.geometry.enabled and features is not None and len(features) < self.geometry.min_texture
 
     def _geometric(self, frame: Frame) -> GeometryFeatures:
-        """The frame's geometric features: the current keyframe's when computed, else cached like pyramids."""
+        """The frame's geometric features: the current keyframe's when computed, else cached like pyramids
+        (4× as many: a fortieth of a pyramid's memory each)."""
         if self._keyframe is not None and frame is self._keyframe.frame:
             return self._keyframe.geometric(self.geometry)
-        key = id(frame)
-        entry = self._geometries.pop(key, None)
-        if entry is None or entry[0] is not frame:
-            entry = (frame, describe_geometry(frame, self.geometry))
-        self._geometries[key] = entry
-        while len(self._geometries) > 4 * PYRAMID_CACHE:
-            self._geometries.pop(next(iter(self._geometries)))
-        return entry[1]
+        return _cached(self._geometries, frame, 4 * PYRAMID_CACHE, lambda: describe_geometry(frame, self.geometry))
 
     def _pyramid(self, frame: Frame):
         """The current keyframe's pyramid when ``frame`` is its frame (loop candidates are verified against
         the new keyframe), else one built now."""
         if self._keyframe is not None and frame is self._keyframe.frame:
             return self._keyframe.pyramid
-        key = id(frame)
-        pyramid = self._pyramids.pop(key, None)
-        if pyramid is None or pyramid[0] is not frame:
-            pyramid = (frame, self.icp.pyramid(frame.depth, frame.K))
-        self._pyramids[key] = pyramid  # most recently used last
-        while len(self._pyramids) > PYRAMID_CACHE:
-            self._pyramids.pop(next(iter(self._pyramids)))
-        return pyramid[1]
+        return _cached(self._pyramids, frame, PYRAMID_CACHE, lambda: self.icp.pyramid(frame.depth, frame.K))
 
     def predict(self, frame: Frame, keyframe: Keyframe | None) -> SensorFrame:
         return SensorFrame(frame, self.icp.pyramid(frame.depth, frame.K))
@@ -305,6 +292,19 @@ class PointmapFrontEnd:
     @staticmethod
     def _rgb(frame: Frame, device: torch.device) -> torch.Tensor:
         return frame.on(device).rgb
+
+
+def _cached(cache: dict, frame: Frame, limit: int, build):
+    """What ``build()`` makes for ``frame``, kept in ``cache`` (id(frame) → (frame, value), most recently used
+    last, at most ``limit`` entries); the frame is kept with its value so a reused id is never mistaken."""
+    key = id(frame)
+    entry = cache.pop(key, None)
+    if entry is None or entry[0] is not frame:
+        entry = (frame, build())
+    cache[key] = entry
+    while len(cache) > limit:
+        cache.pop(next(iter(cache)))
+    return entry[1]
 
 
 def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> FrontEnd:

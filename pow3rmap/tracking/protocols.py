@@ -51,6 +51,11 @@ class PairSource(Protocol):
         """(4, 4) float64 T_ck measured between two keyframes, or None when it cannot be measured."""
         ...
 
+    def low_texture(self, features) -> bool:
+        """Too little texture in these features (a keyframe's or a lost frame's) for retrieval: the backend then
+        takes candidates from the poses, verified by `relative_pose`."""
+        ...
+
 
 class FrontEnd(PairSource, Protocol):
     """What the pipeline calls for each frame."""
