@@ -7,7 +7,7 @@ Real data it was not tuned on cannot be shared, so its failure modes are rebuilt
 - ``fastest``: the 40 consecutive frames of fastest rotation, found from the ground truth (never a
   hard-coded range), at a stride that multiplies the rotation per frame;
 - ``gap``: frames dropped in the middle of that rotation (a USB camera stalling while it turns);
-- any sequence as it is (ICL-NUIM's noise-free frames).
+- ICL-NUIM's noise-free frames as they are (`icl_case`).
 
 A case is a list of frames (read once) plus what it is; `score` measures a run on it against the
 ground truth: lost frames, frames more than 5 cm off, ATE.
@@ -87,8 +87,18 @@ def gap_case(seq, gap: int = 8, length: int = 40) -> StressCase:
                       f"frames {start}-{start + length - 1} without {middle}-{middle + gap - 1}")
 
 
-def whole_case(seq, name: str, stride: int = 1) -> StressCase:
-    return StressCase(name, [seq[i] for i in range(0, len(seq), stride)], f"every {stride}th frame")
+def icl_case(path, calib, log_name: str = "trajectory_open3d_estimated_211.log") -> StressCase:
+    """ICL-NUIM frames (format ``icl`` with the ``calib`` file) posed by the ``.log`` trajectory in ``path``
+    (the shared clip's is Open3D's reconstruction of the same frames, within 1-2 mm of the ground truth)."""
+    from pathlib import Path
+
+    from ..io.datasets import open_sequence
+    from ..io.trajectory import read_open3d_log_matrices
+
+    seq = open_sequence(path, format="icl", calib=calib)
+    _, poses = read_open3d_log_matrices(Path(path) / log_name)
+    frames = [dataclasses.replace(seq[i], pose_gt=poses[seq[i].index]) for i in range(len(seq))]
+    return StressCase("ICL clean", frames, f"scored against {log_name}")
 
 
 @dataclass(frozen=True)
@@ -105,15 +115,12 @@ class CaseScore:
 
 def score(case: StressCase, stamps: np.ndarray, poses: list[np.ndarray]) -> CaseScore:
     """Per-frame errors of ``poses`` (rigid (4, 4) T_WC at ``stamps``, the frames a run wrote as posed)
-    after the SE3 alignment that minimises them (Umeyama, as evo's ``--align``)."""
-    from ..geometry.umeyama import umeyama
+    after the SE3 alignment that minimises them (`pow3rmap.eval.trajectory.ape`, as evo's ``--align``)."""
+    from ..io.trajectory import Trajectory
+    from .trajectory import ape
 
-    by_stamp = {float(t): f.pose_gt for t, f in zip(case.stamps, case.frames)}
-    gt = np.stack([by_stamp[float(t)] for t in stamps])
-    est = np.stack(poses)
-    if len(est) < 3:
-        return CaseScore(len(case.frames), len(est), float("nan"), len(est), float("nan"))
-    R, t, _ = umeyama(est[:, :3, 3], gt[:, :3, 3], with_scale=False)
-    err = np.linalg.norm(est[:, :3, 3] @ R.T + t - gt[:, :3, 3], axis=1)
-    return CaseScore(len(case.frames), len(est), float(np.sqrt(np.mean(err ** 2))), int((err > OFF_M).sum()),
-                     float(err.max()))
+    if len(poses) < 3:  # too few to align
+        return CaseScore(len(case.frames), len(poses), float("nan"), len(poses), float("nan"))
+    gt = Trajectory.from_matrices(case.stamps, case.gt)
+    result = ape(gt, Trajectory.from_matrices(np.asarray(stamps), np.stack(poses)), align="se3", max_diff=1e-6)
+    return CaseScore(len(case.frames), len(poses), result.rmse, int((result.errors > OFF_M).sum()), result.max)

@@ -56,21 +56,15 @@ def row(stride: int, name: str, r: dict, gt, o3d_fps: float) -> dict:
 
 def stress_cases(kitchen: str, icl: str | None) -> list:
     """The stress cases of `pow3rmap.eval.stress` built from the kitchen (and ICL-NUIM, when given)."""
-    import dataclasses
-
     from pow3rmap.eval import stress
     from pow3rmap.io.datasets import open_sequence
-    from pow3rmap.io.trajectory import read_open3d_log_matrices
 
     seq = open_sequence(kitchen)
     cases = [stress.grey_case(seq, s) for s in (1, 8, 16)]
     cases += [stress.fastest_case(seq, s) for s in (2, 4)] + [stress.gap_case(seq, gap=8)]
     if icl:
         calib = Path(__file__).resolve().parents[2] / "configs" / "calib" / "augmented_icl_nuim.yaml"
-        iseq = open_sequence(icl, format="icl", calib=calib)
-        _, poses = read_open3d_log_matrices(Path(icl) / "trajectory_open3d_estimated_211.log")
-        frames = [dataclasses.replace(iseq[i], pose_gt=poses[iseq[i].index]) for i in range(len(iseq))]
-        cases.append(stress.StressCase("ICL clean", frames, "scored against Open3D's reconstruction"))
+        cases.append(stress.icl_case(icl, calib))
     return cases
 
 

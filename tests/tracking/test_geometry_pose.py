@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from pow3rmap.config import GeometryPoseConfig
+from pow3rmap.eval.stress import flat_grey
 from pow3rmap.geometry.pose_agreement import view_overlap
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import read_open3d_log_matrices
@@ -72,7 +73,7 @@ def test_real_depth_of_a_room_is_well_conditioned():
 
 def test_geometric_pose_registers_two_views_without_any_colour():
     seq, poses = _sample()
-    grey = [dataclasses.replace(seq[i], rgb=np.full_like(seq[i].rgb, 128)) for i in (0, 20)]
+    grey = [flat_grey(seq[i]) for i in (0, 20)]
     a, b = (describe_geometry(f, CFG) for f in grey)
     first = geometric_pose(a, b, CFG)
     assert first is not None and first.inliers >= CFG.min_inliers

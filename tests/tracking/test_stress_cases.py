@@ -17,7 +17,6 @@ from pow3rmap.config import load_config
 from pow3rmap.device import deterministic_open3d
 from pow3rmap.eval import stress
 from pow3rmap.io.datasets import open_sequence
-from pow3rmap.io.trajectory import read_open3d_log_matrices
 from pow3rmap.pipeline import Pipeline
 from pow3rmap.runner import rigid_part
 from pow3rmap.testing import REPO, SHARED_DATA
@@ -105,10 +104,7 @@ def test_clean_icl_frames_track_to_a_few_millimetres():
     # Noise-free depth, 2.4 cm per frame. Scored against Open3D's reconstruction of the same frames (within
     # 1-2 mm of the ground truth where it exists): measured 4.0 mm ATE, worst 8 mm. 6 mm / 12 mm leave room for
     # the reference's own error.
-    seq = open_sequence(ICL, format="icl", calib=REPO / "configs" / "calib" / "augmented_icl_nuim.yaml")
-    _, poses = read_open3d_log_matrices(ICL / "trajectory_open3d_estimated_211.log")
-    frames = [dataclasses.replace(seq[i], pose_gt=poses[seq[i].index]) for i in range(len(seq))]
-    pipeline, score = _run(stress.StressCase("icl", frames, "clean ICL-NUIM"))
+    pipeline, score = _run(stress.icl_case(ICL, REPO / "configs" / "calib" / "augmented_icl_nuim.yaml"))
     assert pipeline.lost_frames == 0
     assert score.ate_se3 < 0.006 and score.worst < 0.012
 
