@@ -23,6 +23,7 @@ import torch
 
 
 from pow3rmap.config import load_config
+from pow3rmap.device import ACCELERATOR, peak_memory_bytes, reset_peak_memory, resolve_device, synchronize
 from pow3rmap.geometry.camera import ray_constrain
 from pow3rmap.geometry.lie import Sim3
 from pow3rmap.geometry.pointmap import depth_scale_factor, fuse_most_confident
@@ -35,8 +36,7 @@ GOAL_MS = 60.0
 
 
 def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+    synchronize(device)
 
 
 def bench(frames, device: torch.device, cfg) -> dict[str, list[float]]:
@@ -81,7 +81,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("seq", nargs="?", default=str(default_seq), help="a sequence with GT (default: bundled sample)")
     p.add_argument("--frames", type=int, default=5, help="frames tracked against the first (default 5)")
-    p.add_argument("--device", choices=("cpu", "cuda", "all"), default="all")
+    p.add_argument("--device", choices=("cpu", ACCELERATOR, "all"), default="all")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     args = p.parse_args()
     if args.threads:
@@ -91,24 +91,24 @@ def main() -> int:
     seq = open_sequence(args.seq, max_frames=args.frames + 1)
     frames = [seq[i] for i in range(len(seq))]
     devices = [torch.device("cpu")]
-    if args.device in ("cuda", "all") and torch.cuda.is_available():
-        devices.append(torch.device("cuda"))
-    if args.device == "cuda":
+    if args.device in (ACCELERATOR, "all") and torch.cuda.is_available():
+        devices.append(resolve_device(ACCELERATOR))
+    if args.device == ACCELERATOR:
         devices = devices[1:]
     print(f"{args.seq}: {len(frames) - 1} frames against a keyframe at {seq.out_shape[1]}x{seq.out_shape[0]}, "
           f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads")
     for device in devices:
         bench(frames[:2], device, cfg)  # warm-up (allocations, kernels)
-        if device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats(device)
+        reset_peak_memory(device)
         times = bench(frames, device, cfg)
         medians = {k: statistics.median(v) for k, v in times.items()}
         total = sum(medians.values())
         line = "  ".join(f"{k} {v:7.1f}" for k, v in medians.items())
         print(f"  {device.type:4s} median ms: {line}  | total {total:7.1f} ms = {total / GOAL_MS:.2f}x the "
               f"{GOAL_MS:.0f} ms goal")
-        if device.type == "cuda":
-            print(f"       peak CUDA memory {torch.cuda.max_memory_allocated(device) / 2**20:.0f} MiB")
+        peak = peak_memory_bytes(device)
+        if peak is not None:
+            print(f"       peak {device.type} memory {peak / 2**20:.0f} MiB")
     print(f"  peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     return 0
 

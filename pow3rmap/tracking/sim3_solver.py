@@ -244,7 +244,7 @@ def _harmless_where_unusable(X: Tensor, usable: Tensor) -> Tensor:
 
 def _vector3(a: float, b: float, c: float, like: Tensor) -> Tensor:
     """(3,) constant with ``like``'s dtype and device, made by fill kernels: ``torch.tensor([...],
-    device='cuda')`` would be a pageable host-to-device copy, which synchronises the stream."""
+    device=like.device)`` on an accelerator would be a pageable host-to-device copy, which synchronises the stream."""
     out = torch.full((3,), a, dtype=like.dtype, device=like.device)
     out[1] = b
     out[2] = c
