@@ -157,6 +157,8 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
         # Finishes a background solve whatever happens: the poses are final.
         pipeline.run(reader if reader is not None else reads, on_step)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (Terminated)
+        if not pipeline.results:
+            raise  # stopped before its first frame: nothing to write, and no 'invalid depth' error to report
         interrupted, terminated = True, isinstance(exc, Terminated)
         log.warning("%s: writing the %d frames processed so far", "terminated" if terminated else "interrupted",
                     len(pipeline.results))

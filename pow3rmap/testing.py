@@ -129,3 +129,25 @@ def synthetic_frames(n: int = 2, h: int = 64, w: int = 96, seed: int = 0, focal:
         depth[rng.random((h, w)) < 0.2] = 0
         frames.append(Frame(index=i, timestamp=float(i), rgb=rgb, depth=depth, K=K))
     return frames
+
+
+def held_run_env(event: Path, after: int = 1) -> dict[str, str]:
+    """Environment for a subprocess whose ``pow3rmap run`` processes ``after`` frames, creates ``event`` and then
+    waits for a signal (tests/hooks/sitecustomize.py): a test interrupts it inside its frame loop by waiting for
+    ``event`` to exist, on a loaded machine as on an idle one. Needs the repository's tests/ folder."""
+    hooks = REPO / "tests" / "hooks"
+    path = os.pathsep.join(p for p in (str(hooks), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, "POW3RMAP_TEST_HOLD_EVENT": str(event),
+            "POW3RMAP_TEST_HOLD_AFTER": str(after)}
+
+
+def wait_for_file(path: Path, proc, deadline_s: float = 300.0) -> None:
+    """Block until ``path`` exists; fails if ``proc`` (a `subprocess.Popen`) ends first or ``deadline_s`` passes
+    (a hang, not a slow machine: the event comes after a few frames)."""
+    import time
+
+    deadline = time.monotonic() + deadline_s
+    while not path.exists():
+        assert proc.poll() is None, f"the process ended (exit {proc.returncode}) before {path.name} appeared"
+        assert time.monotonic() < deadline, f"{path.name} did not appear within {deadline_s:.0f} s"
+        time.sleep(0.05)

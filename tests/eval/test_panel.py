@@ -6,14 +6,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from pow3rmap.cli import main
 from pow3rmap.eval.panel import PanelError, auc, load_panel, run_panel
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_DATA
+from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_DATA, held_run_env, wait_for_file
 
 BUNDLED_PANEL = REPO / "configs" / "panels" / "bundled.yaml"
 TUM_RPY = SHARED_DATA / "tum_fr1_rpy_first30"
@@ -223,76 +222,54 @@ def test_the_local_pool_shares_out_gpus_one_per_running_sequence(tmp_path, capsy
     assert "--gpus takes CUDA device ids" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(not TUM_RPY.is_dir() or not Path("/proc").is_dir(),
-                    reason="needs ../shared/data/tum_fr1_rpy_first30 and /proc to find the run process")
+@pytest.mark.skipif(not TUM_RPY.is_dir(), reason="needs ../shared/data/tum_fr1_rpy_first30")
 def test_ctrl_c_keeps_the_finished_rows_and_the_interrupted_run_reruns(tmp_path):
     panel = tmp_path / "p.yaml"
     panel.write_text(f"sequences:\n"
                      f"  - {{name: quick, path: {BUNDLED_SAMPLE}, gt: trajectory.log, model: sensor, set: [data.max_frames=3]}}\n"
                      f"  - {{name: slow, path: {TUM_RPY}, model: oracle}}\n")
-    out = tmp_path / "out"
+    out, event = tmp_path / "out", tmp_path / "held"
+    # Both runs see the hook, but 'quick' has only 3 frames: it is held too, so hold after 4 (only 'slow' gets there).
     proc = subprocess.Popen([sys.executable, "-m", "pow3rmap", "-q", "eval", "panel", str(panel), "--out", str(out)],
-                            start_new_session=True, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-
-    def slow_run_cpu_seconds() -> float:
-        """CPU time of the `pow3rmap run` process of 'slow' (0 before it starts)."""
-        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
-            try:
-                if str(out / "runs" / "slow").encode() in cmdline.read_bytes():
-                    fields = (cmdline.parent / "stat").read_text().rsplit(")", 1)[1].split()
-                    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
-            except (OSError, IndexError, ValueError):
-                continue
-        return 0.0
-
-    # CPU time, not wall time, so a loaded machine does not move the moment: the run spends ~2 s of CPU
-    # importing and ~12 s in all (measured), so at 5 s it is inside its frame loop.
-    while slow_run_cpu_seconds() < 5.0:
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group, as in a terminal
-    _, err = proc.communicate(timeout=120)
+                            start_new_session=True, stderr=subprocess.PIPE, text=True,
+                            env=held_run_env(event, after=4))
+    try:
+        wait_for_file(event, proc)  # 'slow' has processed 4 of its 30 frames and waits
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group, as in a terminal
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "pow3rmap: interrupted"
     rows = {r["name"]: r for r in json.loads((out / "results.json").read_text())["sequences"]}
     assert rows["quick"]["status"] == "ok"
     assert rows["slow"]["status"] == "failed" and rows["slow"]["error"] == "interrupted"
     summary = json.loads((out / "runs" / "slow" / "summary.json").read_text())
-    assert summary["interrupted"] and summary["frames"] < 30  # the run kept what it had processed
-    slow = next(r for r in run_panel(panel, out) if r.name == "slow")  # and runs again next time
+    assert summary["interrupted"] and summary["frames"] == 4  # the run kept what it had processed
+    slow = next(r for r in run_panel(panel, out) if r.name == "slow")  # and runs again next time (no hook here)
     assert slow.status == "ok" and slow.frames == 30
 
 
-@pytest.mark.skipif(not TUM_RPY.is_dir() or not Path("/proc").is_dir(),
-                    reason="needs ../shared/data/tum_fr1_rpy_first30 and /proc to find the run process")
+@pytest.mark.skipif(not TUM_RPY.is_dir(), reason="needs ../shared/data/tum_fr1_rpy_first30")
 def test_sigterm_of_the_panel_alone_reaches_its_run_which_keeps_its_frames(tmp_path):
     # A scheduler (SLURM, docker stop, Ray) signals the panel's process only, not its group: the panel passes
     # SIGTERM on, so the running run writes what it processed instead of being killed.
     panel = tmp_path / "p.yaml"
     panel.write_text(f"sequences:\n  - {{name: slow, path: {TUM_RPY}, model: oracle, set: [tsdf.mesh_at_end=false]}}\n")
-    out = tmp_path / "out"
+    out, event = tmp_path / "out", tmp_path / "held"
     proc = subprocess.Popen([sys.executable, "-m", "pow3rmap", "-q", "eval", "panel", str(panel), "--out", str(out)],
-                            cwd=REPO, start_new_session=True, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-
-    def run_cpu_seconds() -> float:
-        for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
-            try:
-                if str(out / "runs" / "slow").encode() in cmdline.read_bytes():
-                    fields = (cmdline.parent / "stat").read_text().rsplit(")", 1)[1].split()
-                    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-            except (OSError, IndexError, ValueError):
-                continue
-        return 0.0
-
-    while run_cpu_seconds() < 6.0:  # inside the frame loop (see the Ctrl-C test above)
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGTERM)  # the panel's process alone
-    _, err = proc.communicate(timeout=180)
+                            cwd=REPO, start_new_session=True, stderr=subprocess.PIPE, text=True,
+                            env=held_run_env(event, after=2))
+    try:
+        wait_for_file(event, proc)
+        proc.send_signal(signal.SIGTERM)  # the panel's process alone
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 143 and err.strip().splitlines()[-1] == "pow3rmap: terminated"
     summary = json.loads((out / "runs" / "slow" / "summary.json").read_text())
-    assert summary["interrupted"] and 0 < summary["frames"] < 30
+    assert summary["interrupted"] and summary["frames"] == 2
     rows = {r["name"]: r for r in json.loads((out / "results.json").read_text())["sequences"]}
     assert rows["slow"]["status"] == "failed" and rows["slow"]["error"] == "interrupted"
 

@@ -60,3 +60,18 @@ def test_the_oracle_passes_over_frames_without_ground_truth(frames):
         gt = next(f.pose_gt for f in frames if f.index == r.index)
         err = np.linalg.inv(gt) @ frames[0].pose_gt @ r.T_WC
         assert np.linalg.norm(err[:3, 3]) < 1e-3
+
+
+def test_ctrl_c_before_the_first_frame_is_an_interrupt_with_nothing_written(tmp_path, monkeypatch):
+    # Not the 'no frame has valid depth' error of a sequence without depth: the user stopped it, and the CLI
+    # reports 'interrupted' (exit 130) for a KeyboardInterrupt.
+    from pow3rmap.runner import run_sequence
+
+    def interrupted(self, read):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Pipeline, "process", interrupted)
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        run_sequence(load_config(None, ["model.name=sensor"]), seq=str(BUNDLED_SAMPLE), out=str(out))
+    assert not out.exists() or not any(out.iterdir())

@@ -2,44 +2,36 @@
 cannot keep up with and counts them, and the default plays every frame (outputs unchanged)."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from pow3rmap.testing import REPO, SHARED_DATA
+from pow3rmap.testing import REPO, SHARED_DATA, held_run_env, wait_for_file
 
 TUM_RPY = SHARED_DATA / "tum_fr1_rpy_first30"
 needs_tum = pytest.mark.skipif(not TUM_RPY.is_dir(), reason="needs ../shared/data/tum_fr1_rpy_first30")
 
 
-def _cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
-
-
 @needs_tum
-@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to time the signal")
 def test_sigterm_writes_the_processed_frames_and_exits_143(tmp_path):
-    out = tmp_path / "run"
+    out, event = tmp_path / "run", tmp_path / "held"
     proc = subprocess.Popen([sys.executable, "-m", "pow3rmap", "-q", "run", str(TUM_RPY), "--model", "oracle",
-                             "--no-mesh", "--out", str(out)], cwd=REPO, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    # CPU time, not wall time, so a loaded machine does not move the moment: ~3.5 s of CPU go to imports and
-    # start-up, ~12 s to the 30 frames (measured on 2 cores), so at 6 s the run is inside its frame loop.
-    while _cpu_seconds(proc.pid) < 6.0:
-        assert proc.poll() is None and time.monotonic() < deadline
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)  # what docker stop, SLURM and Ray send
-    _, err = proc.communicate(timeout=120)
+                             "--no-mesh", "--out", str(out)], cwd=REPO, stderr=subprocess.PIPE, text=True,
+                            env=held_run_env(event, after=3))
+    try:
+        wait_for_file(event, proc)  # 3 frames processed; the run waits inside its frame loop
+        proc.send_signal(signal.SIGTERM)  # what docker stop, SLURM and Ray send
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     assert proc.returncode == 143, err
     assert "Traceback" not in err
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["interrupted"] and 0 < summary["frames"] < 30
+    assert summary["interrupted"] and summary["frames"] == 3
     lines = [ln for ln in (out / "trajectory.txt").read_text().splitlines() if ln and not ln.startswith("#")]
     assert len(lines) == summary["frames"]
 

@@ -1,0 +1,55 @@
+"""Test hook for `pow3rmap run` subprocesses: hold the run inside its frame loop until a signal comes.
+
+A test that interrupts a run (Ctrl-C, SIGTERM) must do it after some frames are processed and before the last,
+on any machine, loaded or not: so it waits for an event, not a time. With this folder on PYTHONPATH and
+POW3RMAP_TEST_HOLD_EVENT naming a file, a ``pow3rmap ... run`` process creates that file once
+POW3RMAP_TEST_HOLD_AFTER frames (default 1) are processed, then waits for a signal, whose handler raises
+(KeyboardInterrupt or Terminated) as it would anywhere in the loop. See `pow3rmap.testing.held_run_env`.
+"""
+
+import importlib.abc
+import importlib.machinery
+import os
+import signal
+import sys
+
+_EVENT = os.environ.get("POW3RMAP_TEST_HOLD_EVENT")
+_AFTER = int(os.environ.get("POW3RMAP_TEST_HOLD_AFTER", "1"))
+
+
+def _hold(pipeline_class) -> None:
+    process = pipeline_class.process
+
+    def held_process(self, read):
+        outcome = process(self, read)
+        if len(self.results) >= _AFTER:
+            with open(_EVENT, "w"):
+                pass
+            while True:  # until a signal's handler raises
+                signal.pause()
+        return outcome
+
+    pipeline_class.process = held_process
+
+
+class _PatchPipelineOnImport(importlib.abc.MetaPathFinder):
+    """Patches pow3rmap.pipeline when the run imports it (pow3rmap is not importable yet at start-up: the
+    working directory joins sys.path after this module runs)."""
+
+    def find_spec(self, name, path, target=None):
+        if name != "pow3rmap.pipeline":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        exec_module = spec.loader.exec_module
+
+        def exec_and_patch(module):
+            exec_module(module)
+            _hold(module.Pipeline)
+
+        spec.loader.exec_module = exec_and_patch
+        return spec
+
+
+if _EVENT and "pow3rmap" in sys.orig_argv and "run" in sys.orig_argv:
+    sys.meta_path.insert(0, _PatchPipelineOnImport())
