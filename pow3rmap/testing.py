@@ -16,8 +16,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from .device import ACCELERATOR
+from .geometry.camera import broadcast_intrinsics, check_K, check_trailing, format_shape, safe_z
 
 F64, F32 = torch.float64, torch.float32
 
@@ -151,3 +153,95 @@ def wait_for_file(path: Path, proc, deadline_s: float = 300.0) -> None:
         assert proc.poll() is None, f"the process ended (exit {proc.returncode}) before {path.name} appeared"
         assert time.monotonic() < deadline, f"{path.name} did not appear within {deadline_s:.0f} s"
         time.sleep(0.05)
+
+
+# --------------------------------------------------------------------------------------------------
+# Reference formulas of the camera model (docs/design.md §Geometry formulas) that only tests use: the
+# kernels (geometry.measurement_rows, tracking.matching) are checked against them.
+# --------------------------------------------------------------------------------------------------
+
+
+def backproject(uv: Tensor, z: Tensor, K: Tensor) -> Tensor:
+    """Point at depth z on the ray of pixel uv: z·[(u - cx)/fx, (v - cy)/fy, 1].
+
+    uv (..., 2), z (...) (broadcastable with uv[..., 0]), K (3, 3) or (..., 3, 3) -> P (..., 3).
+    """
+    check_trailing("backproject", uv, (2,), "uv")
+    if not isinstance(z, torch.Tensor):
+        raise TypeError(f"backproject: expected a torch.Tensor for z, got {type(z).__name__}")
+    check_K("backproject", K)
+    u, v = uv.unbind(dim=-1)
+    try:
+        lead = torch.broadcast_shapes(u.shape, z.shape)
+    except RuntimeError:
+        raise ValueError(
+            f"backproject: z of shape {format_shape(z.shape)} does not broadcast with uv of shape "
+            f"{format_shape(uv.shape)} (expected z (...) matching uv (..., 2))"
+        ) from None
+    fx, fy, cx, cy = broadcast_intrinsics(K, len(lead))
+    x = (u - cx) / fx * z
+    y = (v - cy) / fy * z
+    x, y, z = torch.broadcast_tensors(x, y, z)
+    return torch.stack([x, y, z], dim=-1)
+
+
+def in_image(uv: Tensor, H: int, W: int, border: int = 0) -> Tensor:
+    """Mask of pixels strictly inside the image: border < u < W-1-border, border < v < H-1-border.
+
+    Strict, so bilinear sampling has all four neighbours (docs/design.md §Geometry formulas). uv (..., 2) -> (...) bool.
+    """
+    check_trailing("in_image", uv, (2,), "uv")
+    u, v = uv[..., 0], uv[..., 1]
+    return (u > border) & (u < W - 1 - border) & (v > border) & (v < H - 1 - border)
+
+
+def project_jacobian(P: Tensor, K: Tensor) -> Tensor:
+    """∂π/∂P = [[fx/z, 0, -fx·x/z²], [0, fy/z, -fy·y/z²]]. P (..., 3), K -> (..., 2, 3)."""
+    check_trailing("project_jacobian", P, (3,), "P")
+    check_K("project_jacobian", K)
+    fx, fy, _, _ = broadcast_intrinsics(K, P.dim() - 1)
+    x, y, z = P.unbind(dim=-1)
+    inv_z = 1.0 / safe_z(z)
+    zero = torch.zeros_like(x * fx)
+    row_u = [fx * inv_z, zero, -fx * x * inv_z * inv_z]
+    row_v = [zero, fy * inv_z, -fy * y * inv_z * inv_z]
+    rows = torch.broadcast_tensors(*row_u, *row_v)
+    return torch.stack(rows, dim=-1).reshape(rows[0].shape + (2, 3))
+
+
+def measurement_jacobian_left(P: Tensor, K: Tensor, with_scale: bool, name: str) -> Tensor:
+    """∂(u, v, log z)/∂P · [I | -[P]× | P] written out row by row (docs/design.md §Geometry formulas),
+    so that the hot path needs no batched 3x3 @ 3x7 product. P (..., 3) -> (..., 3, 7) or (..., 3, 6) without σ."""
+    check_trailing(name, P, (3,), "P")
+    check_K(name, K)
+    fx, fy, _, _ = broadcast_intrinsics(K, P.dim() - 1)
+    x, y, z = P.unbind(dim=-1)
+    inv_z = 1.0 / safe_z(z)
+    xb, yb = x * inv_z, y * inv_z  # normalised image coordinates x̄, ȳ
+    zero = torch.zeros_like(xb * fx)
+    one = torch.ones_like(zero)
+    row_u = [fx * inv_z, zero, -fx * xb * inv_z, -fx * xb * yb, fx * (1.0 + xb * xb), -fx * yb]
+    row_v = [zero, fy * inv_z, -fy * yb * inv_z, -fy * (1.0 + yb * yb), fy * xb * yb, fy * xb]
+    row_logz = [zero, zero, inv_z, yb, -xb, zero]
+    if with_scale:  # scale moves u, v not at all (P/z is scale invariant) and log z by exactly σ
+        row_u, row_v, row_logz = row_u + [zero], row_v + [zero], row_logz + [one]
+    entries = torch.broadcast_tensors(*row_u, *row_v, *row_logz)
+    n = len(row_u)
+    return torch.stack(entries, dim=-1).reshape(entries[0].shape + (3, n))
+
+
+def project_log_depth_jacobian_left_sim3(P: Tensor, K: Tensor) -> Tensor:
+    """Jacobian of (u, v, log z) of Exp(ξ)·P w.r.t. a LEFT Sim3 perturbation ξ = [τ, ω, σ] at ξ = 0.
+
+    With x̄ = x/z, ȳ = y/z the rows are (docs/design.md §Geometry formulas)
+    u: [fx/z, 0, -fx·x̄/z, -fx·x̄ȳ, fx(1+x̄²), -fx·ȳ, 0],
+    v: [0, fy/z, -fy·ȳ/z, -fy(1+ȳ²), fy·x̄ȳ, fy·x̄, 0],
+    log z: [0, 0, 1/z, ȳ, -x̄, 0, 1].
+    P (..., 3) the (already transformed) camera-frame point, K (3,3) or (..., 3,3) -> (..., 3, 7).
+    """
+    return measurement_jacobian_left(P, K, True, "project_log_depth_jacobian_left_sim3")
+
+
+def project_log_depth_jacobian_left_se3(P: Tensor, K: Tensor) -> Tensor:
+    """SE3 variant of :func:`project_log_depth_jacobian_left_sim3` (no σ column). -> (..., 3, 6)."""
+    return measurement_jacobian_left(P, K, False, "project_log_depth_jacobian_left_se3")

@@ -73,7 +73,7 @@ class GeometryResult:
         return {k: (int(v) if k.startswith("samples") else float(v)) for k, v in asdict(self).items()}
 
 
-def _as_points(points: np.ndarray, what: str, path: str | Path | None = None) -> np.ndarray:
+def as_points(points: np.ndarray, what: str, path: str | Path | None = None) -> np.ndarray:
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise GeometryError(f"{what} cloud must have shape (N, 3), got {arr.shape}", path)
@@ -131,8 +131,8 @@ def evaluate_geometry(
         raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
     if not (np.isfinite(threshold) and threshold > 0):
         raise ValueError(f"threshold must be a finite number > 0, got {threshold!r}")
-    est_pts = _as_points(est, "estimated", est_path)
-    ref_pts = _as_points(ref, "reference", ref_path)
+    est_pts = as_points(est, "estimated", est_path)
+    ref_pts = as_points(ref, "reference", ref_path)
     rng = np.random.default_rng(seed)
     est_pts = subsample(est_pts, int(samples), rng)
     ref_pts = subsample(ref_pts, int(samples), rng)
@@ -330,7 +330,7 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     if "positions" not in pcd.point or pcd.point.positions.shape[0] == 0:
         raise GeometryError("point cloud is empty or unreadable", p)
     points = pcd.point.positions.numpy().astype(np.float64)
-    points = _as_points(points, "point", p)
+    points = as_points(points, "point", p)
     colours = None
     if "colors" in pcd.point:
         c = pcd.point.colors.numpy()

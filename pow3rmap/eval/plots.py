@@ -33,11 +33,11 @@ def error_colours(est: np.ndarray, ref: np.ndarray, cap: float = 0.10) -> np.nda
         GeometryError: a cloud is empty or has NaN/inf.
         ValueError: cap is not a finite number > 0.
     """
-    from pow3rmap.eval.geometry import _as_points, nn_distances
+    from pow3rmap.eval.geometry import as_points, nn_distances
 
     if not (np.isfinite(cap) and cap > 0):
         raise ValueError(f"cap must be a finite number > 0, got {cap!r}")
-    d = nn_distances(_as_points(est, "estimated"), _as_points(ref, "reference"))
+    d = nn_distances(as_points(est, "estimated"), as_points(ref, "reference"))
     rgba = _colormap(ERROR_COLORMAP)(np.clip(d / cap, 0.0, 1.0))
     return np.clip(np.rint(rgba[:, :3] * 255.0), 0, 255).astype(np.uint8)
 

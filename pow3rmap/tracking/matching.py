@@ -170,7 +170,7 @@ def _scharr(padded: Tensor, along: int, out: Tensor) -> Tensor:
     return out.add_(outer.narrow(across, 2, m - 2))
 
 
-def _ray_gradients_into(image: Tensor) -> Tensor:
+def ray_gradients_into(image: Tensor) -> Tensor:
     """Fill channels 3-8 of image (B, H, W, 9) with ∂/∂u and ∂/∂v of its unit rays (channels 0-2).
 
     Channels last: ``.permute(0, 3, 1, 2)`` of it is a channels-last (B, 9, H, W) image, whose nine
@@ -181,14 +181,6 @@ def _ray_gradients_into(image: Tensor) -> Tensor:
     _scharr(padded, along=2, out=image[..., 3:6])
     _scharr(padded, along=1, out=image[..., 6:9])
     return image
-
-
-def _ray_gradients(rays_chw: Tensor) -> Tensor:
-    """(B, 3, H, W) unit rays -> (B, 9, H, W) = [ray, ∂ray/∂u, ∂ray/∂v] (kernels: see ray_gradient_image)."""
-    B, _, H, W = rays_chw.shape
-    image = rays_chw.new_empty(B, H, W, 9)
-    image[..., 0:3] = rays_chw.permute(0, 2, 3, 1)
-    return _ray_gradients_into(image).permute(0, 3, 1, 2)
 
 
 def ray_gradient_image(X: Tensor) -> Tensor:
@@ -203,7 +195,7 @@ def ray_gradient_image(X: Tensor) -> Tensor:
     _check_pointmap("ray_gradient_image", X)
     image = X.new_empty(*X.shape[:3], 9)
     _unit_rays(X, out=image[..., 0:3])
-    return _ray_gradients_into(image).permute(0, 3, 1, 2).contiguous()
+    return ray_gradients_into(image).permute(0, 3, 1, 2).contiguous()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -496,7 +488,7 @@ def match_projective(
 
     image = X11.new_empty(B, H, W, 9)  # [ray, ∂ray/∂u, ∂ray/∂v] per pixel
     _, ok1 = _unit_rays(points1, out=image[..., 0:3].view(B, P, 3))
-    image = _ray_gradients_into(image).permute(0, 3, 1, 2)  # channels-last (B, 9, H, W)
+    image = ray_gradients_into(image).permute(0, 3, 1, 2)  # channels-last (B, 9, H, W)
     targets = X21.new_empty(B, 3, P)  # channel-first like grid_sample's output
     _, ok2 = _unit_rays(points2, out=targets.transpose(1, 2))
 

@@ -9,7 +9,7 @@ with the keyframe's own point ``X_k[n]`` in the calibrated measurement space (u,
 whitened by 1/σ_px on u, v and 1/σ_z on log z (match confidence q ≡ 1), with an IRLS Huber weight per
 whitened component. Gauss-Newton on the LEFT perturbation ``T ← Exp(δ)·T`` (conventions in
 :mod:`pow3rmap.geometry`), with the rows of
-:func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` (docs/design.md §Geometry formulas)
+:func:`~pow3rmap.testing.project_log_depth_jacobian_left_sim3` (docs/design.md §Geometry formulas)
 evaluated in a structure-of-arrays layout (see ``_Problem``). Pixels are invalid where either point is non-finite
 or has z <= ``cfg.min_depth``, or the prediction lands more than ``PROJECTION_MARGIN_PX`` outside
 the image. Lost (ok=False, never an exception): fewer than ``cfg.min_match_fraction`` usable pixels
@@ -275,7 +275,7 @@ class _Problem:
 
     Layout: per-pixel quantities are kept as rows of (3, P) tensors ("structure of arrays"), so every
     elementwise op runs over contiguous (P,) vectors. The (P, 3, 7) layout of
-    :func:`~pow3rmap.geometry.camera.project_log_depth_jacobian_left_sim3` would cost a strided
+    :func:`~pow3rmap.testing.project_log_depth_jacobian_left_sim3` would cost a strided
     21-way stack per iteration (the whole solve measured about 2x slower on CPU with it); the rows
     below are that function's rows (docs/design.md §Geometry formulas), checked against it in the tests.
 

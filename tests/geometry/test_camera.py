@@ -5,20 +5,20 @@ import numpy as np
 import pytest
 import torch
 
-from pow3rmap.geometry.camera import (
+from pow3rmap.geometry.camera import backproject_depth, pixel_grid, project, ray_constrain
+from pow3rmap.geometry.lie import SE3, Sim3, open3d_extrinsic
+
+from pow3rmap.testing import (
+    DEVICES,
+    DTYPES,
+    F32,
+    F64,
     backproject,
-    backproject_depth,
     in_image,
-    pixel_grid,
-    project,
     project_jacobian,
     project_log_depth_jacobian_left_se3,
     project_log_depth_jacobian_left_sim3,
-    ray_constrain,
 )
-from pow3rmap.geometry.lie import SE3, Sim3, open3d_extrinsic
-
-from pow3rmap.testing import DEVICES, DTYPES, F32, F64
 
 # Pixel-unit tolerance per dtype: pixel values reach ~1e3, so float64 round-off is ~1e-13 px and
 # float32 round-off ~1e-4 px (eps·1e3).

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from pow3rmap.config import MatchingConfig
-from pow3rmap.geometry.camera import backproject, backproject_depth, pixel_grid, project
+from pow3rmap.geometry.camera import backproject_depth, pixel_grid, project
+from pow3rmap.testing import backproject
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.tracking.matching import Matches, match_projective, ray_gradient_image
 
@@ -106,13 +107,14 @@ def test_ray_gradient_kernel_is_unbiased_on_a_linear_ramp_up_to_the_border():
     # §2.4: the normalised kernels return exactly the unit derivative on a ramp. With reflect padding
     # the border column would read 0 (and a pixel starting there could never move); the linear
     # extrapolation keeps it exact there too.
-    from pow3rmap.tracking.matching import _ray_gradients
+    from pow3rmap.tracking.matching import ray_gradients_into
 
     grid = pixel_grid(6, 8, dtype=torch.float64)  # (6, 8, 2)
-    ramp = (2.0 * grid[..., 0] - 0.5 * grid[..., 1]).expand(1, 3, 6, 8).contiguous()
-    out = _ray_gradients(ramp)
-    torch.testing.assert_close(out[:, 3:6], torch.full((1, 3, 6, 8), 2.0, dtype=torch.float64))
-    torch.testing.assert_close(out[:, 6:9], torch.full((1, 3, 6, 8), -0.5, dtype=torch.float64))
+    image = torch.empty(1, 6, 8, 9, dtype=torch.float64)
+    image[..., 0:3] = (2.0 * grid[..., 0] - 0.5 * grid[..., 1])[..., None]  # the ramp in all three channels
+    out = ray_gradients_into(image)
+    torch.testing.assert_close(out[..., 3:6], torch.full((1, 6, 8, 3), 2.0, dtype=torch.float64))
+    torch.testing.assert_close(out[..., 6:9], torch.full((1, 6, 8, 3), -0.5, dtype=torch.float64))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -16,7 +16,8 @@ import pytest
 import torch
 
 from pow3rmap.config import TrackingConfig
-from pow3rmap.geometry.camera import backproject_depth, in_image, project, project_log_depth_jacobian_left_sim3
+from pow3rmap.geometry.camera import backproject_depth, project
+from pow3rmap.testing import in_image, project_log_depth_jacobian_left_sim3
 from pow3rmap.geometry.lie import Sim3, quat_conjugate, quat_multiply, so3_log
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.tracking.sim3_solver import PROJECTION_MARGIN_PX, Sim3Solution, solve_frame_to_keyframe

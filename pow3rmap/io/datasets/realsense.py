@@ -38,6 +38,7 @@ from pow3rmap.frames import Frame, FrameRead
 from pow3rmap.io.preprocess import Calibration, ResampledFrames, Resampler, load_calibration_yaml
 
 from .realsense_files import check_complete, image_counts, is_realsense_recording
+from .sequence import validated_sampling
 from .sources import SourceOptions, StreamSource
 
 logger = logging.getLogger(__name__)
@@ -71,7 +72,7 @@ def _claims(seq: str) -> bool:
 
 def open_realsense(seq: str, options: SourceOptions) -> "RealSenseStream":
     """Open a camera URL or a recording. Raises `DatasetError` (one line: the file or URL and the rule)."""
-    _validated_sampling(options)
+    validated_sampling(options.stride, options.max_frames)  # the rules of a folder, in one place
     if seq.lower().startswith(SCHEME):
         return _open_camera(seq, options)
     return _open_recording(Path(seq), options)
@@ -149,12 +150,6 @@ def video_streams(device) -> list[tuple]:
     return [(index, sensor, profile.as_video_stream_profile())
             for index, sensor in enumerate(device.query_sensors()) for profile in sensor.get_stream_profiles()
             if profile.is_video_stream_profile()]
-
-
-def _validated_sampling(options: SourceOptions) -> None:
-    from .sequence import _validated_sampling as validated  # the rules of a folder, in one place
-
-    validated(options.stride, options.max_frames)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from pow3rmap.frames import Frame, FrameRead
 from pow3rmap.io.preprocess import Calibration, ResampledFrames, Resampler, load_calibration_yaml
 
 from .images import decode_image_bytes
-from .sequence import _validated_sampling
+from .sequence import validated_sampling
 from .sources import SourceOptions, StreamSource
 from .tum import MAX_STAMP_DIFFERENCE_S, associate
 
@@ -636,7 +636,7 @@ def open_rosbag(seq: str | Path, options: SourceOptions) -> RosbagStream:
         CalibrationError: no CameraInfo and no ``--calib``, or one that is not usable.
         Each message names the bag and the rule.
     """
-    _validated_sampling(options.stride, options.max_frames)
+    validated_sampling(options.stride, options.max_frames)
     bag = Bag(Path(seq))
     try:
         return _open(bag, options)

@@ -163,7 +163,7 @@ def _check_frame_sizes(files: FrameFiles, rgb: np.ndarray, depth: np.ndarray, ra
         )
 
 
-def _validated_sampling(stride: int, max_frames: int | None) -> None:
+def validated_sampling(stride: int, max_frames: int | None) -> None:
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
         raise ConfigError(f"stride must be an integer ≥ 1, got {stride!r}")
     if max_frames is not None and (
@@ -208,7 +208,7 @@ def open_sequence(
         DatasetError (and subclasses FormatError, TimestampError, ImageReadError, DepthError),
         CalibrationError, TrajectoryError: bad input; each message names the file and the rule.
     """
-    _validated_sampling(stride, max_frames)
+    validated_sampling(stride, max_frames)
     root = Path(path)
     if not root.exists():
         raise DatasetError("sequence folder does not exist", path=root)
