@@ -153,16 +153,11 @@ def solve_frame_to_keyframe(
 
     T_init_matrix = T_init.to(device=device, dtype=dtype).matrix().to(torch.float64).reshape(16)
 
-    def too_few(start_fraction: float, T_init_host: list[float], also: tuple[float, ...]) -> Sim3Solution:
-        reason = (f"too few matched pixels: {100 * start_fraction:.1f} % usable < "
-                  f"{100 * cfg.min_match_fraction:.1f} % required")
-        return Sim3Solution(T_init.to(device=device, dtype=dtype), False, reason, 0, float("nan"), start_fraction,
-                            np.array(T_init_host, dtype=np.float64).reshape(4, 4), also)
-
     if device_module.host_reads_are_free(device):  # skip the solve of a frame that cannot track
         start_fraction = float(usable_count) / num_pixels if num_pixels else 0.0
         if start_fraction < cfg.min_match_fraction:
-            return too_few(start_fraction, T_init_matrix.tolist(), tuple(extra.tolist()))
+            return _too_few(T_init.to(device=device, dtype=dtype), start_fraction, T_init_matrix.tolist(),
+                            tuple(extra.tolist()), cfg)
 
     problem = _Problem(X_f, X_k, usable, K, H, W, cfg)
     T_data, iterations, failed = _gauss_newton(problem, T_init.data.to(device=device, dtype=torch.float64), cfg)
@@ -177,19 +172,32 @@ def solve_frame_to_keyframe(
     also = tuple(summary[38:])
     start_fraction = start_count / num_pixels if num_pixels else 0.0
     if start_fraction < cfg.min_match_fraction:
-        return too_few(start_fraction, summary[22:38], also)
+        return _too_few(T_init.to(device=device, dtype=dtype), start_fraction, summary[22:38], also, cfg)
     fraction = used / num_pixels
-
-    if was_failed:
-        reason = REASON_NOT_PD
-    elif not pose_finite:
-        reason = "non-finite pose"
-    elif fraction < cfg.min_match_fraction:
-        reason = (f"too few pixels project into the keyframe after solving: {100 * fraction:.1f} % < "
-                  f"{100 * cfg.min_match_fraction:.1f} %")
-    else:
-        reason = ""
+    reason = _failure_reason(bool(was_failed), bool(pose_finite), fraction, cfg)
     return Sim3Solution(T_kf, reason == "", reason, int(n_iter), cost, fraction, T_host, also)
+
+
+def _too_few(T_init: Sim3, start_fraction: float, T_init_host: list[float], also: tuple[float, ...],
+             cfg: TrackingConfig) -> Sim3Solution:
+    """The lost result of a frame with too few usable pixels to start from: its pose stays ``T_init``."""
+    reason = (f"too few matched pixels: {100 * start_fraction:.1f} % usable < "
+              f"{100 * cfg.min_match_fraction:.1f} % required")
+    return Sim3Solution(T_init, False, reason, 0, float("nan"), start_fraction,
+                        np.array(T_init_host, dtype=np.float64).reshape(4, 4), also)
+
+
+def _failure_reason(failed: bool, pose_finite: bool, fraction: float, cfg: TrackingConfig) -> str:
+    """Why a finished solve is lost ('' when it is not): a system that was not positive definite, a
+    non-finite pose, or too few pixels that project into the keyframe at the solved pose."""
+    if failed:
+        return REASON_NOT_PD
+    if not pose_finite:
+        return "non-finite pose"
+    if fraction < cfg.min_match_fraction:
+        return (f"too few pixels project into the keyframe after solving: {100 * fraction:.1f} % < "
+                f"{100 * cfg.min_match_fraction:.1f} %")
+    return ""
 
 
 # --------------------------------------------------------------------------------------------------

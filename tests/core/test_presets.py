@@ -1,6 +1,7 @@
 """The presets in configs/: every file loads, the ablation rows switch what the paper's Table IV says."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -25,11 +26,38 @@ ROWS = {
 }
 
 
-@pytest.mark.parametrize("path", sorted(CONFIGS.rglob("*.yaml")), ids=lambda p: str(p.relative_to(CONFIGS)))
-def test_every_preset_loads(path):
-    if path.parent.name in ("calib", "panels"):
-        return  # calibration and panel files, not configurations (panels are checked in tests/eval)
-    load_config(path)
+# Calibration and panel files are not configurations: calib files are read by the calibration tests, panels in
+# tests/eval. Every other YAML under configs/ is a preset.
+PRESETS = sorted(p for p in CONFIGS.rglob("*.yaml") if p.parent.name not in ("calib", "panels"))
+
+
+def test_the_presets_are_found():
+    names = {str(p.relative_to(CONFIGS)) for p in PRESETS}
+    assert {"default.yaml", "ablation/L5.yaml"} <= names and len(PRESETS) >= len(ROWS) + 1
+
+
+@pytest.mark.parametrize("path", PRESETS, ids=lambda p: str(p.relative_to(CONFIGS)))
+def test_every_preset_loads_and_sets_what_it_names(path):
+    import yaml
+
+    cfg = load_config(path)
+    written = yaml.safe_load(path.read_text()) or {}
+    written.pop("base", None)  # the file it extends
+    for section, values in written.items():  # a key the loader dropped or renamed would differ here
+        _assert_sets(getattr(cfg, section), values or {}, f"{path.name}: {section}", path.parent)
+
+
+def _assert_sets(loaded, written: dict, where: str, folder: Path) -> None:
+    """Every key of a preset's ``written`` mapping has its value in the ``loaded`` section (nested sections
+    recursively; YAML lists are tuples once loaded; a relative path is resolved against the preset's folder)."""
+    for key, value in written.items():
+        got = getattr(loaded, key)
+        if isinstance(value, dict):
+            _assert_sets(got, value, f"{where}.{key}", folder)
+        elif isinstance(value, str) and got != value:
+            assert Path(got).resolve() == (folder / value).resolve(), f"{where}.{key}"
+        else:
+            assert (list(got) if isinstance(got, tuple) else got) == value, f"{where}.{key}"
 
 
 @pytest.mark.parametrize("row", sorted(ROWS))
