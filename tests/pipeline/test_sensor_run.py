@@ -36,6 +36,7 @@ def test_bundled_sample_end_to_end(tmp_path, capsys):
     assert not list(tmp_path.glob(".out.partial-*"))  # the staging folder is gone
     for key in ("frames", "keyframes", "lost_frames", "wall_s", "fps", "stage_ms", "model", "device", "version"):
         assert key in summary
+    assert_documented(summary)
     assert summary["frames"] == 40 and summary["lost_frames"] == 0 and summary["model"] == "sensor"
     # The feature check's counters: every keyframe after the first was a suspect frame (its ICP overlap fell
     # below keyframes.min_overlap), so at least one check ran; on clean synthetic frames none is rejected.
@@ -244,3 +245,29 @@ def test_two_runs_give_byte_identical_outputs(tmp_path):
             assert (a / name).read_bytes() == (b / name).read_bytes(), name
     load = lambda d: _without_timings(json.loads((d / "summary.json").read_text()))  # noqa: E731
     assert load(a) == load(b)
+
+
+def documented_summary_keys() -> set[str]:
+    """The key names docs/map.md's `summary.json` section lists (each in backticks)."""
+    import re
+
+    text = (REPO / "docs" / "map.md").read_text()
+    section = text.split("## `summary.json`", 1)[1].split("\n## ", 1)[0]
+    return set(re.findall(r"`([a-z_0-9]+)`", section))
+
+
+def assert_documented(summary: dict) -> None:
+    """Every key a run wrote, and every key of its backend/tracking/hybrid counters, is in docs/map.md (the user's
+    reference; the stage names under stage_ms and output_s and the marks of frame_marks are values, not keys)."""
+    documented = documented_summary_keys()
+    written = set(summary)
+    for section in ("backend", "tracking", "hybrid"):
+        written |= set(summary.get(section) or {})
+    assert written - documented == set(), "summary.json keys missing from docs/map.md"
+
+
+@needs_shared
+def test_summary_keys_of_a_hybrid_oracle_run_are_documented(tmp_path):
+    _, summary = _run(tmp_path, str(TUM), "--model", "oracle", "--mode", "hybrid", "--max-frames", "6", "--no-mesh")
+    assert summary["hybrid"]["icp_frames"] >= 2
+    assert_documented(summary)
