@@ -32,9 +32,10 @@ with SciPy and goes to CHOLMOD through ``cholespy`` in float64 (measured faster 
 Cholesky from 50 keyframes up, and than SciPy's SuperLU: ``pow3rmap/tools/bench_backend.py``). On the device
 path (a GPU's default) the same system is assembled with torch on the keyframes' device and factorised there
 by a dense Cholesky up to ``backend.dense_solve_max_dim`` unknowns, else by cholespy on device tensors
-(`_DeviceSystem`); the two paths agree to rounding (~1e-13 m on the synthetic graphs,
-``tests/backend/test_device_solve.py``). A system that does not factorise is the status ``singular``
-(poses left at the last good iterate) and a warning, never an exception.
+(`DeviceSystem`; the host path's is `HostSystem`, with the same interface, so `solve_graph` has one loop for
+both); the two paths agree to rounding (~1e-13 m on the synthetic graphs, ``tests/backend/test_device_solve.py``).
+A system that does not factorise is the status ``singular`` (poses left at the last good iterate) and a
+warning, never an exception.
 
 Precision: per-correspondence work in float32 (the pointmaps' precision), the 8×8 Gram matrices
 accumulated in float64, poses and the linear system in float64.
@@ -90,7 +91,7 @@ class KeyframeData:
         K: (3, 3) float32 intrinsics at (H, W).
         H, W: pointmap size; P = H·W.
         rows: (N,) int64 row of ``depth`` and ``confidence`` that holds each keyframe of the solve, when those
-            planes are a resident store with more rows than the solve's keyframes (`backend.AnchoredPlanes`);
+            planes are a resident store with more rows than the solve's keyframes (`planes.AnchoredPlanes`);
             None = row k is keyframe k.
     """
 
@@ -197,8 +198,13 @@ def chunk_budget(cfg: BackendConfig, device: torch.device) -> int:
     return _CPU_CHUNK_BUDGET if device.type == "cpu" else _GPU_CHUNK_BUDGET
 
 
-class _Problem:
-    """The fixed data of one solve and its linearisation at given poses."""
+class Problem:
+    """The fixed data of one solve and its linearisation at given poses.
+
+    Built from directed edges (keyframe indices = rows of ``data``), the keyframes' `KeyframeData` and the
+    ``backend`` section; `linearise` gives each directed edge's 7×7 normal block and gradient at given poses,
+    `cost` the robust cost alone.
+    """
 
     def __init__(self, edges: list[DirectedEdge], data: KeyframeData, cfg: BackendConfig):
         self.cfg = cfg
@@ -302,10 +308,18 @@ def _chunks(ordered: list[DirectedEdge], max_edges: int, budget: int) -> list[li
     return groups
 
 
-def _assemble(i: Tensor, j: Tensor, M: Tensor, v: Tensor, poses: Sim3, variable: np.ndarray):
-    """World-pose normal equations H δ = g as a SciPy CSR matrix and a vector (float64, host).
+def assemble(i: Tensor, j: Tensor, M: Tensor, v: Tensor, poses: Sim3,
+             variable: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+    """World-pose normal equations H δ = g on the host (the host path's assembly; `HostSystem`).
 
-    ``variable[k]`` is keyframe k's block index in the system, −1 for fixed keyframes.
+    Args:
+        i, j: (D,) int64 each directed edge's keyframes, as `Problem.linearise` returns them.
+        M: (D, 7, 7) float64 and v: (D, 7) float64 the edges' blocks in their relative tangent space.
+        poses: N Sim(3) poses T_WC.
+        variable: (N,) int64 keyframe k's block index in the system, −1 for fixed keyframes.
+
+    Returns:
+        H (7n, 7n) SciPy CSR and g (7n,) float64, n = the number of variable keyframes.
     """
     A = poses[i].inv().adjoint()  # (D, 7, 7) = Adj(T_i⁻¹)
     H_blk = (A.transpose(1, 2) @ M @ A).cpu().numpy()  # AᵀMA
@@ -347,8 +361,10 @@ def _unconstrained(H: sp.csr_matrix) -> np.ndarray:
     return np.flatnonzero(H.diagonal().reshape(-1, 7).sum(axis=1) <= 0.0)
 
 
-def _sparse_cholesky_solve(H: sp.csr_matrix, g: np.ndarray) -> np.ndarray | None:
-    """x with H·x = g by CHOLMOD (cholespy); None when H is not positive definite."""
+def sparse_cholesky_solve(H: sp.csr_matrix, g: np.ndarray) -> np.ndarray | None:
+    """x (n,) float64 with H·x = g for H (n, n) SciPy sparse and g (n,) float64, by CHOLMOD (cholespy), after a
+    relative diagonal loading of `DIAGONAL_LOADING`; None when H is not positive definite or anything is not
+    finite."""
     from cholespy import CholeskySolverD, MatrixType  # a compiled extension: imported where used
 
     if not (np.isfinite(H.data).all() and np.isfinite(g).all()):
@@ -375,21 +391,21 @@ def solves_on_device(cfg: BackendConfig, device: torch.device) -> bool:
 
 
 @dataclass(frozen=True)
-class _Step:
-    """One device-side Gauss-Newton step: delta (N, 7) float64 on the device (zero on fixed and held keyframes),
-    and what its single host read returned."""
+class Step:
+    """One Gauss-Newton step of a `HostSystem` or `DeviceSystem`: delta (N, 7) float64 on the poses' device (zero
+    on fixed and held keyframes; None when there is nothing to apply), and whether it can be applied."""
 
-    delta: Tensor
+    delta: Tensor | None
     ok: bool  # factorised, finite
     norm: float  # ‖x‖ over the free unknowns
     all_held: bool  # every free keyframe is unconstrained: nothing to solve
 
 
-class _DeviceSystem:
+class DeviceSystem:
     """The reduced (pose) normal equations H δ = g assembled with torch ops on the tensors' device and
-    solved there (the host path: `_assemble` + `_sparse_cholesky_solve`; same system, same rules).
+    solved there (the host path: `assemble` + `sparse_cholesky_solve`; same system, same rules).
 
-    Built once per solve, for its edge list (the order `_Problem.linearise` returns its blocks in, fixed
+    Built once per solve, for its edge list (the order `Problem.linearise` returns its blocks in, fixed
     during a solve) and its fixed keyframes: where each edge's four 7×7 blocks and two gradient blocks go is
     computed here once, and every iteration only scatters values. Fixed keyframes route their blocks to one
     extra block row and column that is never read, so nothing is compacted on the host.
@@ -409,8 +425,11 @@ class _DeviceSystem:
     """
 
     def __init__(self, i: Tensor, j: Tensor, N: int, fixed: list[int], cfg: BackendConfig, fix_scale: bool):
+        """``i``, ``j``: (D,) int64 each directed edge's keyframes (device), as `Problem.linearise` returns them;
+        ``N`` keyframes, ``fixed`` the ones held (the gauge); ``fix_scale``: δσ = 0 for every keyframe."""
         device = i.device
-        self.N, self.device = N, device
+        self.N, self.device, self.i = N, device, i
+        self.fixed = sorted(set(fixed))
         free = [k for k in range(N) if k not in set(fixed)]
         self.free = torch.tensor(free, dtype=torch.int64, device=device)
         n = self.n = len(free)
@@ -452,11 +471,11 @@ class _DeviceSystem:
         # The element of unknown d's diagonal, d = 0..7n-1 (blocks are sorted by key, so in increasing d).
         self.diag_pos = torch.nonzero_static(elem_r == elem_c, size=7 * n)[:, 0]
 
-    def step(self, M: Tensor, v: Tensor, poses: Sim3, i: Tensor) -> _Step:
-        """Assemble at ``poses`` from the edges' M (D, 7, 7) and v (D, 7) and solve. The dense path reads the
-        host once (status, step norm, whether anything is left to solve); the sparse one also before cholespy,
-        which copies the matrix to the host anyway."""
-        n = self.n
+    def step(self, M: Tensor, v: Tensor, poses: Sim3) -> Step:
+        """Assemble at ``poses`` (N) from the edges' M (D, 7, 7) and v (D, 7) float64 and solve. The dense path
+        reads the host once (status, step norm, whether anything is left to solve); the sparse one also before
+        cholespy, which copies the matrix to the host anyway."""
+        n, i = self.n, self.i
         A = poses[i].inv().adjoint()  # (D, 7, 7) = Adj(T_i⁻¹)
         H_blk = A.transpose(1, 2) @ M @ A  # AᵀMA
         g_blk = (A.transpose(1, 2) @ v[..., None])[..., 0]  # Aᵀv
@@ -500,11 +519,58 @@ class _DeviceSystem:
                              self.held.all().to(torch.float64)]).tolist()  # the step's one host read
         delta = torch.zeros(self.N, 7, dtype=torch.float64, device=self.device)
         delta.index_copy_(0, self.free, x.view(n, 7))
-        return _Step(delta, flags[0] == 1.0, flags[1], flags[2] == 1.0)
+        return Step(delta, flags[0] == 1.0, flags[1], flags[2] == 1.0)
 
     def held_keyframes(self) -> list[int]:
         """The keyframes held during the solve (solve indices)."""
         return [k for k, h in zip(self.free.tolist(), self.held.tolist()) if h]
+
+    def fixed_keyframes(self) -> list[int]:
+        """The keyframes the solve did not move, increasing: the fixed ones and those held."""
+        return sorted(set(self.fixed) | set(self.held_keyframes()))
+
+
+class HostSystem:
+    """The reduced (pose) normal equations H δ = g assembled on the host with SciPy (`assemble`) and solved by
+    CHOLMOD (`sparse_cholesky_solve`) in float64: the host path, with `DeviceSystem`'s interface.
+
+    A keyframe that no valid residual touches (a zero diagonal block) is added to the fixed keyframes and the
+    system assembled again without it, so the other unknowns solve exactly the system without it; once fixed,
+    it stays fixed for the solve. ``fix_scale`` removes every σ (`_without_scale`).
+    """
+
+    def __init__(self, i: Tensor, j: Tensor, N: int, fixed: list[int], cfg: BackendConfig, fix_scale: bool):
+        """``i``, ``j``: (D,) int64 each directed edge's keyframes, as `Problem.linearise` returns them; ``N``
+        keyframes, ``fixed`` the ones held (the gauge); ``fix_scale``: δσ = 0 for every keyframe."""
+        self.i, self.j, self.N, self.fix_scale = i, j, N, fix_scale
+        self.fixed = sorted(set(fixed))
+
+    def step(self, M: Tensor, v: Tensor, poses: Sim3) -> Step:
+        """Assemble at ``poses`` (N) from the edges' M (D, 7, 7) and v (D, 7) float64 and solve."""
+        while True:  # a pose that no valid residual touches is held fixed, not solved for
+            free = [k for k in range(self.N) if k not in self.fixed]
+            variable = np.full(self.N, -1, dtype=np.int64)
+            variable[free] = np.arange(len(free))
+            H, g = assemble(self.i, self.j, M, v, poses, variable)
+            loose = _unconstrained(H) if free else []
+            if len(loose) == 0:
+                break
+            self.fixed = sorted(set(self.fixed) | {free[b] for b in loose})
+        if not free:
+            return Step(None, True, 0.0, True)
+        if self.fix_scale:
+            H, g = _without_scale(H, g)
+        x = sparse_cholesky_solve(H, g)
+        if x is None:
+            return Step(None, False, float("nan"), False)
+        device = poses.data.device
+        delta = torch.zeros(self.N, 7, dtype=torch.float64, device=device)
+        delta[torch.as_tensor(free, device=device)] = torch.from_numpy(x.reshape(-1, 7)).to(device)
+        return Step(delta, True, float(np.linalg.norm(x)), False)
+
+    def fixed_keyframes(self) -> list[int]:
+        """The keyframes the solve did not move, increasing: the fixed ones and those found unconstrained."""
+        return list(self.fixed)
 
 
 def _cholespy_solve(size: int, coo: tuple[Tensor, Tensor], values: Tensor, g: Tensor) -> tuple[Tensor, bool]:
@@ -525,7 +591,7 @@ def _cholespy_solve(size: int, coo: tuple[Tensor, Tensor], values: Tensor, g: Te
 def median_pixel_error(edges: list[DirectedEdge], poses: Tensor, data: KeyframeData, cfg: BackendConfig) -> float:
     """Median reprojection error (pixels) of the edges' valid correspondences at ``poses`` (N, 8); 0 if none.
     How well the current poses already explain a new edge."""
-    problem = _Problem(edges, data, cfg)
+    problem = Problem(edges, data, cfg)
     T = Sim3(poses)
     errors = []
     for chunk in problem._chunks():
@@ -557,8 +623,9 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
     T = Sim3(poses.clone())
     if not edges or len(fixed) == N:
         return GraphSolution(T.data, NO_EDGES if not edges else OK, 0, 0.0, 0.0, tuple(fixed), 0)
-    problem = _Problem(edges, data, cfg)
-    on_device, system = solves_on_device(cfg, poses.device), None
+    problem = Problem(edges, data, cfg)
+    System = DeviceSystem if solves_on_device(cfg, poses.device) else HostSystem
+    system = None  # built at the first step, for the edge order the linearisation returns
     status, iterations, initial, previous, cost_known = OK, 0, None, None, False
     for _ in range(cfg.max_iter + 1):
         i, j, M, v, cost = problem.linearise(T)
@@ -575,49 +642,22 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
                 break
         if iterations == cfg.max_iter:
             break
-        if on_device:
-            if system is None:
-                system = _DeviceSystem(i, j, N, fixed, cfg, fix_scale)
-            step = system.step(M, v, T, i)
-            if step.all_held:
-                break
-            if not step.ok:
-                status = SINGULAR
-                log.warning("backend: the normal equations of %d keyframes did not factorise; poses kept", N)
-                break
-            previous = (T, cost)
-            T, cost_known = T.retr(step.delta), False
-            iterations += 1
-            if step.norm < cfg.step_tol:
-                break
-            continue
-        while True:  # a pose that no valid residual touches is held fixed, not solved for
-            free = [k for k in range(N) if k not in fixed]
-            variable = np.full(N, -1, dtype=np.int64)
-            variable[free] = np.arange(len(free))
-            H, g = _assemble(i, j, M, v, T, variable)
-            loose = _unconstrained(H) if free else []
-            if len(loose) == 0:
-                break
-            fixed = sorted(set(fixed) | {free[b] for b in loose})
-        if not free:
+        if system is None:
+            system = System(i, j, N, fixed, cfg, fix_scale)
+        step = system.step(M, v, T)
+        if step.all_held:  # no free keyframe is constrained: nothing to solve
             break
-        if fix_scale:
-            H, g = _without_scale(H, g)
-        x = _sparse_cholesky_solve(H, g)
-        if x is None:
+        if not step.ok:
             status = SINGULAR
             log.warning("backend: the normal equations of %d keyframes did not factorise; poses kept", N)
             break
-        delta = torch.zeros(N, 7, dtype=torch.float64, device=poses.device)
-        delta[torch.as_tensor(free, device=poses.device)] = torch.from_numpy(x.reshape(-1, 7)).to(poses.device)
         previous = (T, cost)
-        T, cost_known = T.retr(delta), False
+        T, cost_known = T.retr(step.delta), False
         iterations += 1
-        if float(np.linalg.norm(x)) < cfg.step_tol:
+        if step.norm < cfg.step_tol:
             break
     final = cost if cost_known else problem.cost(T)
     if system is not None:
-        fixed = sorted(set(fixed) | set(system.held_keyframes()))
+        fixed = system.fixed_keyframes()
     return GraphSolution(T.data, status, iterations, initial if initial is not None else final, final,
                          tuple(fixed), problem.correspondences)

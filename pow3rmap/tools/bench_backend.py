@@ -47,7 +47,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
 
-from pow3rmap.backend.solver import _assemble, _DeviceSystem, _Problem, _sparse_cholesky_solve, solve_graph
+from pow3rmap.backend.solver import DeviceSystem, Problem, assemble, solve_graph, sparse_cholesky_solve
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.config import BackendConfig
 from pow3rmap.device import is_cuda
@@ -143,13 +143,13 @@ def bench_size(N: int, args) -> dict:
     correspondences = sum(len(e) for e in directed)
     base = dict(max_iter=10, step_tol=0.0, cost_tol=0.0)  # 10 iterations at most: comparable work per size
 
-    problem = _Problem(directed, G.data, BackendConfig(**base))
+    problem = Problem(directed, G.data, BackendConfig(**base))
     T = Sim3(P)
     lin_s = median_time(lambda: problem.linearise(T), args.repeats, device)
     i, j, M, v, _ = problem.linearise(T)
     variable = np.arange(N) - 1  # keyframe 0 fixed
-    H, g = _assemble(i, j, M, v, T, variable)
-    chol_s = median_time(lambda: _sparse_cholesky_solve(H, g), args.repeats)
+    H, g = assemble(i, j, M, v, T, variable)
+    chol_s = median_time(lambda: sparse_cholesky_solve(H, g), args.repeats)
     lu_s = median_time(lambda: spla.splu(H.tocsc()).solve(g), args.repeats)
 
     # Per path: one solve measured for its working memory (also the warm-up and the result compared), then
@@ -163,11 +163,11 @@ def bench_size(N: int, args) -> dict:
         solution = out["s"]
         solves.append(lambda cfg=cfg: solve_graph(P, G.data, directed, [0], cfg))
         if overrides["solve_on"] == "host":
-            systems.append(lambda: _sparse_cholesky_solve(*_assemble(i, j, M, v, T, variable)))
+            systems.append(lambda: sparse_cholesky_solve(*assemble(i, j, M, v, T, variable)))
             kind = "host"
         else:
-            system = _DeviceSystem(i, j, N, [0], cfg, fix_scale=False)
-            systems.append(lambda system=system: system.step(M, v, T, i))
+            system = DeviceSystem(i, j, N, [0], cfg, fix_scale=False)
+            systems.append(lambda system=system: system.step(M, v, T))
             kind = "dense" if system.dense else "sparse"
         paths.append(dict(name=name, kind=kind, working_mb=working, iterations=solution.iterations,
                           poses=solution.poses, status=solution.status or "ok",

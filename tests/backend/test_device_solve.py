@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from pow3rmap.backend.graph import DirectedEdge
-from pow3rmap.backend.solver import SINGULAR, _DeviceSystem, _Problem, solve_graph, solves_on_device
+from pow3rmap.backend.solver import SINGULAR, DeviceSystem, HostSystem, Problem, solve_graph, solves_on_device
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.config import BackendConfig, load_config
 from pow3rmap.geometry.lie import Sim3
@@ -65,6 +65,25 @@ def test_device_path_lands_where_the_host_path_does(graph, path, fix_scale):
     assert device.final_cost < 0.05 * device.initial_cost  # a real solve, not two copies of the start
     if fix_scale:
         assert torch.equal(Sim3(device.poses).scale, Sim3(P).scale)
+
+
+@pytest.mark.parametrize("path", [DENSE, SPARSE], ids=["dense", "sparse"])
+def test_host_and_device_systems_take_the_same_step_through_the_same_interface(graph, path):
+    # One linearisation, a keyframe that no edge touches (held by both: δ = 0 there, listed as not moved).
+    P = perturb(graph.poses, rotation=0.02, translation=0.05, log_scale=0.05, seed=1)
+    problem = Problem([e for e in graph.edges if 5 not in (e.i, e.j)], graph.data, BackendConfig())
+    T = Sim3(P)
+    i, j, M, v, _ = problem.linearise(T)
+    steps, fixed = [], []
+    for System, cfg in ((HostSystem, HOST), (DeviceSystem, path)):
+        system = System(i, j, P.shape[0], [0], BackendConfig(**cfg), fix_scale=False)
+        steps.append(system.step(M, v, T))
+        fixed.append(system.fixed_keyframes())
+    host, device = steps
+    assert host.ok and device.ok and not host.all_held and not device.all_held
+    assert fixed[0] == fixed[1] == [0, 5]
+    assert torch.allclose(host.delta, device.delta, atol=1e-9) and not host.delta[5].any()
+    assert host.norm == pytest.approx(device.norm, rel=1e-9)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -120,14 +139,14 @@ def test_an_indefinite_system_fails_through_the_factorisation_not_an_exception(p
     eye = torch.eye(7, dtype=torch.float64)
     for scales, ok in (((-0.5, -0.5, 2.0), False), ((1.0, 1.0, 1.0), True)):
         M = torch.stack([s * eye for s in scales])
-        system = _DeviceSystem(i, j, 3, [0], BackendConfig(**path), fix_scale=False)
-        step = system.step(M, v, poses, i)
+        system = DeviceSystem(i, j, 3, [0], BackendConfig(**path), fix_scale=False)
+        step = system.step(M, v, poses)
         assert step.ok is ok and not step.all_held
         if ok:  # [[2, −1], [−1, 2]]·x = g per unknown, g_1 = Aᵀv(1-2 edge, −) + Aᵀv(0-1 edge, +) = 0, g_2 = 2
             assert torch.allclose(step.delta[1:], torch.tensor([2 / 3, 4 / 3], dtype=torch.float64)[:, None]
                                   .expand(2, 7), atol=1e-9)
-    system = _DeviceSystem(i, j, 3, [0], BackendConfig(**path), fix_scale=False)
-    step = system.step(torch.stack([-0.5 * eye, -0.5 * eye, -1.0 * eye]), v, poses, i)
+    system = DeviceSystem(i, j, 3, [0], BackendConfig(**path), fix_scale=False)
+    step = system.step(torch.stack([-0.5 * eye, -0.5 * eye, -1.0 * eye]), v, poses)
     assert step.all_held
 
 

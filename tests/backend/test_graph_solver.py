@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from pow3rmap.backend.graph import DirectedEdge, gauge_keyframes
-from pow3rmap.backend.solver import SINGULAR, _assemble, _Problem, solve_graph
+from pow3rmap.backend.solver import SINGULAR, Problem, assemble, solve_graph
 from pow3rmap.backend.synthetic import correspondences, make_graph, perturb
 from pow3rmap.config import BackendConfig
 from pow3rmap.geometry.lie import Sim3
@@ -36,11 +36,11 @@ def test_gradient_matches_finite_differences(graph):
     # (≈1e-7 relative) far below the measured change; 0.5 % covers the O(step²) term.
     cfg = BackendConfig(huber=1e9)
     P = perturb(graph.poses, 0.01, 0.02, 0.02, seed=3)
-    problem = _Problem(graph.edges, graph.data, cfg)
+    problem = Problem(graph.edges, graph.data, cfg)
     i, j, M, v, _ = problem.linearise(Sim3(P))
     N = P.shape[0]
     variable = np.arange(N) - 1  # keyframe 0 fixed
-    _, g = _assemble(i, j, M, v, Sim3(P), variable)
+    _, g = assemble(i, j, M, v, Sim3(P), variable)
     d = torch.zeros(N, 7, dtype=torch.float64)
     gen = torch.Generator().manual_seed(0)
     d[1:] = 1e-4 * torch.randn(N - 1, 7, generator=gen, dtype=torch.float64)
