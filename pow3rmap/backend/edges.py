@@ -133,19 +133,6 @@ def compact_directions(directions: list[MatchedDirection], budget: int | None = 
     return out
 
 
-def match_direction(i: int, j: int, pair: PairPass, canonical_C_i: Tensor, canonical_C_j: Tensor,
-                    weights: MatchWeights, matching: MatchingConfig, stride: int = 1,
-                    budget: int | None = None) -> tuple[DirectedEdge, float]:
-    """The direction i ← j of an edge and its match fraction (0..1): `matched_direction` then
-    `compact_directions` (arguments as there).
-
-    Returns:
-        (DirectedEdge with compacted correspondences, match fraction over j's pixels).
-    """
-    return compact_directions([matched_direction(i, j, pair, canonical_C_i, canonical_C_j, weights, matching,
-                                                 stride)], budget)[0]
-
-
 def project_match(X_ii: Tensor, X_ji: Tensor, K: Tensor, max_distance: float) -> tuple[Tensor, Tensor]:
     """Projective matching when X_ii is ray-constrained by construction (back-projected sensor depth):
     the pixel whose ray explains X_ji[m] is then the rounded projection of X_ji[m], so the ray-space

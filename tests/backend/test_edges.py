@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from pow3rmap.backend.edges import MatchWeights, compact_directions, match_direction, matched_direction
+from pow3rmap.backend.edges import MatchWeights, compact_directions, matched_direction
 from pow3rmap.types import PairPass
 from pow3rmap.config import MatchingConfig
 from pow3rmap.geometry.camera import backproject_depth
@@ -23,6 +23,11 @@ def _pair(i: int, j: int, with_K: bool) -> tuple[PairPass, torch.Tensor, torch.T
     T = torch.from_numpy(np.linalg.inv(gt[i]) @ gt[j]).float()
     X_ji = torch.where(C_j[..., None] > 0, X_j @ T[:3, :3].T + T[:3, 3], torch.zeros_like(X_j))
     return PairPass(X_i, C_i, X_ji, C_j, K=K if with_K else None), C_i, C_j
+
+
+def match_direction(i, j, pair, C_i, C_j, weights, matching, stride=1, budget=None):
+    """One direction matched and compacted on its own: (DirectedEdge, match fraction)."""
+    return compact_directions([matched_direction(i, j, pair, C_i, C_j, weights, matching, stride)], budget)[0]
 
 
 def test_projection_shortcut_matches_projective_matching_on_sensor_depth():
