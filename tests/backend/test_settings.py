@@ -1,0 +1,65 @@
+"""The backend's auto settings: `resolve_settings` is a pure function of the section, the front end's
+declarations and the device, and `Backend.resolved` is its JSON-serialisable dict."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from pow3rmap.backend.settings import ResolvedSettings, resolve_settings
+from pow3rmap.config import BackendConfig
+
+CPU = torch.device("cpu")
+SENSOR = dict(solve_policy="on_loop", metric_depth=True, pixel_stride=4, correspondences=2000)
+NETWORK = dict(solve_policy="every_keyframe", metric_depth=False, pixel_stride=1, correspondences=0)
+
+
+def test_auto_follows_the_front_end():
+    sensor = resolve_settings(BackendConfig(), **SENSOR, device=CPU)
+    assert sensor == ResolvedSettings(solve="on_loop", scale="fixed", pixel_stride=4, max_correspondences=2000,
+                                      solve_on="host")
+    assert not sensor.every_keyframe and sensor.fix_scale
+    network = resolve_settings(BackendConfig(), **NETWORK, device=CPU)
+    # A front end's 0 correspondences is "every correspondence": None.
+    assert network == ResolvedSettings(solve="every_keyframe", scale="free", pixel_stride=1, max_correspondences=None,
+                                       solve_on="host")
+    assert network.every_keyframe and not network.fix_scale
+
+
+def test_configured_values_win_over_the_front_end():
+    cfg = BackendConfig(solve="every_keyframe", scale="free", pixel_stride=2, max_correspondences=0, solve_on="device")
+    r = resolve_settings(cfg, **SENSOR, device=CPU)
+    assert r == ResolvedSettings(solve="every_keyframe", scale="free", pixel_stride=2, max_correspondences=None,
+                                 solve_on="device")
+    r = resolve_settings(dataclasses.replace(cfg, scale="fixed", max_correspondences=500), **NETWORK, device=CPU)
+    assert r.scale == "fixed" and r.max_correspondences == 500
+
+
+def test_solve_on_auto_follows_the_device():
+    assert resolve_settings(BackendConfig(), **SENSOR, device=torch.device("cuda")).solve_on == "device"
+    assert resolve_settings(BackendConfig(solve_on="host"), **SENSOR, device=torch.device("cuda")).solve_on == "host"
+
+
+def test_the_result_is_frozen_and_its_dict_is_json():
+    r = resolve_settings(BackendConfig(), **SENSOR, device=CPU)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.solve = "every_keyframe"
+    d = r.as_dict()
+    assert json.loads(json.dumps(d)) == d
+    assert d == {"solve": "on_loop", "scale": "fixed", "pixel_stride": 4, "max_correspondences": 2000,
+                 "solve_on": "host"}
+
+
+def test_the_backend_exposes_what_auto_became():
+    from pow3rmap.config import load_config
+    from pow3rmap.pipeline import Pipeline
+
+    pipeline = Pipeline(load_config(None, ["model.name=sensor"]), CPU)
+    backend = pipeline.backend
+    fe = backend.frontend
+    expected = resolve_settings(backend.cfg, solve_policy=fe.solve_policy, metric_depth=fe.metric_depth,
+                                pixel_stride=fe.pixel_stride, correspondences=fe.correspondences, device=CPU)
+    assert backend.resolved == expected.as_dict()
+    json.dumps(backend.resolved)
+    pipeline.finish()
