@@ -154,10 +154,12 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
             return self.map.keyframes[k].T_WC.copy()
 
     def summary(self) -> dict:
+        """Counters and timings for summary.json's ``backend``; ``resolved`` holds what the "auto" settings
+        resolved to in this run (config.yaml keeps what was asked for)."""
         s = self.stats.as_dict()
         s.update(edges=len(self.graph), consecutive_edges=self.graph.count(CONSECUTIVE),
                  reloc_edges=self.graph.count(RELOC), mode=self.cfg.mode,
-                 correspondences=sum(len(d) for d in self.graph.directed()))
+                 correspondences=sum(len(d) for d in self.graph.directed()), resolved=dict(self.resolved))
         with self._lock:
             ms = np.array(list(self.keyframe_ms.values()), dtype=np.float64)
         if ms.size:

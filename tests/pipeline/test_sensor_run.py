@@ -37,6 +37,8 @@ def test_bundled_sample_end_to_end(tmp_path, capsys):
     for key in ("frames", "keyframes", "lost_frames", "wall_s", "fps", "stage_ms", "model", "device", "version"):
         assert key in summary
     assert_documented(summary)
+    # What the backend's "auto" settings became: sensor depth is metric, so keyframe scales are held.
+    assert summary["backend"]["resolved"]["scale"] == "fixed"
     assert summary["frames"] == 40 and summary["lost_frames"] == 0 and summary["model"] == "sensor"
     # The feature check's counters: every keyframe after the first was a suspect frame (its ICP overlap fell
     # below keyframes.min_overlap), so at least one check ran; on clean synthetic frames none is rejected.
