@@ -30,22 +30,42 @@ sequences is described in the package's docstring (`pow3rmap/eval/panel/__init__
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 import yaml
 
-from ...config import load_config
+from ...config import coerce_fields, doc, load_config
 from ...errors import ConfigError, Pow3rmapError
 
-SEQUENCE_KEYS = {"name", "path", "dataset", "gt", "format", "calib", "reference", "reference_every", "align", "model",
-                 "config", "stride", "set"}
-DEFAULT_KEYS = {"model", "config", "stride", "set", "format", "calib", "dataset", "reference", "reference_every",
-                "align"}
 ALIGNMENTS = ("sim3", "se3", "none")
-TOP_KEYS = {"name", "root", "defaults", "sequences"}
 GT_DEPTH_REFERENCE = "gt-depth"  # `reference:` value for the paper's reference cloud
+
+
+@dataclass(frozen=True)
+class PanelEntry:
+    """The schema of one ``sequences:`` entry (``defaults:`` merged in): typed and checked by the configuration's
+    own loader (`pow3rmap.config.coerce_fields`). Paths are as written; `PanelSequence` holds them resolved."""
+
+    name: str = doc("Unique name: the run's folder and the table row.", default="")
+    path: Any = doc("Sequence folder, relative to the panel's root.", default=None)
+    dataset: Any = doc("Table the row goes to.", default="panel")
+    gt: Any = doc("GT file relative to the sequence folder; null = the sequence's own GT.", default=None)
+    format: Any = doc("Dataset layout, as run --format.", default=None)
+    calib: Any = doc("Calibration file, as run --calib (relative to the panel file).", default=None)
+    reference: Any = doc("GT geometry for Chamfer: a cloud (relative to the panel file) or gt-depth.", default=None)
+    reference_every: int = doc("Frames used for a gt-depth reference (every N-th).", ge=1, default=20)
+    model: Any = doc("Front end, as run --model.", default=None)
+    config: Any = doc("Configuration file, as run --config (relative to the panel file).", default=None)
+    stride: int | None = doc("Use every N-th frame, as run --stride.", ge=1, default=None)
+    set: tuple[str, ...] = doc("Extra --set overrides ('section.key=value').", default=())
+    align: str = doc("How the all-frame trajectory aligns the map for Chamfer.", choices=ALIGNMENTS, default="sim3")
+
+
+SEQUENCE_KEYS = {f.name for f in fields(PanelEntry)}
+DEFAULT_KEYS = SEQUENCE_KEYS - {"name", "path", "gt"}
+TOP_KEYS = {"name", "root", "defaults", "sequences"}
 
 
 class PanelError(Pow3rmapError):
@@ -79,30 +99,12 @@ def load_panel(path: str | Path, root: str | Path | None = None, only: Iterable[
     sequences, in the file's order (an unknown name is a problem too).
     """
     path = Path(path)
-    try:
-        tree = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PanelError("panel file does not exist", path) from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise PanelError(f"cannot read the panel ({exc})".replace("\n", " "), path) from None
-    if not isinstance(tree, dict):
-        raise PanelError("a panel is a mapping with 'sequences' (and optional 'name', 'root', 'defaults')", path)
-    problems = [f"unknown key '{k}' (valid: {', '.join(sorted(TOP_KEYS))})" for k in tree if k not in TOP_KEYS]
-    defaults = tree.get("defaults") or {}
-    if not isinstance(defaults, dict):
-        problems.append("'defaults' must be a mapping")
-        defaults = {}
-    problems += [f"defaults: unknown key '{k}' (valid: {', '.join(sorted(DEFAULT_KEYS))})"
-                 for k in defaults if k not in DEFAULT_KEYS]
-    entries = tree.get("sequences")
-    if not isinstance(entries, list) or not entries:
-        problems.append("'sequences' must be a non-empty list")
-        entries = []
-    base = path.parent
+    tree = _read_panel(path)
+    problems, defaults, entries = _top_level_problems(tree)
     if root is not None:
         seq_root = Path(root).expanduser().resolve()
     else:
-        seq_root = _resolve(base, tree["root"]) if tree.get("root") else base
+        seq_root = _resolve(path.parent, tree["root"]) if tree.get("root") else path.parent
     wanted = None if only is None else list(dict.fromkeys(only))
     sequences, seen = [], set()
     for n, entry in enumerate(entries):
@@ -110,9 +112,8 @@ def load_panel(path: str | Path, root: str | Path | None = None, only: Iterable[
         if not isinstance(entry, dict):
             problems.append(f"{where} must be a mapping")
             continue
-        merged = {**{k: v for k, v in defaults.items() if k in DEFAULT_KEYS}, **entry}
-        problems += [f"{where}: unknown key '{k}' (valid: {', '.join(sorted(SEQUENCE_KEYS))})"
-                     for k in entry if k not in SEQUENCE_KEYS]
+        problems += _unknown_keys(where, entry, SEQUENCE_KEYS)
+        merged = {**defaults, **entry}
         name = merged.get("name")
         if not isinstance(name, str) or not name:
             problems.append(f"{where}: needs a 'name'")
@@ -125,39 +126,10 @@ def load_panel(path: str | Path, root: str | Path | None = None, only: Iterable[
         if "path" not in merged:
             problems.append(f"{name}: needs a 'path'")
             continue
-        seq_path = _resolve(seq_root, merged["path"])
-        if not seq_path.is_dir():
-            problems.append(f"{name}: sequence folder {seq_path} does not exist")
-        gt = _resolve(seq_path, merged["gt"]) if merged.get("gt") else None
-        if gt is not None and seq_path.is_dir() and not gt.is_file():  # (a missing folder is one problem)
-            problems.append(f"{name}: GT file {gt} does not exist")
-        reference = merged.get("reference")
-        if reference == GT_DEPTH_REFERENCE:
-            ref_value: Path | str | None = GT_DEPTH_REFERENCE
-        else:
-            ref_value = _resolve(base, reference) if reference else None
-        optional = {k: _resolve(base, merged[k]) if merged.get(k) else None for k in ("calib", "config")}
-        optional["reference"] = ref_value if isinstance(ref_value, Path) else None
-        problems += [f"{name}: {k} file {p} does not exist" for k, p in optional.items() if p is not None and not p.is_file()]
-        every = merged.get("reference_every", 20)
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            problems.append(f"{name}: 'reference_every' must be an integer >= 1")
-            every = 20
-        stride = merged.get("stride")
-        if stride is not None and (isinstance(stride, bool) or not isinstance(stride, int) or stride < 1):
-            problems.append(f"{name}: 'stride' must be an integer >= 1")
-        sets = merged.get("set") or []
-        if not isinstance(sets, list) or not all(isinstance(s, str) for s in sets):
-            problems.append(f"{name}: 'set' must be a list of 'section.key=value' strings")
-            sets = []
-        align = merged.get("align", "sim3") if align_override is None else align_override
-        if align not in ALIGNMENTS:
-            problems.append(f"{name}: 'align' must be one of {', '.join(ALIGNMENTS)}, got {align!r}")
-            align = "sim3"
-        seq = PanelSequence(name, seq_path, str(merged.get("dataset", "panel")), gt, merged.get("format"),
-                            optional["calib"], ref_value, every, merged.get("model"), optional["config"], stride,
-                            tuple(sets), align)
-        problems += [f"{name}: {p}" for p in _config_problems(seq)]
+        if align_override is not None:
+            merged["align"] = align_override
+        seq, seq_problems = _sequence(merged, seq_root, path.parent)
+        problems += [f"{name}: {p}" for p in seq_problems + _config_problems(seq)]
         sequences.append(seq)
     if wanted is not None:
         problems += [f"--only: no sequence named '{w}'" for w in wanted if w not in seen]
@@ -166,6 +138,65 @@ def load_panel(path: str | Path, root: str | Path | None = None, only: Iterable[
     if problems:
         raise PanelError("; ".join(problems), path)
     return str(tree.get("name") or path.stem), sequences
+
+
+def _read_panel(path: Path) -> dict:
+    try:
+        tree = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PanelError("panel file does not exist", path) from None
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise PanelError(f"cannot read the panel ({exc})".replace("\n", " "), path) from None
+    if not isinstance(tree, dict):
+        raise PanelError("a panel is a mapping with 'sequences' (and optional 'name', 'root', 'defaults')", path)
+    return tree
+
+
+def _unknown_keys(where: str, values: dict, valid: set[str]) -> list[str]:
+    prefix = f"{where}: " if where else ""
+    return [f"{prefix}unknown key '{k}' (valid: {', '.join(sorted(valid))})" for k in values if k not in valid]
+
+
+def _top_level_problems(tree: dict) -> tuple[list[str], dict, list]:
+    """(problems of the file's top level and its defaults, the valid defaults, the sequence entries)."""
+    problems = _unknown_keys("", tree, TOP_KEYS)
+    defaults = tree.get("defaults") or {}
+    if not isinstance(defaults, dict):
+        problems.append("'defaults' must be a mapping")
+        defaults = {}
+    problems += _unknown_keys("defaults", defaults, DEFAULT_KEYS)
+    entries = tree.get("sequences")
+    if not isinstance(entries, list) or not entries:
+        problems.append("'sequences' must be a non-empty list")
+        entries = []
+    return problems, {k: v for k, v in defaults.items() if k in DEFAULT_KEYS}, entries
+
+
+def _sequence(merged: dict, seq_root: Path, base: Path) -> tuple[PanelSequence, list[str]]:
+    """The entry ``merged`` (its name and path present) as a `PanelSequence`, and its problems: files that do
+    not exist, and values that break `PanelEntry`'s types and rules (those keep their defaults)."""
+    if not merged.get("set"):
+        merged = {**merged, "set": []}  # 'set:' left empty: no overrides
+    values, broken = coerce_fields(PanelEntry, merged)
+    entry = PanelEntry(**values)
+    problems = []
+    seq_path = _resolve(seq_root, entry.path)
+    if not seq_path.is_dir():
+        problems.append(f"sequence folder {seq_path} does not exist")
+    gt = _resolve(seq_path, entry.gt) if entry.gt else None
+    if gt is not None and seq_path.is_dir() and not gt.is_file():  # (a missing folder is one problem)
+        problems.append(f"GT file {gt} does not exist")
+    if entry.reference == GT_DEPTH_REFERENCE:
+        reference: Path | str | None = GT_DEPTH_REFERENCE
+    else:
+        reference = _resolve(base, entry.reference) if entry.reference else None
+    files = {k: _resolve(base, getattr(entry, k)) if getattr(entry, k) else None for k in ("calib", "config")}
+    files["reference"] = reference if isinstance(reference, Path) else None
+    problems += [f"{k} file {p} does not exist" for k, p in files.items() if p is not None and not p.is_file()]
+    problems += [f"'{key}' {problem}" for key, problem in broken]
+    seq = PanelSequence(entry.name, seq_path, str(entry.dataset), gt, entry.format, files["calib"], reference,
+                        entry.reference_every, entry.model, files["config"], entry.stride, entry.set, entry.align)
+    return seq, problems
 
 
 def _config_problems(seq: PanelSequence) -> list[str]:
