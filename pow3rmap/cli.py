@@ -353,7 +353,7 @@ def _cmd_fit_codebook(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .runner import export_run
+    from .mapping.export import export_run
 
     for e in export_run(args.run_dir, args.pcd, args.conf_threshold, args.voxel, args.mesh):
         what = f"mesh of {e.count} faces" if e.kind == "mesh" else f"{e.count} points"

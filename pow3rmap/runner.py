@@ -30,7 +30,9 @@ import numpy as np
 from . import __version__
 from .config import Config
 from .errors import DatasetError
-from .outputs import MESH_FILES, OUTPUT_FILES, OutputError, check_output_dir, existing_parent
+from .mapping.export import export_mesh, export_point_cloud
+from .outputs import MESH_FILES, OUTPUT_FILES, OutputError, check_output_dir
+from .run_hooks import RunObservers, progress_bar, resume_map, short_count
 
 log = logging.getLogger(__name__)
 
@@ -118,34 +120,45 @@ def default_run_name(seq: str | Path) -> str:
 
 def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progress: bool,
             record: str | None, viewer) -> RunReport:
-    from .errors import Terminated
-    from .io.prefetch import Prefetcher, paced
-    from .pipeline import Pipeline, ResumeError, check_ground_truth
+    from .pipeline import Pipeline, check_ground_truth
 
     pipeline = Pipeline(cfg, device)
     check_ground_truth(sequence, pipeline.predictor)  # one warning, or an error when the GT covers no frame
-    if cfg.resume.map is not None:
-        pipeline.resume_from(_resumable_map(Path(cfg.resume.map), cfg, sequence.out_shape))
-    recording = None
-    if record is not None:
-        from .viewer.recording import RunRecording
+    resume_map(pipeline, cfg, sequence.out_shape)
+    observers = RunObservers(pipeline, record, viewer, cfg.map.conf_threshold,
+                             progress_bar(len(sequence), show_progress))
+    ending = _drive(cfg, sequence, pipeline, observers)
+    if not pipeline.results:
+        if ending.crash is not None:
+            raise ending.crash
+        raise DatasetError(f"{seq}: no frame of the sequence has valid depth; nothing to map")
+    summary = run_summary(cfg, seq, sequence, device, pipeline, ending)
+    observers.finish()
+    mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
+    if ending.crash is not None:
+        raise ending.crash  # the outputs of the frames before it are in place
+    return RunReport(summary, out_dir, ending.interrupted, mesh_error, ending.terminated)
 
-        recording = RunRecording(record, cfg.map.conf_threshold)
-    if viewer is not None:
-        viewer.watch(pipeline.map)  # its keyframes (a resumed map's already) and map-only keyframes, as they come
-    progress = _progress(len(sequence), show_progress)
 
-    def on_step(outcome) -> None:
-        if recording is not None and outcome.result is not None:
-            recording.on_step(outcome)
-        if viewer is not None and outcome.result is not None:
-            viewer.on_step(outcome)  # hands over references; the viewer draws on its own thread
-        if progress is not None:
-            progress.update(1)
-            progress.set_postfix(kf=len(pipeline.map), pts=_short(pipeline.map_points), lost=pipeline.lost_frames,
-                                 state=outcome.status)
+@dataclass
+class _Ending:
+    """How `_drive`'s loop ended: stopped early (Ctrl-C or SIGTERM), by which exception, after how long."""
 
-    interrupted, terminated, crash = False, False, None
+    interrupted: bool = False
+    terminated: bool = False
+    crash: Exception | None = None
+    wall_s: float = 0.0
+    dropped_frames: int = 0
+
+
+def _drive(cfg: Config, sequence, pipeline, observers: RunObservers) -> _Ending:
+    """Feed the sequence's frames (paced, read ahead as ``cfg.source`` says) through ``pipeline``; an interrupt
+    or crash after the first frame is kept in the result so that the frames before it can be written."""
+    from .errors import Terminated
+    from .io.prefetch import Prefetcher, paced
+    from .pipeline import ResumeError
+
+    ending = _Ending()
     reads = sequence.reads()
     if cfg.source.realtime and not sequence.live:
         reads = paced(reads)  # a recording or folder delivered as its camera did
@@ -155,30 +168,31 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
     t0 = time.perf_counter()
     try:
         # Finishes a background solve whatever happens: the poses are final.
-        pipeline.run(reader if reader is not None else reads, on_step)
+        pipeline.run(reader if reader is not None else reads, observers.on_step)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (Terminated)
         if not pipeline.results:
             raise  # stopped before its first frame: nothing to write, and no 'invalid depth' error to report
-        interrupted, terminated = True, isinstance(exc, Terminated)
-        log.warning("%s: writing the %d frames processed so far", "terminated" if terminated else "interrupted",
-                    len(pipeline.results))
+        ending.interrupted, ending.terminated = True, isinstance(exc, Terminated)
+        log.warning("%s: writing the %d frames processed so far",
+                    "terminated" if ending.terminated else "interrupted", len(pipeline.results))
     except ResumeError:
         raise  # the new session never joined the map: nothing of it to write
-    except Exception as exc:  # noqa: BLE001 - kept, written down with the outputs, then raised again below
-        interrupted, crash = True, exc
+    except Exception as exc:  # noqa: BLE001 - kept, written down with the outputs, then raised again by _run_on
+        ending.interrupted, ending.crash = True, exc
         log.error("run stopped by %s: %s; writing the %d frames processed so far", type(exc).__name__, exc,
                   len(pipeline.results))
     finally:
         if reader is not None:
             reader.close()
-        if progress is not None:
-            progress.close()
-    wall_s = time.perf_counter() - t0
-    if not pipeline.results:
-        if crash is not None:
-            raise crash
-        raise DatasetError(f"{seq}: no frame of the sequence has valid depth; nothing to map")
+        observers.close_progress()
+    ending.wall_s = time.perf_counter() - t0
+    ending.dropped_frames = reader.dropped if reader is not None else 0
+    return ending
 
+
+def run_summary(cfg: Config, seq: str, sequence, device, pipeline, ending: _Ending) -> dict:
+    """summary.json's content (before the output timings `write_outputs` adds)."""
+    wall_s = ending.wall_s
     summary = {
         "version": __version__,
         "sequence": seq,
@@ -191,9 +205,9 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
         "lost_frames": pipeline.lost_frames,
         **mark_summary(pipeline.frame_marks()),
         "skipped_frames": pipeline.skipped_frames,
-        "dropped_frames": reader.dropped if reader is not None else 0,
+        "dropped_frames": ending.dropped_frames,
         "frames_without_gt": pipeline.frames_without_gt,
-        "interrupted": interrupted,
+        "interrupted": ending.interrupted,
         "wall_s": wall_s,
         "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
         "stage_ms": pipeline.timer.means_ms(),
@@ -203,16 +217,9 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
             "relocalised_at": pipeline.relocalised_at} if cfg.resume.map is not None else {}),
         **pipeline.summary(),
     }
-    if crash is not None:
-        summary["error"] = f"{type(crash).__name__}: {crash}"
-    if recording is not None:
-        recording.finish(pipeline.map, pipeline.poses(), pipeline.results[-1].index)
-    if viewer is not None:
-        viewer.finish(pipeline.map, pipeline.poses(), pipeline.results[-1].index)
-    mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
-    if crash is not None:
-        raise crash  # the outputs of the frames before it are in place
-    return RunReport(summary, out_dir, interrupted, mesh_error, terminated)
+    if ending.crash is not None:
+        summary["error"] = f"{type(ending.crash).__name__}: {ending.crash}"
+    return summary
 
 
 def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> OutputError | None:
@@ -286,140 +293,12 @@ def mark_summary(marks: list[str]) -> dict:
             "frame_marks": {word: sum(m == word for m in marks) for word in FRAME_MARKS}}
 
 
-def _resumable_map(path: Path, cfg: Config, image_size: tuple[int, int]):
-    """The map to resume, checked against this run: same map format version (`MapSnapshot.load`), the same
-    front end, and the same network resolution. Each refusal is one line naming the map file."""
-    import yaml
-
-    from .mapping.store import MapFileError, MapSnapshot
-
-    if path.is_dir():
-        path = path / "map.npz"
-    snapshot = MapSnapshot.load(path)
-    try:
-        model = (yaml.safe_load(snapshot.config_yaml) or {}).get("model", {}).get("name")
-    except (yaml.YAMLError, AttributeError):
-        model = None
-    if model != cfg.model.name:
-        raise MapFileError(f"a map of a --model {model} run cannot be resumed with --model {cfg.model.name} "
-                           "(its pointmaps and confidences come from that front end)", path)
-    if tuple(snapshot.depth.shape[1:]) != tuple(image_size):
-        h, w = snapshot.depth.shape[1:]
-        raise MapFileError(f"the map's keyframes are {w}x{h} and this sequence's frames {image_size[1]}x"
-                           f"{image_size[0]}: resume with the same data.long_side and camera", path)
-    return snapshot
-
-
 def rigid_part(T_WC) -> np.ndarray:
-    """(N, 4, 4) Sim(3) matrices → their SE(3) part (scale dropped; the camera centre t is unchanged).
+    """(N, 4, 4) Sim(3) matrices -> their SE(3) part (`pow3rmap.geometry.lie.rigid_matrices`, through
+    `Sim3.to_se3`); kept here for the tools and tests that import it from the runner."""
+    from .geometry.lie import rigid_matrices
 
-    Trajectory files hold rigid poses: since T·0 = t, dropping s keeps every camera centre in place.
-    """
-    import torch
-
-    from .geometry.lie import Sim3
-
-    T = torch.as_tensor(np.stack(T_WC), dtype=torch.float64)
-    return Sim3.from_matrix(T).to_se3().matrix().numpy()
+    return rigid_matrices(T_WC)
 
 
-def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
-    """Fused coloured cloud of a map snapshot to a PLY file; returns the number of points written."""
-    from .io.ply import write_point_cloud
-    from .mapping.voxel_cloud import voxel_union
-
-    if voxel_size > 0:
-        points, colours = voxel_union(snapshot, conf_threshold, depth_max, voxel_size)
-    else:
-        points, colours = snapshot.world_points(conf_threshold, depth_max)
-    if len(points) == 0:
-        raise OutputError(f"no map point has confidence above {conf_threshold}; lower the threshold", path)
-    return write_point_cloud(path, points, colours)
-
-
-def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surface: Path | None = None) -> tuple[int, int]:
-    """TSDF fusion of a map snapshot, marching cubes, optional clean-up; returns (faces, surface points).
-
-    ``surface``, if given, also gets the final mesh's vertices and colours as a point cloud (points on the
-    fused surface, in the mesh's canonical order)."""
-    from .device import open3d_device
-    from .io.ply import write_point_cloud
-    from .mapping.tsdf import canonical_order, clean_mesh, extract_mesh, integrate_tsdf, write_mesh
-
-    if path.suffix.lower() not in (".ply", ".obj"):
-        raise OutputError("a mesh is written as .ply or .obj", path)
-    vbg = integrate_tsdf(snapshot, voxel_size=cfg.voxel_size, trunc_voxels=cfg.trunc_voxels,
-                         depth_max=cfg.depth_max, conf_threshold=conf_threshold, block_count=cfg.block_count,
-                         device=open3d_device(device))
-    mesh = extract_mesh(vbg, weight_threshold=cfg.weight_threshold)
-    faces = int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
-    if faces == 0:
-        raise OutputError("the TSDF holds no surface (lower tsdf.weight_threshold or the confidence threshold)",
-                          path)
-    if cfg.clean or cfg.decimate_to_faces:
-        mesh = canonical_order(clean_mesh(mesh, decimate_to_faces=cfg.decimate_to_faces))
-    write_mesh(path, mesh)
-    points = 0
-    if surface is not None:
-        V = mesh.vertex.positions.cpu().numpy()
-        rgb = None
-        if "colors" in mesh.vertex:
-            rgb = np.clip(np.rint(mesh.vertex.colors.cpu().numpy() * 255.0), 0, 255).astype(np.uint8)
-        points = write_point_cloud(surface, V, rgb)
-    return int(mesh.triangle.indices.shape[0]), points
-
-
-@dataclass(frozen=True)
-class Export:
-    """One product `export_run` wrote: ``kind`` (``mesh`` or ``point cloud``), its element count (faces or
-    points), the map entries it was built from, and the file."""
-
-    kind: str
-    count: int
-    entries: int
-    path: Path
-
-
-def export_run(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None,
-               mesh: str | None = None) -> list[Export]:
-    """``pow3rmap export``: rebuild the point cloud (and optionally a TSDF mesh) of a finished run."""
-    from .config import load_config
-    from .device import resolve_device
-    from .mapping.store import MapSnapshot
-
-    run = Path(run_dir)
-    if not run.is_dir():
-        raise OutputError("not a run folder", run)
-    snapshot = MapSnapshot.load(run / "map.npz")
-    cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
-    written = []
-    if mesh is not None:
-        target = Path(mesh)
-        existing_parent(target.parent)
-        device = resolve_device(cfg.runtime.device)
-        threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
-        faces, _ = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
-        written.append(Export("mesh", faces, len(snapshot), target))
-        if pcd is None:
-            return written
-    target = Path(pcd) if pcd is not None else run / "pointcloud.ply"
-    existing_parent(target.parent)
-    n = export_point_cloud(snapshot, target,
-                           cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
-                           cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max)
-    written.append(Export("point cloud", n, len(snapshot), target))
-    return written
-
-
-def _short(n: int) -> str:
-    """1234567 -> '1.2M' (progress-bar width)."""
-    return f"{n / 1e6:.1f}M" if n >= 1e6 else f"{n / 1e3:.0f}k" if n >= 1e3 else str(n)
-
-
-def _progress(total: int, enabled: bool):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    # tqdm's rate is the FPS; None: off when stderr is not a terminal.
-    return tqdm(total=total, unit="frame", dynamic_ncols=True, leave=False, disable=None)
+_short = short_count  # the progress bar's number format, imported by tests from here

@@ -566,6 +566,38 @@ class Sim3(_SimilarityBase):
         return act_jacobian_left(p, with_scale=True)
 
 
+def rigid_matrices(T_WC) -> np.ndarray:
+    """(N, 4, 4) Sim(3) matrices -> their SE(3) part through `Sim3.to_se3` (scale dropped; the camera centre t
+    is unchanged). Trajectory files hold rigid poses: since T·0 = t, dropping s keeps every camera centre."""
+    T = torch.as_tensor(np.stack(T_WC), dtype=torch.float64)
+    return Sim3.from_matrix(T).to_se3().matrix().numpy()
+
+
+def rigid_pose_and_scale(T_WC: np.ndarray) -> tuple[np.ndarray, float]:
+    """Split a (possibly Sim(3)) pose into a rigid pose and its scale.
+
+    Args:
+        T_WC: (4, 4) camera-to-world ``[[s·R, t], [0, 1]]``, s > 0.
+
+    Returns:
+        (4, 4) float64 rigid ``[[R, t], [0, 1]]`` and s (float; 1 for a rigid pose). Depth seen by the
+        original camera must be multiplied by s to be seen by the rigid one.
+
+    The matrix counterpart of `Sim3.to_se3` (`rigid_matrices`), for callers that need s as well (TSDF depth,
+    viewers); its arithmetic (LAPACK det, sR / s) is what the TSDF's outputs were made with, so it stays.
+    """
+    T = np.asarray(T_WC, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"expected a (4, 4) pose, got {T.shape}")
+    det = float(np.linalg.det(T[:3, :3]))
+    if not np.isfinite(det) or det <= 0:
+        raise ValueError(f"pose with a non-positive or non-finite det(s·R) = {det}")
+    s = det ** (1.0 / 3.0)
+    rigid = T.copy()
+    rigid[:3, :3] /= s
+    return rigid, s
+
+
 def act_jacobian_left(p: Tensor, with_scale: bool = True) -> Tensor:
     """Jacobian of the point action under a LEFT perturbation, at the transformed point p = T·X.
 

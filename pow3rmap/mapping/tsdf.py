@@ -25,36 +25,14 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from ..geometry.lie import open3d_extrinsic
+from ..geometry.lie import open3d_extrinsic, rigid_pose_and_scale
 from .store import MapSnapshot
 
-__all__ = ["integrate_tsdf", "extract_mesh", "canonical_order", "clean_mesh", "write_mesh", "rigid_pose_and_scale"]
+__all__ = ["integrate_tsdf", "extract_mesh", "canonical_order", "clean_mesh", "write_mesh"]
 
 log = logging.getLogger(__name__)
 
 _MESH_SUFFIXES = (".ply", ".obj")
-
-
-def rigid_pose_and_scale(T_WC: np.ndarray) -> tuple[np.ndarray, float]:
-    """Split a (possibly Sim(3)) pose into a rigid pose and its scale.
-
-    Args:
-        T_WC: (4, 4) camera-to-world ``[[s·R, t], [0, 1]]``, s > 0.
-
-    Returns:
-        (4, 4) float64 rigid ``[[R, t], [0, 1]]`` and s (float; 1 for a rigid pose). Depth seen by the
-        original camera must be multiplied by s to be seen by the rigid one.
-    """
-    T = np.asarray(T_WC, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"expected a (4, 4) pose, got {T.shape}")
-    det = float(np.linalg.det(T[:3, :3]))
-    if not np.isfinite(det) or det <= 0:
-        raise ValueError(f"pose with a non-positive or non-finite det(s·R) = {det}")
-    s = det ** (1.0 / 3.0)
-    rigid = T.copy()
-    rigid[:3, :3] /= s
-    return rigid, s
 
 
 def _new_grid(voxel_size: float, block_count: int, device: o3d.core.Device) -> o3d.t.geometry.VoxelBlockGrid:

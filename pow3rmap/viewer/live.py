@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ConfigError
-from ..mapping.tsdf import rigid_pose_and_scale
+from ..geometry.lie import rigid_pose_and_scale
 from .recording import _keyframe_points, _subsample
 
 log = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from ..mapping.tsdf import rigid_pose_and_scale
+from ..geometry.lie import rigid_pose_and_scale
 
 # Points per keyframe in the recording (a regular subsample of its confident pixels): enough to see the
 # map, small enough that a long run's recording stays a few hundred MB.

@@ -12,7 +12,8 @@ import pytest
 
 from pow3rmap.geometry.lie import open3d_extrinsic
 from pow3rmap.mapping.store import MapSnapshot
-from pow3rmap.mapping.tsdf import clean_mesh, extract_mesh, integrate_tsdf, rigid_pose_and_scale, write_mesh
+from pow3rmap.geometry.lie import rigid_pose_and_scale
+from pow3rmap.mapping.tsdf import clean_mesh, extract_mesh, integrate_tsdf, write_mesh
 
 VOXEL = 0.01
 BLOCKS = 2000  # the default 50000 preallocates ~4 GB (16³ voxels × 20 bytes a block); the CPU table grows

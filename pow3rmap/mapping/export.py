@@ -1,0 +1,99 @@
+"""Map products of a map snapshot: the fused point cloud, the TSDF mesh (and its surface cloud), and
+``pow3rmap export``, which rebuilds them from a finished run's map.npz without re-running SLAM."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config, load_config
+from ..outputs import OutputError, existing_parent
+
+
+def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
+    """Fused coloured cloud of a map snapshot to a PLY file; returns the number of points written."""
+    from ..io.ply import write_point_cloud
+    from .voxel_cloud import voxel_union
+
+    if voxel_size > 0:
+        points, colours = voxel_union(snapshot, conf_threshold, depth_max, voxel_size)
+    else:
+        points, colours = snapshot.world_points(conf_threshold, depth_max)
+    if len(points) == 0:
+        raise OutputError(f"no map point has confidence above {conf_threshold}; lower the threshold", path)
+    return write_point_cloud(path, points, colours)
+
+
+def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surface: Path | None = None) -> tuple[int, int]:
+    """TSDF fusion of a map snapshot, marching cubes, optional clean-up; returns (faces, surface points).
+
+    ``surface``, if given, also gets the final mesh's vertices and colours as a point cloud (points on the
+    fused surface, in the mesh's canonical order)."""
+    from ..device import open3d_device
+    from ..io.ply import write_point_cloud
+    from .tsdf import canonical_order, clean_mesh, extract_mesh, integrate_tsdf, write_mesh
+
+    if path.suffix.lower() not in (".ply", ".obj"):
+        raise OutputError("a mesh is written as .ply or .obj", path)
+    vbg = integrate_tsdf(snapshot, voxel_size=cfg.voxel_size, trunc_voxels=cfg.trunc_voxels,
+                         depth_max=cfg.depth_max, conf_threshold=conf_threshold, block_count=cfg.block_count,
+                         device=open3d_device(device))
+    mesh = extract_mesh(vbg, weight_threshold=cfg.weight_threshold)
+    faces = int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
+    if faces == 0:
+        raise OutputError("the TSDF holds no surface (lower tsdf.weight_threshold or the confidence threshold)",
+                          path)
+    if cfg.clean or cfg.decimate_to_faces:
+        mesh = canonical_order(clean_mesh(mesh, decimate_to_faces=cfg.decimate_to_faces))
+    write_mesh(path, mesh)
+    points = 0
+    if surface is not None:
+        V = mesh.vertex.positions.cpu().numpy()
+        rgb = None
+        if "colors" in mesh.vertex:
+            rgb = np.clip(np.rint(mesh.vertex.colors.cpu().numpy() * 255.0), 0, 255).astype(np.uint8)
+        points = write_point_cloud(surface, V, rgb)
+    return int(mesh.triangle.indices.shape[0]), points
+
+
+@dataclass(frozen=True)
+class Export:
+    """One product `export_run` wrote: ``kind`` (``mesh`` or ``point cloud``), its element count (faces or
+    points), the map entries it was built from, and the file."""
+
+    kind: str
+    count: int
+    entries: int
+    path: Path
+
+
+def export_run(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None,
+               mesh: str | None = None) -> list[Export]:
+    """``pow3rmap export``: rebuild the point cloud (and optionally a TSDF mesh) of a finished run."""
+    from ..device import resolve_device
+    from .store import MapSnapshot
+
+    run = Path(run_dir)
+    if not run.is_dir():
+        raise OutputError("not a run folder", run)
+    snapshot = MapSnapshot.load(run / "map.npz")
+    cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
+    written = []
+    if mesh is not None:
+        target = Path(mesh)
+        existing_parent(target.parent)
+        device = resolve_device(cfg.runtime.device)
+        threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
+        faces, _ = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
+        written.append(Export("mesh", faces, len(snapshot), target))
+        if pcd is None:
+            return written
+    target = Path(pcd) if pcd is not None else run / "pointcloud.ply"
+    existing_parent(target.parent)
+    n = export_point_cloud(snapshot, target,
+                           cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
+                           cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max)
+    written.append(Export("point cloud", n, len(snapshot), target))
+    return written
