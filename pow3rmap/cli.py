@@ -14,7 +14,8 @@ import logging
 from pathlib import Path
 import os
 import sys
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
 
 from . import __version__
 from .device import DEVICE_NAMES
@@ -25,6 +26,60 @@ log = logging.getLogger("pow3rmap")
 MODELS = ("pow3r", "sensor", "oracle")
 # Folder formats (`pow3rmap.io.datasets.FORMATS`), then sources (`registered_sources`): recordings and cameras.
 FORMATS = ("tum", "7scenes", "3dmatch", "replica", "eth3d", "icl", "folder", "realsense", "rosbag")
+
+
+# ------------------------------------------------------------------------------------------------
+# Flags that set configuration keys
+
+
+@dataclass(frozen=True)
+class ConfigFlag:
+    """A dedicated flag that sets one configuration key: ``dest`` is its argparse destination; ``value`` turns
+    the parsed arguments into the key's value (None: the flag was not given, the key keeps its value)."""
+
+    dest: str
+    key: str
+    value: Callable[[argparse.Namespace], Any] | None = None
+
+    def of(self, args: argparse.Namespace) -> Any:
+        return self.value(args) if self.value is not None else getattr(args, self.dest, None)
+
+
+def _true_or_none(dest: str) -> Callable[[argparse.Namespace], Any]:
+    return lambda args: True if getattr(args, dest, False) else None
+
+
+def _resume_map(args: argparse.Namespace) -> str | None:
+    if getattr(args, "map", None):
+        return args.map
+    return str(Path(args.resume) / "map.npz") if getattr(args, "resume", None) else None
+
+
+# The flags applied over --config and --set (load_config's ``flags``), in that order; their help names the keys.
+CONFIG_FLAGS = (
+    ConfigFlag("stride", "data.stride"),
+    ConfigFlag("max_frames", "data.max_frames"),
+    ConfigFlag("format", "data.format"),
+    ConfigFlag("calib", "data.calib"),
+    ConfigFlag("colour_calib", "data.colour_calib"),
+    ConfigFlag("model", "model.name"),
+    ConfigFlag("checkpoint", "model.checkpoint",
+               lambda args: getattr(args, "checkpoint", None) or os.environ.get("POW3RMAP_CHECKPOINT")),
+    ConfigFlag("device", "runtime.device"),
+    ConfigFlag("profile", "runtime.profile", _true_or_none("profile")),
+    ConfigFlag("mode", "hybrid.enabled", lambda args: None if getattr(args, "mode", None) is None
+               else args.mode == "hybrid"),
+    ConfigFlag("no_mesh", "tsdf.mesh_at_end", lambda args: False if getattr(args, "no_mesh", False) else None),
+    ConfigFlag("realtime", "source.realtime", _true_or_none("realtime")),
+    ConfigFlag("resume", "resume.map", _resume_map),
+    ConfigFlag("resume_window", "resume.window"),
+)
+KEY_OF = {f.dest: f.key for f in CONFIG_FLAGS}
+
+
+def config_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """``{"section.key": value}`` of the dedicated flags (None where not given), for `load_config`."""
+    return {f.key: f.of(args) for f in CONFIG_FLAGS}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -42,7 +97,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"pow3rmap {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+    _add_run(sub, common)
+    ev = sub.add_parser("eval", parents=[common], help="evaluate trajectories", description="Evaluation tools.")
+    ev_sub = ev.add_subparsers(dest="eval_command", metavar="WHAT")
+    ev_sub.required = True
+    _add_eval_traj(ev_sub, common)
+    _add_export(sub, common)
+    _add_view(sub, common)
+    _add_eval_panel(ev_sub, common)
+    _add_eval_geometry(ev_sub, common)
+    _add_eval_reference(ev_sub, common)
+    _add_fit_codebook(sub, common)
+    _add_config(sub, common)
+    return parser
 
+
+def _add_run(sub, common: argparse.ArgumentParser) -> None:
     run = sub.add_parser(
         "run",
         parents=[common],
@@ -60,26 +130,38 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mode", choices=("default", "hybrid"),
                      help="hybrid = alternate frames tracked by ICP instead of a network pass (paper Sec. III-G)")
     _add_config_args(run)
-    run.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
-    run.add_argument("--max-frames", type=int, metavar="N", help="stop after N processed frames")
-    run.add_argument("--device", choices=DEVICE_NAMES, help="compute device (default auto)")
+    _add_sampling_args(run, max_frames_help="stop after N processed frames")
+    _add_device_arg(run, "compute device (default auto)")
     run.add_argument("--profile", action="store_true",
                      help="wait for the device at every stage boundary, so that summary.json's stage_ms times each "
-                     "stage's own GPU work (runtime.profile; costs the host/device overlap; CPU times are exact anyway)")
-    run.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
-    run.add_argument("--calib", metavar="YAML", help="calibration file: fx fy cx cy depth_scale [distortion]")
+                     f"stage's own GPU work ({KEY_OF['profile']}; costs the host/device overlap; CPU times are exact "
+                     "anyway)")
+    _add_layout_args(run, calib_help="calibration file: fx fy cx cy depth_scale [distortion]")
     run.add_argument("--no-mesh", action="store_true",
-                     help="skip mesh.ply and surface.ply (the TSDF fusion of the map; tsdf.mesh_at_end)")
+                     help=f"skip mesh.ply and surface.ply (the TSDF fusion of the map; {KEY_OF['no_mesh']})")
+    _add_resume_args(run)
+    run.add_argument("--realtime", action="store_true",
+                     help="keep up with the source's frame rate: drop read-ahead frames when tracking falls behind "
+                     "(counted as dropped_frames); recordings play at their time stamps' pace "
+                     f"({KEY_OF['realtime']})")
+    _add_viewer_args(run)
+    run.add_argument("--colour-calib", metavar="YAML",
+                     help="colour camera calibration for unregistered colour (7-Scenes): resampled into the depth camera")
+    run.set_defaults(handler=_cmd_run)
+
+
+def _add_resume_args(run: argparse.ArgumentParser) -> None:
     resume = run.add_mutually_exclusive_group()
     resume.add_argument("--resume", metavar="RUN_DIR",
                         help="continue the map of a finished run: the first frames relocalise against it and the "
-                        "outputs hold both sessions, in its world frame (resume.map)")
+                        f"outputs hold both sessions, in its world frame ({KEY_OF['resume']})")
     resume.add_argument("--map", metavar="MAP.npz", help="as --resume, naming the map file")
     run.add_argument("--resume-window", type=int, metavar="N",
-                     help="frames that may try to relocalise against the resumed map (resume.window, default 30)")
-    run.add_argument("--realtime", action="store_true",
-                     help="keep up with the source's frame rate: drop read-ahead frames when tracking falls behind "
-                     "(counted as dropped_frames); recordings play at their time stamps' pace (source.realtime)")
+                     help="frames that may try to relocalise against the resumed map "
+                     f"({KEY_OF['resume_window']}, default 30)")
+
+
+def _add_viewer_args(run: argparse.ArgumentParser) -> None:
     run.add_argument("--record", metavar="FILE.rrd",
                      help="write a rerun recording of the run (open with `rerun FILE.rrd`; extra: viewer)")
     run.add_argument("--viewer", nargs="?", const=8080, type=_port, metavar="PORT",
@@ -88,13 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--viewer-host", metavar="HOST",
                      help="address the live viewer binds to (default 127.0.0.1, this machine only; 0.0.0.0 = every "
                      "interface: anyone who reaches this machine sees the map)")
-    run.add_argument("--colour-calib", metavar="YAML",
-                     help="colour camera calibration for unregistered colour (7-Scenes): resampled into the depth camera")
-    run.set_defaults(handler=_cmd_run)
 
-    ev = sub.add_parser("eval", parents=[common], help="evaluate trajectories", description="Evaluation tools.")
-    ev_sub = ev.add_subparsers(dest="eval_command", metavar="WHAT")
-    ev_sub.required = True
+
+def _add_eval_traj(ev_sub, common: argparse.ArgumentParser) -> None:
     traj = ev_sub.add_parser(
         "traj",
         parents=[common],
@@ -110,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     traj.add_argument("--json", action="store_true", help="print one JSON object")
     traj.set_defaults(handler=_cmd_eval_traj)
 
+
+def _add_export(sub, common: argparse.ArgumentParser) -> None:
     exp = sub.add_parser(
         "export",
         parents=[common],
@@ -125,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "settings in the tsdf config section")
     exp.set_defaults(handler=_cmd_export)
 
+
+def _add_view(sub, common: argparse.ArgumentParser) -> None:
     view = sub.add_parser(
         "view",
         parents=[common],
@@ -137,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C (0.5)")
     view.set_defaults(handler=_cmd_view)
 
+
+def _add_eval_panel(ev_sub, common: argparse.ArgumentParser) -> None:
     panel = ev_sub.add_parser(
         "panel",
         parents=[common],
@@ -159,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="run on this Ray cluster, one GPU per sequence (host:port, auto; optional extra: ray)")
     panel.set_defaults(handler=_cmd_eval_panel)
 
+
+def _add_eval_geometry(ev_sub, common: argparse.ArgumentParser) -> None:
     geo = ev_sub.add_parser(
         "geometry",
         parents=[common],
@@ -185,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     geo.add_argument("--json", action="store_true", help="print one JSON object")
     geo.set_defaults(handler=_cmd_eval_geometry)
 
+
+def _add_eval_reference(ev_sub, common: argparse.ArgumentParser) -> None:
     ref = ev_sub.add_parser(
         "reference",
         parents=[common],
@@ -197,10 +285,11 @@ def build_parser() -> argparse.ArgumentParser:
     ref.add_argument("--every", type=int, default=20, metavar="N", help="use every N-th frame (20)")
     ref.add_argument("--depth-max", type=float, metavar="M",
                      help="cull beyond this depth (default 4 m, 8 m for Replica as in the paper)")
-    ref.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
-    ref.add_argument("--calib", metavar="YAML", help="calibration file")
+    _add_layout_args(ref, calib_help="calibration file")
     ref.set_defaults(handler=_cmd_eval_reference)
 
+
+def _add_fit_codebook(sub, common: argparse.ArgumentParser) -> None:
     fit = sub.add_parser(
         "fit-codebook",
         parents=[common],
@@ -216,16 +305,16 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--max-features", type=int, metavar="N",
                      help="features per frame (default retrieval.max_features)")
     fit.add_argument("--pca-dim", type=int, metavar="D", help="whitened dimension, a multiple of 32 (default 128)")
-    fit.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
-    fit.add_argument("--max-frames", type=int, metavar="N", help="at most N frames per sequence")
-    fit.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
-    fit.add_argument("--calib", metavar="YAML", help="calibration file (for every SEQ)")
+    _add_sampling_args(fit, max_frames_help="at most N frames per sequence")
+    _add_layout_args(fit, calib_help="calibration file (for every SEQ)")
     fit.add_argument("--checkpoint", metavar="PTH", help="Pow3R checkpoint for --features tokens")
-    fit.add_argument("--device", choices=DEVICE_NAMES, help="compute device for tokens (default auto)")
+    _add_device_arg(fit, "compute device for tokens (default auto)")
     fit.add_argument("--seed", type=int, default=0, help="seed of the PCA subsample and k-means (0)")
     _add_config_args(fit)
     fit.set_defaults(handler=_cmd_fit_codebook)
 
+
+def _add_config(sub, common: argparse.ArgumentParser) -> None:
     cfg = sub.add_parser(
         "config", parents=[common], help="print the resolved configuration", description="Print the resolved "
         "configuration (defaults < --config < --set) as YAML, or every key with its meaning (--list)."
@@ -233,7 +322,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(cfg)
     cfg.add_argument("--list", action="store_true", help="list every key with its default and meaning")
     cfg.set_defaults(handler=_cmd_config)
-    return parser
 
 
 def _verbosity_parser(defaults: bool) -> argparse.ArgumentParser:
@@ -257,6 +345,22 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_sampling_args(p: argparse.ArgumentParser, max_frames_help: str) -> None:
+    """--stride and --max-frames (data.stride, data.max_frames)."""
+    p.add_argument("--stride", type=int, metavar="N", help="use every N-th frame")
+    p.add_argument("--max-frames", type=int, metavar="N", help=max_frames_help)
+
+
+def _add_layout_args(p: argparse.ArgumentParser, calib_help: str) -> None:
+    """--format and --calib (data.format, data.calib)."""
+    p.add_argument("--format", choices=FORMATS, help="dataset layout (default: detect from marker files)")
+    p.add_argument("--calib", metavar="YAML", help=calib_help)
+
+
+def _add_device_arg(p: argparse.ArgumentParser, help: str) -> None:
+    p.add_argument("--device", choices=DEVICE_NAMES, help=help)
+
+
 # ------------------------------------------------------------------------------------------------
 # Commands
 
@@ -264,24 +368,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 def _resolve_config(args: argparse.Namespace):
     from .config import load_config
 
-    flags = {
-        "data.stride": getattr(args, "stride", None),
-        "data.max_frames": getattr(args, "max_frames", None),
-        "data.format": getattr(args, "format", None),
-        "data.calib": getattr(args, "calib", None),
-        "data.colour_calib": getattr(args, "colour_calib", None),
-        "model.name": getattr(args, "model", None),
-        "model.checkpoint": getattr(args, "checkpoint", None) or os.environ.get("POW3RMAP_CHECKPOINT"),
-        "runtime.device": getattr(args, "device", None),
-        "runtime.profile": True if getattr(args, "profile", False) else None,
-        "hybrid.enabled": None if getattr(args, "mode", None) is None else args.mode == "hybrid",
-        "tsdf.mesh_at_end": False if getattr(args, "no_mesh", False) else None,
-        "source.realtime": True if getattr(args, "realtime", False) else None,
-        "resume.map": getattr(args, "map", None) or (str(Path(args.resume) / "map.npz") if getattr(args, "resume", None)
-                                                     else None),
-        "resume.window": getattr(args, "resume_window", None),
-    }
-    return load_config(args.config, args.set, flags)
+    return load_config(args.config, args.set, config_flags(args))
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
@@ -407,86 +494,27 @@ def _cmd_eval_traj(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_geometry(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from .eval.geometry import (align_points, alignment_problem, evaluate_geometry, read_cloud, scale_uncertainty,
-                                write_cloud)
-    from .eval.trajectory import ape
-    from .io.trajectory import read_trajectory
+    from .eval.map_score import score_map
 
     if (args.est_traj is None) != (args.gt_traj is None):
         raise Pow3rmapError("--est-traj and --gt-traj go together (they give the alignment)")
     if args.topview and args.est_traj is None:
         raise Pow3rmapError("--topview needs --est-traj and --gt-traj")
-    est, est_colours = read_cloud(args.est)
-    ref, _ = read_cloud(args.ref)
-    alignment = None
-    traj_path = args.est_traj
-    if traj_path is not None and Path(traj_path).name == "keyframes.txt" and (Path(traj_path).parent / "trajectory.txt").is_file():
-        # A run's all-frame trajectory fixes the alignment far better than its few keyframes (on ICL, 111 poses
-        # against 4 moved the Sim(3) scale from 0.979 to 0.983), and its keyframe poses are among its lines.
-        traj_path = str(Path(traj_path).parent / "trajectory.txt")
-        log.info("aligning with %s, the run's all-frame trajectory beside %s", traj_path, args.est_traj)
-    if traj_path is not None:
-        gt_traj, est_traj = read_trajectory(args.gt_traj), read_trajectory(traj_path)
-        alignment = ape(gt_traj, est_traj, align=args.align)
-        problem = alignment_problem(gt_traj, est_traj, alignment) if args.align != "none" else ""
-        if problem:  # asked for explicitly: computed, but not silently
-            log.warning("%s; the numbers below may reflect the tilt, not the map", problem)
-        scale_problem = scale_uncertainty(gt_traj, est_traj, alignment) if args.align == "sim3" else ""
-        if scale_problem:
-            log.warning("%s", scale_problem)
-        est = align_points(est, alignment)
-    refinement = None
-    if args.refine:
-        from .eval.geometry import refine_alignment
-
-        est, refinement = refine_alignment(est, ref)
-    result = evaluate_geometry(est, ref, samples=args.samples, threshold=args.threshold, seed=args.seed,
-                               est_path=args.est, ref_path=args.ref)
-    if args.error_cloud:
-        from .eval.plots import error_colours
-
-        write_cloud(args.error_cloud, est, error_colours(est, ref))
-    if args.topview:
-        from .eval.plots import plot_trajectories_topview
-        from .io.trajectory import Trajectory
-
-        aligned = Trajectory.from_matrices(est_traj.stamps, _aligned_poses(est_traj, alignment))
-        plot_trajectories_topview(gt_traj, aligned, args.topview,
-                                  title=f"ATE {alignment.rmse * 100:.2f} cm ({args.align})")
-    d = result.to_dict()
-    if alignment is not None:
-        d["alignment_scale"] = alignment.scale
-        d["alignment"] = args.align
-        d["alignment_trajectory"] = traj_path
-    if refinement is not None:
-        from .geometry.umeyama import rotation_angle_deg
-
-        d["refine_rotation_deg"] = rotation_angle_deg(refinement)
-        d["refine_translation_m"] = float(np.linalg.norm(refinement[:3, 3]))
+    d = score_map(args.est, args.ref, args.est_traj, args.gt_traj, align=args.align, refine=args.refine,
+                  samples=args.samples, threshold=args.threshold, seed=args.seed, error_cloud=args.error_cloud,
+                  topview=args.topview)
     if args.json:
         print(json.dumps(d))
-    else:
-        print(f"geometry of {args.est} against {args.ref} ({d['samples_est']} / {d['samples_ref']} points)")
-        for key in ("accuracy", "completion", "chamfer", "chamfer_rmse"):
-            print(f"{key:>13s}  {d[key] * 100:.3f} cm")
-        for key in ("precision", "recall", "fscore"):
-            print(f"{key:>13s}  {d[key]:.4f}  (threshold {args.threshold * 100:.1f} cm)")
-        if refinement is not None:
-            print(f"ICP refinement moved the map by {d['refine_rotation_deg']:.2f} deg, "
-                  f"{d['refine_translation_m'] * 100:.2f} cm")
+        return 0
+    print(f"geometry of {args.est} against {args.ref} ({d['samples_est']} / {d['samples_ref']} points)")
+    for key in ("accuracy", "completion", "chamfer", "chamfer_rmse"):
+        print(f"{key:>13s}  {d[key] * 100:.3f} cm")
+    for key in ("precision", "recall", "fscore"):
+        print(f"{key:>13s}  {d[key]:.4f}  (threshold {args.threshold * 100:.1f} cm)")
+    if "refine_rotation_deg" in d:
+        print(f"ICP refinement moved the map by {d['refine_rotation_deg']:.2f} deg, "
+              f"{d['refine_translation_m'] * 100:.2f} cm")
     return 0
-
-
-def _aligned_poses(traj, alignment):
-    """Camera centres of ``traj`` moved by the Sim(3) alignment (rotations turned with it)."""
-    from .eval.geometry import align_points
-
-    T = traj.matrices().copy()
-    T[:, :3, 3] = align_points(T[:, :3, 3], alignment)
-    T[:, :3, :3] = alignment.rotation @ T[:, :3, :3]
-    return T
 
 
 def _cmd_eval_reference(args: argparse.Namespace) -> int:

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..geometry.lie import rigid_pose_and_scale
-from .recording import _keyframe_points, _subsample
+from .recording import keyframe_points, subsample_points
 
 log = logging.getLogger(__name__)
 
@@ -152,8 +152,8 @@ class _Scene:
 
     def _cloud(self, name: str, pointmap, scale: float):
         """A point cloud node of a pointmap's confident points (about points_per_keyframe) in its own camera frame."""
-        points, colours = _keyframe_points(pointmap, np.eye(4), self.conf_threshold)
-        points, colours = _subsample(points, colours, self.points_per_keyframe)
+        points, colours = keyframe_points(pointmap, np.eye(4), self.conf_threshold)
+        points, colours = subsample_points(points, colours, self.points_per_keyframe)
         return self.scene.add_point_cloud(name, points.astype(np.float32), colours, point_size=0.012,
                                           point_shape="square", scale=scale)
 

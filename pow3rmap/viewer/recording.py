@@ -31,7 +31,7 @@ def _rerun():
     return rr
 
 
-def _subsample(points: np.ndarray, colours: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def subsample_points(points: np.ndarray, colours: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     step = max(1, len(points) // n)
     return points[::step], colours[::step]
 
@@ -63,8 +63,8 @@ class RunRecording:
         rec.log("world/path", rr.LineStrips3D([np.stack(self._path)], colors=[(255, 160, 0)]))
         kf = outcome.new_keyframe
         if kf is not None:
-            points, colours = _keyframe_points(kf.pointmap, kf.T_WC, self.conf_threshold)
-            points, colours = _subsample(points, colours, POINTS_PER_KEYFRAME)
+            points, colours = keyframe_points(kf.pointmap, kf.T_WC, self.conf_threshold)
+            points, colours = subsample_points(points, colours, POINTS_PER_KEYFRAME)
             rec.log(f"world/keyframes/{self._keyframes_logged}", rr.Points3D(points, colors=colours))
             self._keyframes_logged += 1
 
@@ -78,7 +78,7 @@ class RunRecording:
         self.rec.flush()
 
 
-def _keyframe_points(pointmap, T_WC: np.ndarray, conf_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+def keyframe_points(pointmap, T_WC: np.ndarray, conf_threshold: float) -> tuple[np.ndarray, np.ndarray]:
     keep = (pointmap.C > conf_threshold).reshape(-1).cpu().numpy()
     X = pointmap.X.reshape(-1, 3).float().cpu().numpy()[keep]
     rgb = pointmap.rgb.reshape(-1, 3).cpu().numpy()[keep]
@@ -91,7 +91,7 @@ def log_final(rr, rec, snapshot, poses: np.ndarray, conf_threshold: float, time:
     rec.set_time("frame", sequence=time)
     points, colours = snapshot.world_points(conf_threshold, depth_max)
     n = POINTS_PER_KEYFRAME * max(1, len(snapshot.T_WC))
-    points, colours = _subsample(points, colours, n)
+    points, colours = subsample_points(points, colours, n)
     rec.log("world/final/map", rr.Points3D(points, colors=colours))
     rec.log("world/final/trajectory", rr.LineStrips3D([poses[:, :3, 3]], colors=[(0, 200, 255)]))
 
