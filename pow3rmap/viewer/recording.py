@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from ..mapping.tsdf import rigid_pose_and_scale
+from ..geometry.lie import rigid_pose_and_scale
 
 # Points per keyframe in the recording (a regular subsample of its confident pixels): enough to see the
 # map, small enough that a long run's recording stays a few hundred MB.
@@ -31,7 +31,7 @@ def _rerun():
     return rr
 
 
-def subsample(points: np.ndarray, colours: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def subsample_points(points: np.ndarray, colours: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     step = max(1, len(points) // n)
     return points[::step], colours[::step]
 
@@ -64,7 +64,7 @@ class RunRecording:
         kf = outcome.new_keyframe
         if kf is not None:
             points, colours = keyframe_points(kf.pointmap, kf.T_WC, self.conf_threshold)
-            points, colours = subsample(points, colours, POINTS_PER_KEYFRAME)
+            points, colours = subsample_points(points, colours, POINTS_PER_KEYFRAME)
             rec.log(f"world/keyframes/{self._keyframes_logged}", rr.Points3D(points, colors=colours))
             self._keyframes_logged += 1
 
@@ -91,7 +91,7 @@ def log_final(rr, rec, snapshot, poses: np.ndarray, conf_threshold: float, time:
     rec.set_time("frame", sequence=time)
     points, colours = snapshot.world_points(conf_threshold, depth_max)
     n = POINTS_PER_KEYFRAME * max(1, len(snapshot.T_WC))
-    points, colours = subsample(points, colours, n)
+    points, colours = subsample_points(points, colours, n)
     rec.log("world/final/map", rr.Points3D(points, colors=colours))
     rec.log("world/final/trajectory", rr.LineStrips3D([poses[:, :3, 3]], colors=[(0, 200, 255)]))
 
