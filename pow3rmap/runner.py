@@ -230,6 +230,7 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
     ``summary["output_s"]`` gets each product's seconds (store, cloud, mesh: TSDF, clean-up and both files).
     """
     from .device import open3d_threads
+    from .geometry.lie import rigid_matrices
     from .io.trajectory import Trajectory, write_tum
     from .mapping.store import MapSnapshot
 
@@ -241,11 +242,11 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
     try:
         res = pipeline.results
         write_tum(staging / "trajectory.txt",
-                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part(pipeline.poses())),
+                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_matrices(pipeline.poses())),
                   marks=pipeline.frame_marks())  # marked frames are comments: TUM readers skip them
         kfs = list(pipeline.map)
         write_tum(staging / "keyframes.txt",
-                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs])),
+                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_matrices([k.T_WC for k in kfs])),
                   marks=pipeline.keyframe_marks())  # a keyframe no edge joins to the map: a comment too
         t0 = time.perf_counter()
         snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
@@ -291,14 +292,6 @@ def mark_summary(marks: list[str]) -> dict:
 
     return {"posed_frames": sum(not m for m in marks),
             "frame_marks": {word: sum(m == word for m in marks) for word in FRAME_MARKS}}
-
-
-def rigid_part(T_WC) -> np.ndarray:
-    """(N, 4, 4) Sim(3) matrices -> their SE(3) part (`pow3rmap.geometry.lie.rigid_matrices`, through
-    `Sim3.to_se3`); kept here for the tools and tests that import it from the runner."""
-    from .geometry.lie import rigid_matrices
-
-    return rigid_matrices(T_WC)
 
 
 _short = short_count  # the progress bar's number format, imported by tests from here

@@ -38,7 +38,7 @@ from pow3rmap.config import load_config
 from pow3rmap.device import resolve_device
 from pow3rmap.eval.trajectory import ape
 from pow3rmap.io.trajectory import Trajectory
-from pow3rmap.runner import rigid_part
+from pow3rmap.geometry.lie import rigid_matrices
 
 from .bench_sensor import add_sequence_arguments, load_frames, run_open3d_slam, sequence_flags, timed_run
 
@@ -58,9 +58,9 @@ def run(frames, cfg, device) -> dict:
         "times": times, "per_keyframe_ms": per_kf, "summary": summary.get("backend", {}),
         "tracking": summary.get("tracking", {}),
         "stamps": np.array([r.timestamp for r in pipeline.results]),
-        "poses": rigid_part(pipeline.poses()),
+        "poses": rigid_matrices(pipeline.poses()),
         "kf_stamps": np.array([k.timestamp for k in pipeline.map]),
-        "kf_poses": rigid_part([k.T_WC for k in pipeline.map]),
+        "kf_poses": rigid_matrices([k.T_WC for k in pipeline.map]),
         "keyframes": len(pipeline.map), "lost": pipeline.lost_frames, "relocalisations": pipeline.relocalisations,
         "marks": pipeline.frame_marks(),  # '' for the frames trajectory.txt writes as posed
         "solves": [s.__dict__ for s in backend.solves] if backend else [],

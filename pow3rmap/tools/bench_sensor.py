@@ -27,7 +27,7 @@ from pow3rmap.config import load_config
 from pow3rmap.device import open3d_device, resolve_device
 from pow3rmap.eval.trajectory import ape
 from pow3rmap.io.datasets import open_sequence
-from pow3rmap.runner import rigid_part
+from pow3rmap.geometry.lie import rigid_matrices
 from pow3rmap.io.trajectory import Trajectory, read_trajectory
 from pow3rmap.pipeline import Pipeline
 
@@ -50,7 +50,7 @@ def timed_run(frames, cfg, device) -> tuple[Pipeline, list[float]]:
 def run_pow3rmap(frames, cfg, device):
     pipeline, times = timed_run(frames, cfg, device)
     # Final poses: every frame recomposed from its keyframe after the backend's corrections, rigid part.
-    poses = rigid_part(pipeline.poses())
+    poses = rigid_matrices(pipeline.poses())
     summary = pipeline.summary()
     backend = summary.get("backend", {})
     return poses, times, {"keyframes": len(pipeline.map), "lost": pipeline.lost_frames,

@@ -72,7 +72,7 @@ def run_stress(cases, sets: list[str], device, with_open3d: bool) -> list[dict]:
     """Each case through pow3rmap (one Open3D thread, as `pow3rmap run`) and Open3D's dense SLAM."""
     from pow3rmap.device import deterministic_open3d
     from pow3rmap.eval import stress
-    from pow3rmap.runner import rigid_part
+    from pow3rmap.geometry.lie import rigid_matrices
 
     rows = []
     for case in cases:
@@ -86,7 +86,7 @@ def run_stress(cases, sets: list[str], device, with_open3d: bool) -> list[dict]:
                      "fps": len(r["times"]) / sum(r["times"]), "tracking": r["tracking"]})
         if with_open3d:
             T, times = run_open3d_slam(case.frames, device)
-            so = stress.score(case, case.stamps, list(rigid_part(list(T))))
+            so = stress.score(case, case.stamps, list(rigid_matrices(list(T))))
             rows.append({"case": case.name, "run": "Open3D dense SLAM", "frames": so.frames, "off": so.off,
                          "ate_se3": so.ate_se3, "worst": so.worst, "fps": len(times) / sum(times)})
     return rows

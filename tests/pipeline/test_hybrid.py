@@ -14,7 +14,7 @@ from pow3rmap.eval.trajectory import ape
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import Trajectory, read_tum
 from pow3rmap.pipeline import Pipeline
-from pow3rmap.runner import rigid_part
+from pow3rmap.geometry.lie import rigid_matrices
 from pow3rmap.testing import SHARED_DATA
 from pow3rmap.tracking import hybrid as hybrid_module
 from pow3rmap.tracking.torch_icp import bilateral_filter
@@ -36,8 +36,8 @@ def _trajectory(pipeline, keyframes_only=False):
     res = pipeline.results
     if keyframes_only:
         kfs = list(pipeline.map)
-        return Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_part([k.T_WC for k in kfs]))
-    return Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_part(pipeline.poses()))
+        return Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_matrices([k.T_WC for k in kfs]))
+    return Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_matrices(pipeline.poses()))
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def test_the_torch_bilateral_filter_gives_the_opencv_run_within_a_tenth_of_a_mil
         torch.as_tensor(depth), diameter, sigma, diameter / 2.0 + 0.5))
     torch_run = _run("hybrid.enabled=true")
     assert torch_run.summary()["hybrid"] == hybrid_run.summary()["hybrid"]
-    A, B = rigid_part(hybrid_run.poses()), rigid_part(torch_run.poses())
+    A, B = rigid_matrices(hybrid_run.poses()), rigid_matrices(torch_run.poses())
     dt = np.linalg.norm(A[:, :3, 3] - B[:, :3, 3], axis=1)
     cos = (np.einsum("nij,nij->n", A[:, :3, :3], B[:, :3, :3]) - 1.0) / 2.0  # trace(RaᵀRb) = Σ Ra∘Rb
     angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))

@@ -17,7 +17,7 @@ from pow3rmap.geometry.pose_agreement import disagreement_px, sample_points
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import Trajectory
 from pow3rmap.pipeline import LOST, RELOCALISED, TRACKED, Pipeline
-from pow3rmap.runner import rigid_part
+from pow3rmap.geometry.lie import rigid_matrices
 from pow3rmap.testing import SHARED_DATA
 from pow3rmap.tracking.local_model import render_depth
 
@@ -117,7 +117,7 @@ def test_kitchen_every_16th_frame_is_tracked_without_loss_and_closes_loops():
     assert all(r.status in ("init", TRACKED) for r in results)
     assert pipeline.summary()["backend"]["loop_edges"] >= 1
     stamps = np.array([r.timestamp for r in results])
-    est = Trajectory.from_matrices(stamps, np.stack(rigid_part(pipeline.poses())))
+    est = Trajectory.from_matrices(stamps, np.stack(rigid_matrices(pipeline.poses())))
     gt = Trajectory.from_matrices(stamps, seq.gt_poses)
     assert ape(gt, est, align="se3", max_diff=0.02).rmse < 0.04
 

@@ -18,7 +18,7 @@ from pow3rmap.device import deterministic_open3d
 from pow3rmap.eval import stress
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
-from pow3rmap.runner import rigid_part
+from pow3rmap.geometry.lie import rigid_matrices
 from pow3rmap.testing import REPO, SHARED_DATA
 
 KITCHEN = SHARED_DATA / "7scenes_redkitchen_first500"
@@ -39,7 +39,7 @@ def _run(case: stress.StressCase, *sets):
         for frame in case.frames:
             pipeline.step(frame)
         pipeline.finish()
-    poses = rigid_part(pipeline.poses())
+    poses = rigid_matrices(pipeline.poses())
     posed = [i for i, mark in enumerate(pipeline.frame_marks()) if not mark]  # trajectory.txt's posed rows
     score = stress.score(case, case.stamps[posed], [poses[i] for i in posed])
     return pipeline, score
