@@ -7,7 +7,7 @@ Three predictors implement it: ``sensor`` (back-projected sensor depth, no netwo
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Protocol, TypeGuard
 
 from ..frames import Frame
 from ..types import PairPrediction, Pointmap
@@ -39,3 +39,8 @@ class PairPredictor(Predictor, Protocol):
     def predict_pair(self, frame: Frame, keyframe: Frame) -> PairPrediction:
         """The pass F(I^frame, I^keyframe) with the configured priors."""
         ...
+
+
+def is_pair_predictor(predictor: Predictor) -> TypeGuard[PairPredictor]:
+    """Does ``predictor`` run two-view passes? Its declared ``two_view`` says so (never its ``name``)."""
+    return predictor.two_view

@@ -21,7 +21,7 @@ from ..frames import Frame
 from ..types import PairPass, Pointmap, Track
 from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
 from ..mapping.keyframes import Keyframe
-from ..models.base import Predictor
+from ..models.base import PairPredictor, Predictor, is_pair_predictor
 from ..retrieval.relative_pose import relative_pose
 from .geometry_pose import GeometryFeatures, describe_geometry, geometric_pose
 from .icp import ProjectiveIcp
@@ -49,13 +49,14 @@ class IcpFrontEnd:
     pixel_stride = 4  # CPU users would otherwise wait seconds per loop closure; 12k correspondences remain
     correspondences = 1024  # per edge direction (7 DoF each)
 
-    def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframes: KeyframeConfig,
+    def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframe_rule: KeyframeConfig,
                  device: torch.device, predictor: Predictor, geometry: GeometryPoseConfig | None = None):
-        self.icp_cfg, self.feature_pose, self.keyframes = icp, feature_pose, keyframes
+        self.icp_cfg, self.feature_pose = icp, feature_pose
+        self.keyframe_rule = keyframe_rule  # the keyframe and map-only criteria (config section ``keyframes``)
         self.geometry = geometry if geometry is not None else GeometryPoseConfig()
         self.predictor = predictor
         self.icp = ProjectiveIcp(icp, open3d_device(device))
-        self.tracker = SensorTracker(self.icp, feature_pose, keyframes.min_overlap, self.geometry)
+        self.tracker = SensorTracker(self.icp, feature_pose, keyframe_rule.min_overlap, self.geometry)
         self._keyframe: SensorFrame | None = None
         self._recent: deque[Keyframe] = deque(maxlen=icp.model_keyframes)  # the local model's keyframes
         self._pyramids: dict[int, tuple[Frame, object]] = {}  # a few keyframes' pyramids (loop candidates recur)
@@ -163,7 +164,7 @@ class IcpFrontEnd:
         return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction, verified=verified)
 
     def is_new_keyframe(self, track: Track) -> bool:
-        return track.score < self.keyframes.min_overlap
+        return track.score < self.keyframe_rule.min_overlap
 
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """ICP-tracked frames add nothing to the keyframe."""
@@ -174,8 +175,8 @@ class IcpFrontEnd:
     def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
         """The frame's back-projected sensor depth when its ICP overlap says it sees what its keyframe does
         not (``keyframes.min_overlap`` <= overlap < ``keyframes.map_only_overlap``)."""
-        kf = self.keyframes
-        if not kf.map_only or not (kf.min_overlap <= track.score < kf.map_only_overlap):
+        rule = self.keyframe_rule
+        if not rule.map_only or not (rule.min_overlap <= track.score < rule.map_only_overlap):
             return None
         return self.fresh_pointmap(frame)
 
@@ -192,9 +193,10 @@ class PointmapFrontEnd:
     pixel_stride = 1  # every pixel (the paper)
     correspondences = 8192  # per edge direction: per-pixel network noise wants more averaging than sensor depth
 
-    def __init__(self, sites: SitesConfig, keyframes: KeyframeConfig, tracking: TrackingConfig,
-                 matching: MatchingConfig, predictor: Predictor):
-        self.sites, self.keyframes = sites, keyframes
+    def __init__(self, sites: SitesConfig, keyframe_rule: KeyframeConfig, tracking: TrackingConfig,
+                 matching: MatchingConfig, predictor: PairPredictor):
+        self.sites = sites
+        self.keyframe_rule = keyframe_rule  # the keyframe and map-only criteria (config section ``keyframes``)
         self.predictor = predictor
         self.tracker = PointmapTracker(tracking, matching)
 
@@ -252,7 +254,7 @@ class PointmapFrontEnd:
         return Track(r.T_kf, r.ok, r.reason, r.omega, r.X_kk, r.C_kk)
 
     def is_new_keyframe(self, track: Track) -> bool:
-        return track.score < self.keyframes.omega_threshold
+        return track.score < self.keyframe_rule.omega_threshold
 
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """Eq. 2: per pixel, the keyframe keeps the most confident prediction it has received."""
@@ -280,8 +282,8 @@ class PointmapFrontEnd:
 
     def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
         """The frame's (scaled) self-view pointmap when ω_k says it overlaps its keyframe only partly."""
-        kf = self.keyframes
-        if not kf.map_only or not (kf.omega_threshold <= track.score < kf.map_only_omega):
+        rule = self.keyframe_rule
+        if not rule.map_only or not (rule.omega_threshold <= track.score < rule.map_only_omega):
             return None
         return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
 
@@ -310,6 +312,6 @@ def _cached(cache: dict, frame: Frame, limit: int, build):
 def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> FrontEnd:
     """The front end for the predictor, built from the sections it reads: two-view tracking when the predictor
     runs two-view passes, else ICP."""
-    if predictor.two_view:
+    if is_pair_predictor(predictor):
         return PointmapFrontEnd(cfg.sites, cfg.keyframes, cfg.tracking, cfg.matching, predictor)
     return IcpFrontEnd(cfg.icp, cfg.feature_pose, cfg.keyframes, device, predictor, cfg.geometry_pose)

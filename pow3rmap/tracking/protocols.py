@@ -51,6 +51,11 @@ class PairSource(Protocol):
         """(4, 4) float64 T_ck measured between two keyframes, or None when it cannot be measured."""
         ...
 
+    def fresh_pointmap(self, frame: Frame) -> Pointmap:
+        """The canonical pointmap of ``frame`` alone (a single-view pass, scaled; or its sensor depth): a
+        relocalised frame's keyframe pointmap."""
+        ...
+
     def low_texture(self, features) -> bool:
         """Too little texture in these features (a keyframe's or a lost frame's) for retrieval: the backend then
         takes candidates from the poses, verified by `relative_pose`."""
