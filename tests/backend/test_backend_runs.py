@@ -24,6 +24,8 @@ from pow3rmap.geometry.lie import Sim3
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import read_tum
 from pow3rmap.mapping.keyframes import Keyframe
+from pow3rmap.models import make_predictor
+from pow3rmap.tracking.frontends import make_frontend
 from pow3rmap.types import Pointmap
 from pow3rmap.pipeline import LOST, RELOCALISED, Pipeline
 from pow3rmap.testing import REPO, SHARED_DATA
@@ -138,6 +140,12 @@ class _FailingTracks:
         return track
 
 
+def _failing_pipeline(cfg, lost_steps: set[int]) -> Pipeline:
+    """A pipeline (and its backend) driving the configured front end wrapped in `_FailingTracks`."""
+    predictor = make_predictor(cfg, CPU)
+    return Pipeline(cfg, CPU, predictor, frontend=_FailingTracks(make_frontend(cfg, CPU, predictor), lost_steps))
+
+
 ICL = SHARED_DATA / "icl_nuim_livingroom1_clean_first100"
 needs_icl = pytest.mark.skipif(not ICL.is_dir(), reason="../shared/data/icl_nuim_livingroom1_clean_first100 is not present")
 
@@ -147,9 +155,7 @@ def _run_kidnapped(sets=()):
     tracking is forced lost at the jump and the two frames after it."""
     seq = open_sequence(ICL, calib=str(REPO / "configs" / "calib" / "augmented_icl_nuim.yaml"))
     keep = list(range(0, 40)) + list(range(3, 15))
-    pipeline = Pipeline(load_config(None, ["model.name=sensor", *sets]), CPU)
-    pipeline.frontend = _FailingTracks(pipeline.frontend, {39, 40, 41})  # step 39 = frame 3 again
-    pipeline.backend.frontend = pipeline.frontend
+    pipeline = _failing_pipeline(load_config(None, ["model.name=sensor", *sets]), {39, 40, 41})  # step 39 = frame 3 again
     results = [pipeline.step(seq[i]) for i in keep]
     pipeline.finish()
     poses = pipeline.poses()
@@ -188,9 +194,7 @@ def test_relocalisation_of_the_two_view_front_end():
     # retrieved keyframe (rigid alignment of that keyframe's points seen from both cameras).
     seq = open_sequence(TUM)
     keep = list(range(0, 30)) + list(range(2, 10))
-    pipeline = Pipeline(load_config(None, ["model.name=oracle"]), CPU)
-    pipeline.frontend = _FailingTracks(pipeline.frontend, {29, 30, 31})
-    pipeline.backend.frontend = pipeline.frontend
+    pipeline = _failing_pipeline(load_config(None, ["model.name=oracle"]), {29, 30, 31})
     results = [pipeline.step(seq[i]) for i in keep]
     pipeline.finish()
     assert [r.status for r in results[30:33]] == [RELOCALISED] * 3

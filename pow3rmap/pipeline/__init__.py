@@ -1,0 +1,33 @@
+"""The SLAM pipeline: ``step(frame)`` follows the paper's Fig. 2.
+
+    predict  → the front end's prediction for the frame (a two-view pass, or the sensor depth pyramid)
+    scale    → the scale site (paper Eq. 1; identity for the sensor front end, whose depth is metric)
+    track    → frame → current keyframe (Sim(3) from matched pointmaps, or ICP for the sensor)
+    decide   → does the frame become a keyframe? (ω_k, or the ICP overlap)
+    map      → add the keyframe, or fuse the pass into the current one
+    backend  → on a new keyframe: consecutive and loop edges, the global solve (`pow3rmap.backend`);
+               on a lost frame: relocalisation against the keyframe database
+
+One process; the backend may run its solves on one background thread (``backend.mode: thread``).
+The pipeline holds no global state. `Pipeline.run` is the loop (the runner, the evaluation panel's runs
+and library users all use it): it applies the skip policy (`Pipeline.process`) and calls `step` per
+frame; a caller may also feed frames to `step` one at a time.
+
+Every frame's pose is stored relative to a keyframe (`StepResult.reference`, ``T_ref``), so backend
+corrections and loop closures move all frames: `Pipeline.poses` recomposes them.
+
+The loop is `loop.Pipeline`; beside it: lost frames and relocalisation (`lost`), the frame statuses and
+marks (`status`), what a step reports (`results`), loading a finished run's map to resume it (`resume`), the
+hybrid mode's ICP frames (`icp_frames`), the motion prior (`motion`), the map's point count (`map_points`)
+and the frame marks (`marks`).
+"""
+
+from .loop import MIN_VALID_DEPTH_PIXELS, FrameSource, Pipeline, check_ground_truth
+from .results import AddedKeyframe, FrameOutcome, StepResult
+from .resume import ResumeError
+from .status import (FRAME_MARKS, INIT, LOST, MARK_DISCONNECTED, MARK_LOST, MARK_UNVERIFIED, NO_GT, RELOCALISED,
+                     SKIPPED, TRACKED, FrameMark, FrameStatus)
+
+__all__ = ["FRAME_MARKS", "INIT", "LOST", "MARK_DISCONNECTED", "MARK_LOST", "MARK_UNVERIFIED", "MIN_VALID_DEPTH_PIXELS",
+           "NO_GT", "RELOCALISED", "SKIPPED", "TRACKED", "AddedKeyframe", "FrameMark", "FrameOutcome", "FrameSource",
+           "FrameStatus", "Pipeline", "ResumeError", "StepResult", "check_ground_truth"]
