@@ -434,8 +434,8 @@ class Backend:
             T_now = np.linalg.inv(kf_c.T_WC) @ kf_k.T_WC
         X = kf_k.pointmap.X[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1, 3)
         C = kf_k.pointmap.C[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1)
-        X = X[(C > 0) & torch.isfinite(X).all(-1)].double().cpu().numpy()
-        return disagreement_px(X, kf_c.K, T_now, T_ck)
+        points = X[(C > 0) & torch.isfinite(X).all(-1)].double().cpu().numpy()
+        return disagreement_px(points, kf_c.K, T_now, T_ck)
 
     def _relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, c: int, features_k) -> np.ndarray | None:
         """T_ck (k's camera into c's) to start matching from: from the pass (network front ends) or
@@ -661,6 +661,7 @@ class AnchoredPlanes:
             if stale:
                 self._write(stale)
             rows = torch.tensor([self._slot[k] for k, _ in keyframes], dtype=torch.int64).to(self.device)
+            assert self.depth is not None and self.confidence is not None  # every keyframe's row is written
             return self.depth, self.confidence, rows
 
     def _write(self, stale: list[tuple[int, Keyframe]]) -> None:
@@ -672,6 +673,7 @@ class AnchoredPlanes:
         capacity = 0 if self.depth is None else self.depth.shape[0]
         if self._used + len(built) > capacity:
             self._grow({k for k, _ in stale}, len(built), built[0][0].numel())
+        assert self.depth is not None and self.confidence is not None  # _grow made them when there were none
         start = self._used
         self.depth[start:start + len(built)] = torch.stack([z for z, _ in built])
         self.confidence[start:start + len(built)] = torch.stack([C for _, C in built])
@@ -686,6 +688,7 @@ class AnchoredPlanes:
         depth = torch.zeros(capacity, P, dtype=torch.float32, device=self.device)
         confidence = torch.zeros_like(depth)
         if live:
+            assert self.depth is not None and self.confidence is not None  # live rows live in them
             old = torch.tensor([self._slot[k] for k in live], dtype=torch.int64).to(self.device)
             depth[: len(live)] = self.depth.index_select(0, old)
             confidence[: len(live)] = self.confidence.index_select(0, old)

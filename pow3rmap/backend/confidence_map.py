@@ -180,13 +180,13 @@ class ConfidenceMap:
         xs, ys, line_nos = _parse_knots(lines, path)
         if len(xs) < 2:
             raise ConfidenceMapError(f"needs at least 2 knot lines, found {len(xs)}", path)
-        xs, ys = np.array(xs), np.array(ys)
-        bad = _first_violation(xs, ys)
+        x, y = np.array(xs), np.array(ys)
+        bad = _first_violation(x, y)
         if bad is not None:
             index, rule = bad
             where = f"line {line_nos[index]}: " if index is not None else ""
             raise ConfidenceMapError(f"{where}{rule}", path)
-        return cls(xs, ys)
+        return cls(x, y)
 
     @classmethod
     def default(cls) -> ConfidenceMap:

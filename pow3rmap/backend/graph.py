@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 Tensor = torch.Tensor
@@ -57,7 +58,7 @@ class Edge:
     forward: DirectedEdge  # i ← j
     backward: DirectedEdge  # j ← i
     match_fraction: float  # min of the two directions' match fractions
-    T_ij: object = None  # (4, 4) the relative pose the edge was matched from, when measured (sensor loop edges)
+    T_ij: np.ndarray | None = None  # (4, 4) the relative pose the edge was matched from, when measured (sensor loop edges)
 
 
 @dataclass
@@ -71,7 +72,7 @@ class FactorGraph:
 
     def directed(self) -> list[DirectedEdge]:
         """Every direction of every edge that carries correspondences."""
-        out = []
+        out: list[DirectedEdge] = []
         for e in self.edges:
             out.extend(d for d in (e.forward, e.backward) if len(d) > 0)
         return out

@@ -363,8 +363,8 @@ def _sparse_cholesky_solve(H: sp.csr_matrix, g: np.ndarray) -> np.ndarray | None
         return None
     x = torch.zeros(H.shape[0], dtype=torch.float64)
     solver.solve(torch.from_numpy(np.ascontiguousarray(g)), x)
-    x = x.numpy()
-    return x if np.isfinite(x).all() else None
+    out = x.numpy()
+    return out if np.isfinite(out).all() else None
 
 
 def solves_on_device(cfg: BackendConfig, device: torch.device) -> bool:
@@ -596,7 +596,7 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
             variable = np.full(N, -1, dtype=np.int64)
             variable[free] = np.arange(len(free))
             H, g = _assemble(i, j, M, v, T, variable)
-            loose = _unconstrained(H) if free else []
+            loose = _unconstrained(H) if free else np.zeros(0, dtype=np.int64)
             if len(loose) == 0:
                 break
             fixed = sorted(set(fixed) | {free[b] for b in loose})

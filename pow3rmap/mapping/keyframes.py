@@ -33,7 +33,7 @@ class Keyframe:
     T_WC: np.ndarray
     K: np.ndarray
     pointmap: Pointmap
-    frame: Frame | None = None
+    frame: Frame
     features: object | None = None
 
 

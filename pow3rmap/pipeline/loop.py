@@ -215,7 +215,7 @@ class Pipeline(LostFrames):
 
     def summary(self) -> dict:
         """Backend and relocalisation counters for summary.json."""
-        out = {"relocalisations": self.relocalisations, "retracked_frames": self.retracked_frames}
+        out: dict[str, object] = {"relocalisations": self.relocalisations, "retracked_frames": self.retracked_frames}
         out.update(self.frontend.summary())
         if self.hybrid is not None:
             out["hybrid"] = self.hybrid.summary()

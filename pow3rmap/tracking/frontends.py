@@ -9,6 +9,8 @@ Both expose the same small interface, so the pipeline does not know which it dri
 from __future__ import annotations
 
 from collections import deque
+from typing import Literal
+
 import numpy as np
 import torch
 
@@ -45,7 +47,7 @@ class IcpFrontEnd:
     learned_confidence = False  # C is a valid-depth indicator: the backend weights matches by q ≡ 1
     metric_depth = True  # sensor depth: the backend holds every keyframe's scale at 1 (backend.scale auto)
     needs_initial_pose = True  # keyframe pairs are matched from a relative pose (no two-view pass)
-    solve_policy = "on_loop"  # consecutive edges already hold the ICP estimates: a solve would only re-fit them
+    solve_policy: Literal["every_keyframe", "on_loop"] = "on_loop"  # consecutive edges already hold the ICP estimates: a solve would only re-fit them
     pixel_stride = 4  # CPU users would otherwise wait seconds per loop closure; 12k correspondences remain
     correspondences = 1024  # per edge direction (7 DoF each)
 
@@ -101,7 +103,7 @@ class IcpFrontEnd:
         K = torch.as_tensor(kf_i.K, dtype=pm_i.X.dtype, device=pm_i.X.device)
         return PairPass(pm_i.X, pm_i.C, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
 
-    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c, features_k) -> np.ndarray | None:
+    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c=None, features_k=None) -> np.ndarray | None:
         """T_ck from feature matches + depth (PnP RANSAC), refined by ICP; None when either fails. Where either
         keyframe has too little texture (`low_texture`), the guess comes from the geometry (FPFH RANSAC).
 
@@ -160,6 +162,7 @@ class IcpFrontEnd:
             if not self._recent or self._recent[-1] is not keyframe:
                 self._recent.append(keyframe)
             model = (list(self._recent), keyframe)
+        assert self._keyframe is not None, "start_keyframe comes first"  # the pipeline starts with a keyframe
         r, verified = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
         return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction, verified=verified)
 
@@ -189,7 +192,7 @@ class PointmapFrontEnd:
     learned_confidence = True  # the backend's Q = φ(√(C·C)) of Eq. 7
     metric_depth = False  # predictions up to a scale per pass: the backend optimises Sim(3) (the paper)
     needs_initial_pose = False  # a two-view pass relates any two keyframes by itself
-    solve_policy = "every_keyframe"  # the paper
+    solve_policy: Literal["every_keyframe", "on_loop"] = "every_keyframe"  # the paper
     pixel_stride = 1  # every pixel (the paper)
     correspondences = 8192  # per edge direction: per-pixel network noise wants more averaging than sensor depth
 
@@ -259,6 +262,7 @@ class PointmapFrontEnd:
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """Eq. 2: per pixel, the keyframe keeps the most confident prediction it has received."""
         pm = keyframe.pointmap
+        assert track.X_kk is not None and track.C_kk is not None  # `track` sets them on every Track it makes
         X, C = fuse_most_confident(pm.X, pm.C, track.X_kk, track.C_kk)
         keyframe.pointmap = Pointmap(X=X, C=C, rgb=pm.rgb)
 

@@ -40,7 +40,7 @@ class PairSource(Protocol):
     pixel_stride: int
     correspondences: int
 
-    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray | None = None,
+    def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray,
                   pixels: torch.Tensor | None = None) -> PairPass:
         """The direction i ← j: keyframe i's points and keyframe j's points in camera i (``T_ij``: the
         current relative pose, which front ends without a two-view pass need; ``pixels``: (M,) flat pixels of
@@ -67,7 +67,7 @@ class FrontEnd(PairSource, Protocol):
 
     two_view: bool
 
-    def predict(self, frame: Frame, keyframe: Keyframe | None):
+    def predict(self, frame: Frame, keyframe: Keyframe):
         """The front end's prediction for ``frame`` (a two-view pass against the keyframe, or the frame's
         depth pyramid)."""
         ...
