@@ -17,6 +17,7 @@ from ..geometry.pose_agreement import disagreement_px
 from ..mapping.keyframes import Keyframe
 from .edges import compact_directions, grid_pixels, matched_direction
 from .graph import LOOP, Edge
+from .state import BackendState
 
 POSE_CHECK_STRIDE = 16  # a relative pose is compared with the current poses on every 16th pixel (~770 points)
 
@@ -30,7 +31,7 @@ class Candidate:
     redundant: bool = False  # near in the graph, and its measured relative pose agrees with the current poses
 
 
-class EdgeBuilding:
+class EdgeBuilding(BackendState):
     """The edge part of `backend.Backend`: building, accepting and remembering edges and features.
 
     Uses of the backend: ``cfg`` (the ``backend`` section), ``map``, ``graph``, ``stats``, ``frontend``,
@@ -106,8 +107,8 @@ class EdgeBuilding:
             T_now = np.linalg.inv(kf_c.T_WC) @ kf_k.T_WC
         X = kf_k.pointmap.X[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1, 3)
         C = kf_k.pointmap.C[::POSE_CHECK_STRIDE, ::POSE_CHECK_STRIDE].reshape(-1)
-        X = X[(C > 0) & torch.isfinite(X).all(-1)].double().cpu().numpy()
-        return disagreement_px(X, kf_c.K, T_now, T_ck)
+        points = X[(C > 0) & torch.isfinite(X).all(-1)].double().cpu().numpy()
+        return disagreement_px(points, kf_c.K, T_now, T_ck)
 
     def _relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, c: int, features_k) -> np.ndarray | None:
         """T_ck (k's camera into c's) to start matching from: from the pass (network front ends) or

@@ -24,11 +24,12 @@ import numpy as np
 from ..geometry.pose_agreement import sample_points, view_overlap
 from .graph import LOOP, Edge
 from .keyframe_edges import POSE_CHECK_STRIDE
+from .state import BackendState
 
 log = logging.getLogger(__name__)
 
 
-class LoopClosure:
+class LoopClosure(BackendState):
     """The loop-closure part of `backend.Backend`.
 
     Uses of the backend: ``cfg`` (the ``backend`` section), ``geometry`` (``geometry_pose``), ``map``,

@@ -80,6 +80,7 @@ class AnchoredPlanes:
             if stale:
                 self._write(stale)
             rows = torch.tensor([self._slot[k] for k, _ in keyframes], dtype=torch.int64).to(self.device)
+            assert self.depth is not None and self.confidence is not None  # made by the first _write
             return self.depth, self.confidence, rows
 
     def _write(self, stale: list[tuple[int, Keyframe]]) -> None:
@@ -92,6 +93,7 @@ class AnchoredPlanes:
         if self._used + len(built) > capacity:
             self._grow({k for k, _ in stale}, len(built), built[0][0].numel())
         start = self._used
+        assert self.depth is not None and self.confidence is not None  # made by _grow at the first write
         self.depth[start:start + len(built)] = torch.stack([z for z, _ in built])
         self.confidence[start:start + len(built)] = torch.stack([C for _, C in built])
         for n, (k, kf) in enumerate(stale):
@@ -106,6 +108,7 @@ class AnchoredPlanes:
         confidence = torch.zeros_like(depth)
         if live:
             old = torch.tensor([self._slot[k] for k in live], dtype=torch.int64).to(self.device)
+            assert self.depth is not None and self.confidence is not None  # live rows are in them
             depth[: len(live)] = self.depth.index_select(0, old)
             confidence[: len(live)] = self.confidence.index_select(0, old)
         for n, k in enumerate(live):

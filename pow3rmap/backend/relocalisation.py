@@ -22,6 +22,7 @@ from ..frames import Frame
 from ..mapping.keyframes import Keyframe
 from ..types import Pointmap
 from .graph import RELOC, Edge
+from .state import BackendState
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,7 @@ class Relocalisation:
     features: object = None
 
 
-class Relocalising:
+class Relocalising(BackendState):
     """The relocalisation part of `backend.Backend`.
 
     Uses of the backend: ``reloc`` (the ``reloc`` section), ``map``, ``stats``, ``frontend``, ``retrieval``,

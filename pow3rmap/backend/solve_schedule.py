@@ -26,6 +26,7 @@ from ..geometry.camera import pixel_rays
 from ..geometry.lie import Sim3
 from .graph import DirectedEdge, Edge, component_roots, gauge_keyframes
 from .solver import KeyframeData, median_pixel_error, solve_graph
+from .state import BackendState
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +99,7 @@ class SolveWorker:
                 self._wake.notify_all()
 
 
-class SolveScheduling:
+class SolveScheduling(BackendState):
     """The solve part of `backend.Backend`: choosing a solve's window, running it now or on the worker, and
     writing its poses back.
 

@@ -379,8 +379,8 @@ def sparse_cholesky_solve(H: sp.csr_matrix, g: np.ndarray) -> np.ndarray | None:
         return None
     x = torch.zeros(H.shape[0], dtype=torch.float64)
     solver.solve(torch.from_numpy(np.ascontiguousarray(g)), x)
-    x = x.numpy()
-    return x if np.isfinite(x).all() else None
+    out = x.numpy()
+    return out if np.isfinite(out).all() else None
 
 
 def solves_on_device(cfg: BackendConfig, device: torch.device) -> bool:
@@ -552,7 +552,7 @@ class HostSystem:
             variable = np.full(self.N, -1, dtype=np.int64)
             variable[free] = np.arange(len(free))
             H, g = assemble(self.i, self.j, M, v, poses, variable)
-            loose = _unconstrained(H) if free else []
+            loose = _unconstrained(H) if free else np.zeros(0, dtype=np.int64)
             if len(loose) == 0:
                 break
             self.fixed = sorted(set(self.fixed) | {free[b] for b in loose})
@@ -651,6 +651,7 @@ def solve_graph(poses: Tensor, data: KeyframeData, edges: list[DirectedEdge], fi
             status = SINGULAR
             log.warning("backend: the normal equations of %d keyframes did not factorise; poses kept", N)
             break
+        assert step.delta is not None  # None only with all_held, which ended the loop above
         previous = (T, cost)
         T, cost_known = T.retr(step.delta), False
         iterations += 1

@@ -9,6 +9,8 @@ Both expose the same small interface, so the pipeline does not know which it dri
 from __future__ import annotations
 
 from collections import deque
+from typing import Literal
+
 import numpy as np
 import torch
 
@@ -21,7 +23,7 @@ from ..frames import Frame
 from ..types import PairPass, Pointmap, Track
 from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
 from ..mapping.keyframes import Keyframe
-from ..models.base import Predictor
+from ..models.base import PairPredictor, Predictor, is_pair_predictor
 from ..retrieval.relative_pose import relative_pose
 from .geometry_pose import GeometryFeatures, describe_geometry, geometric_pose
 from .icp import ProjectiveIcp
@@ -45,17 +47,18 @@ class IcpFrontEnd:
     learned_confidence = False  # C is a valid-depth indicator: the backend weights matches by q ≡ 1
     metric_depth = True  # sensor depth: the backend holds every keyframe's scale at 1 (backend.scale auto)
     needs_initial_pose = True  # keyframe pairs are matched from a relative pose (no two-view pass)
-    solve_policy = "on_loop"  # consecutive edges already hold the ICP estimates: a solve would only re-fit them
+    solve_policy: Literal["every_keyframe", "on_loop"] = "on_loop"  # consecutive edges already hold the ICP estimates: a solve would only re-fit them
     pixel_stride = 4  # CPU users would otherwise wait seconds per loop closure; 12k correspondences remain
     correspondences = 1024  # per edge direction (7 DoF each)
 
-    def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframes: KeyframeConfig,
+    def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframe_rule: KeyframeConfig,
                  device: torch.device, predictor: Predictor, geometry: GeometryPoseConfig | None = None):
-        self.icp_cfg, self.feature_pose, self.keyframes = icp, feature_pose, keyframes
+        self.icp_cfg, self.feature_pose = icp, feature_pose
+        self.keyframe_rule = keyframe_rule  # the keyframe and map-only criteria (config section ``keyframes``)
         self.geometry = geometry if geometry is not None else GeometryPoseConfig()
         self.predictor = predictor
         self.icp = ProjectiveIcp(icp, open3d_device(device))
-        self.tracker = SensorTracker(self.icp, feature_pose, keyframes.min_overlap, self.geometry)
+        self.tracker = SensorTracker(self.icp, feature_pose, keyframe_rule.min_overlap, self.geometry)
         self._keyframe: SensorFrame | None = None
         self._recent: deque[Keyframe] = deque(maxlen=icp.model_keyframes)  # the local model's keyframes
         self._pyramids: dict[int, tuple[Frame, object]] = {}  # a few keyframes' pyramids (loop candidates recur)
@@ -100,7 +103,7 @@ class IcpFrontEnd:
         K = torch.as_tensor(kf_i.K, dtype=pm_i.X.dtype, device=pm_i.X.device)
         return PairPass(pm_i.X, pm_i.C, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
 
-    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c, features_k) -> np.ndarray | None:
+    def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c=None, features_k=None) -> np.ndarray | None:
         """T_ck from feature matches + depth (PnP RANSAC), refined by ICP; None when either fails. Where either
         keyframe has too little texture (`low_texture`), the guess comes from the geometry (FPFH RANSAC).
 
@@ -159,11 +162,12 @@ class IcpFrontEnd:
             if not self._recent or self._recent[-1] is not keyframe:
                 self._recent.append(keyframe)
             model = (list(self._recent), keyframe)
+        assert self._keyframe is not None, "start_keyframe comes first"  # the pipeline starts with a keyframe
         r, verified = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
         return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction, verified=verified)
 
     def is_new_keyframe(self, track: Track) -> bool:
-        return track.score < self.keyframes.min_overlap
+        return track.score < self.keyframe_rule.min_overlap
 
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """ICP-tracked frames add nothing to the keyframe."""
@@ -174,8 +178,8 @@ class IcpFrontEnd:
     def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
         """The frame's back-projected sensor depth when its ICP overlap says it sees what its keyframe does
         not (``keyframes.min_overlap`` <= overlap < ``keyframes.map_only_overlap``)."""
-        kf = self.keyframes
-        if not kf.map_only or not (kf.min_overlap <= track.score < kf.map_only_overlap):
+        rule = self.keyframe_rule
+        if not rule.map_only or not (rule.min_overlap <= track.score < rule.map_only_overlap):
             return None
         return self.fresh_pointmap(frame)
 
@@ -188,13 +192,14 @@ class PointmapFrontEnd:
     learned_confidence = True  # the backend's Q = φ(√(C·C)) of Eq. 7
     metric_depth = False  # predictions up to a scale per pass: the backend optimises Sim(3) (the paper)
     needs_initial_pose = False  # a two-view pass relates any two keyframes by itself
-    solve_policy = "every_keyframe"  # the paper
+    solve_policy: Literal["every_keyframe", "on_loop"] = "every_keyframe"  # the paper
     pixel_stride = 1  # every pixel (the paper)
     correspondences = 8192  # per edge direction: per-pixel network noise wants more averaging than sensor depth
 
-    def __init__(self, sites: SitesConfig, keyframes: KeyframeConfig, tracking: TrackingConfig,
-                 matching: MatchingConfig, predictor: Predictor):
-        self.sites, self.keyframes = sites, keyframes
+    def __init__(self, sites: SitesConfig, keyframe_rule: KeyframeConfig, tracking: TrackingConfig,
+                 matching: MatchingConfig, predictor: PairPredictor):
+        self.sites = sites
+        self.keyframe_rule = keyframe_rule  # the keyframe and map-only criteria (config section ``keyframes``)
         self.predictor = predictor
         self.tracker = PointmapTracker(tracking, matching)
 
@@ -252,11 +257,12 @@ class PointmapFrontEnd:
         return Track(r.T_kf, r.ok, r.reason, r.omega, r.X_kk, r.C_kk)
 
     def is_new_keyframe(self, track: Track) -> bool:
-        return track.score < self.keyframes.omega_threshold
+        return track.score < self.keyframe_rule.omega_threshold
 
     def update_keyframe(self, keyframe: Keyframe, track: Track) -> None:
         """Eq. 2: per pixel, the keyframe keeps the most confident prediction it has received."""
         pm = keyframe.pointmap
+        assert track.X_kk is not None and track.C_kk is not None  # `track` sets them on every Track it makes
         X, C = fuse_most_confident(pm.X, pm.C, track.X_kk, track.C_kk)
         keyframe.pointmap = Pointmap(X=X, C=C, rgb=pm.rgb)
 
@@ -280,8 +286,8 @@ class PointmapFrontEnd:
 
     def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
         """The frame's (scaled) self-view pointmap when ω_k says it overlaps its keyframe only partly."""
-        kf = self.keyframes
-        if not kf.map_only or not (kf.omega_threshold <= track.score < kf.map_only_omega):
+        rule = self.keyframe_rule
+        if not rule.map_only or not (rule.omega_threshold <= track.score < rule.map_only_omega):
             return None
         return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
 
@@ -310,6 +316,6 @@ def _cached(cache: dict, frame: Frame, limit: int, build):
 def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> FrontEnd:
     """The front end for the predictor, built from the sections it reads: two-view tracking when the predictor
     runs two-view passes, else ICP."""
-    if predictor.two_view:
+    if is_pair_predictor(predictor):
         return PointmapFrontEnd(cfg.sites, cfg.keyframes, cfg.tracking, cfg.matching, predictor)
     return IcpFrontEnd(cfg.icp, cfg.feature_pose, cfg.keyframes, device, predictor, cfg.geometry_pose)
