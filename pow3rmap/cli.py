@@ -125,7 +125,7 @@ def _add_run(sub, common: argparse.ArgumentParser) -> None:
                      "(default: the bundled sample)")
     run.add_argument("--out", metavar="DIR", help="output folder (default: runs/<sequence name>)")
     run.add_argument("--overwrite", action="store_true", help="replace a previous run in --out")
-    run.add_argument("--model", choices=MODELS, help="front end (default from config: sensor)")
+    run.add_argument("--model", choices=MODELS, help="predictor, and with it the front end (default from config: sensor)")
     run.add_argument("--checkpoint", metavar="PTH", help="Pow3R checkpoint for --model pow3r")
     run.add_argument("--mode", choices=("default", "hybrid"),
                      help="hybrid = alternate frames tracked by ICP instead of a network pass (paper Sec. III-G)")

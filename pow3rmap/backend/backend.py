@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -41,33 +40,11 @@ from .loop_closure import LoopClosure
 from .planes import AnchoredPlanes
 from .relocalisation import Relocalisation, Relocalising
 from .settings import resolve_settings
-from .solve_schedule import SolveRecord, SolveScheduling, SolveWorker
+from .solve_schedule import SolveScheduling
+from .solve_worker import SolveWorker
+from .state import BackendStats, SolveRecord
 
 __all__ = ["Backend", "BackendStats", "Relocalisation", "SolveRecord"]
-
-
-@dataclass
-class BackendStats:
-    """Counters for summary.json."""
-
-    solves: int = 0
-    singular_solves: int = 0
-    solve_ms: float = 0.0
-    iterations: int = 0
-    loop_candidates: int = 0
-    loop_edges: int = 0
-    reloc_attempts: int = 0
-    reloc_successes: int = 0
-    redundant_candidates: int = 0
-    loop_no_pose: int = 0  # candidates without a relative pose (too little feature support, or ICP failed)
-    loop_low_fraction: int = 0  # candidates whose edge's match fraction is below backend.min_match_fraction
-    recovery_edges: int = 0  # a relocalised frame's edges to the keyframes made just before the loss
-    local_solves: int = 0
-    global_solves: int = 0
-    last_cost: float = float("nan")
-
-    def as_dict(self) -> dict:
-        return dict(self.__dict__)
 
 
 class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):

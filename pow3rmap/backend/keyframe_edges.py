@@ -8,7 +8,6 @@ explain (within ``backend.redundant_px``) and that is a few edges from the keyfr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -17,18 +16,9 @@ from ..geometry.pose_agreement import disagreement_px
 from ..mapping.keyframes import Keyframe
 from .edges import compact_directions, grid_pixels, matched_direction
 from .graph import LOOP, Edge
-from .state import BackendState
+from .state import BackendState, Candidate
 
 POSE_CHECK_STRIDE = 16  # a relative pose is compared with the current poses on every 16th pixel (~770 points)
-
-
-@dataclass
-class Candidate:
-    """A retrieved keyframe's edge to the keyframe (or lost frame) it was retrieved for."""
-
-    edge: Edge | None
-    fraction: float
-    redundant: bool = False  # near in the graph, and its measured relative pose agrees with the current poses
 
 
 class EdgeBuilding(BackendState):

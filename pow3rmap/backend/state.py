@@ -1,31 +1,80 @@
-"""What the backend's parts share: the attributes `Backend.__init__` sets and the methods one part calls on
-another, declared once so that each part (`keyframe_edges`, `loop_closure`, `relocalisation`, `solve_schedule`)
-reads alone and a type checker holds them to it.
+"""What the backend's parts share, so that each part (`keyframe_edges`, `loop_closure`, `relocalisation`,
+`solve_schedule`) reads alone and a type checker holds it to the rest:
 
-Declarations only: nothing here runs. The values are set by `pow3rmap.backend.backend.Backend.__init__`, the
-methods are defined by the part named beside each.
+- the records they fill: `BackendStats`, `Candidate`, `SolveRecord`;
+- `BackendState`: the attributes `pow3rmap.backend.backend.Backend.__init__` sets and the methods one part calls
+  on another, as declarations only (the part named beside each defines it).
+
+This module imports no part, so the parts import it and not each other.
 """
 
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+from .graph import Edge
 
 if TYPE_CHECKING:
     from ..config import BackendConfig, GeometryPoseConfig, MatchingConfig, RelocConfig
     from ..mapping.keyframes import Keyframe, KeyframeMap
     from ..timing import StageTimer
     from ..tracking.protocols import PairSource
-    from .backend import BackendStats
     from .edges import MatchWeights
-    from .graph import Edge, FactorGraph
-    from .keyframe_edges import Candidate
+    from .graph import FactorGraph
     from .planes import AnchoredPlanes
     from .settings import ResolvedSettings
-    from .solve_schedule import SolveRecord, SolveWorker
+    from .solve_worker import SolveWorker
+
+
+@dataclass
+class BackendStats:
+    """Counters for summary.json."""
+
+    solves: int = 0
+    singular_solves: int = 0
+    solve_ms: float = 0.0
+    iterations: int = 0
+    loop_candidates: int = 0
+    loop_edges: int = 0
+    reloc_attempts: int = 0
+    reloc_successes: int = 0
+    redundant_candidates: int = 0
+    loop_no_pose: int = 0  # candidates without a relative pose (too little feature support, or ICP failed)
+    loop_low_fraction: int = 0  # candidates whose edge's match fraction is below backend.min_match_fraction
+    recovery_edges: int = 0  # a relocalised frame's edges to the keyframes made just before the loss
+    local_solves: int = 0
+    global_solves: int = 0
+    last_cost: float = float("nan")
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Candidate:
+    """A retrieved keyframe's edge to the keyframe (or lost frame) it was retrieved for."""
+
+    edge: Edge | None
+    fraction: float
+    redundant: bool = False  # near in the graph, and its measured relative pose agrees with the current poses
+
+
+@dataclass
+class SolveRecord:
+    """One solve, for benchmarks: the keyframe that asked for it, its scope and cost."""
+
+    keyframe: int
+    scope: str  # "local" or "global"
+    keyframes: int  # poses freed
+    edges: int  # directed edges linearised
+    correspondences: int
+    iterations: int
+    ms: float
 
 
 class BackendState:

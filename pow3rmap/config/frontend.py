@@ -188,7 +188,9 @@ class TrackingConfig(Section, key="tracking"):
         default="constant_velocity",
     )
     sigma_pixel: float = doc("Standard deviation of the reprojection residual (pixels).", default=1.0)
-    sigma_log_depth: float = doc("Standard deviation of the log-depth residual (dimensionless).", default=10.0)
+    sigma_log_depth: float = doc(
+        "σ of the log-depth residual of frame-to-keyframe tracking (dimensionless; 10 weighs depth lightly "
+        "against the pixel rows). Not the global solve's: that is backend.sigma_log_depth.", default=10.0)
     huber: float = doc("Huber threshold on whitened residuals (standard deviations).", default=1.345)
     max_iter: int = doc("Gauss-Newton iterations at most.", default=50)
     rel_cost_tol: float = doc("Stop when the cost changes by less than this fraction.", default=1e-3)

@@ -93,7 +93,9 @@ class BackendConfig(Section, key="backend"):
         "0 = all of them (the paper); null = 1024 for the sensor front end and 8192 for the two-view front ends, "
         "whose per-pixel network noise wants more averaging (7 DoF per edge either way).", default=None)
     sigma_pixel: float = doc("Reprojection residual std. dev. (pixels).", gt=0, default=1.0)
-    sigma_log_depth: float = doc("Log-depth residual std. dev. σ_z^g (dimensionless; 10 in tracking).", gt=0, default=0.1)
+    sigma_log_depth: float = doc(
+        "σ_z^g of the log-depth residual of the global solve (dimensionless). Tracking has its own, "
+        "tracking.sigma_log_depth (10).", gt=0, default=0.1)
     huber: float = doc("Huber threshold on whitened residuals.", gt=0, default=1.345)
     max_iter: int = doc("Gauss-Newton iterations per solve (per new keyframe).", ge=0, default=10)
     step_tol: float = doc("Stop when the update's norm over all poses is below this (tangent units).", default=1e-6)

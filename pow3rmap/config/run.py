@@ -43,8 +43,9 @@ class ModelConfig(Section, key="model"):
     """Which predictor produces pointmaps."""
 
     name: Literal["pow3r", "sensor", "oracle"] = doc(
-        "Front end: pow3r (network, needs a checkpoint), sensor (depth back-projection, no network) "
-        "or oracle (exact pointmaps from sensor depth and ground-truth poses).",
+        "Predictor, and with it the front end: pow3r (network, needs a checkpoint), sensor (depth "
+        "back-projection, no network; ICP front end) or oracle (exact pointmaps from sensor depth and "
+        "ground-truth poses).",
         default="sensor",
     )
     checkpoint: str | None = doc(

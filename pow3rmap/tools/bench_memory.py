@@ -22,7 +22,6 @@ import argparse
 import resource
 import sys
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 import torch

@@ -5,7 +5,7 @@ import time
 import pytest
 import torch
 
-import pow3rmap.pipeline
+import pow3rmap.pipeline.loop
 from pow3rmap.config import load_config
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
@@ -45,7 +45,7 @@ def test_pipeline_syncs_the_device_only_under_profile(frames, monkeypatch, profi
     """Every stage of the pipeline and of the backend waits for the device twice with runtime.profile, never
     without it; the call goes through pow3rmap.device.synchronize (the module that names CUDA)."""
     calls = []
-    monkeypatch.setattr(pow3rmap.pipeline, "synchronize", lambda device: calls.append(device))
+    monkeypatch.setattr(pow3rmap.pipeline.loop, "synchronize", lambda device: calls.append(device))
     cfg = load_config(overrides=["model.name=sensor", f"runtime.profile={str(profile).lower()}"])
     pipeline = Pipeline(cfg, CPU)
     pipeline.run(frames)

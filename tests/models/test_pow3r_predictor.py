@@ -3,7 +3,6 @@ TF32 scoped to the heads, and torch.compile of the encoder and decoders (same ou
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
