@@ -245,3 +245,19 @@ def project_log_depth_jacobian_left_sim3(P: Tensor, K: Tensor) -> Tensor:
 def project_log_depth_jacobian_left_se3(P: Tensor, K: Tensor) -> Tensor:
     """SE3 variant of :func:`project_log_depth_jacobian_left_sim3` (no σ column). -> (..., 3, 6)."""
     return measurement_jacobian_left(P, K, False, "project_log_depth_jacobian_left_se3")
+
+
+def keyframe_data(keyframes, anchor: bool, device: torch.device):
+    """The keyframes' anchored rows (`pow3rmap.backend.planes.anchored_rows`) stacked into the solve's view
+    (`pow3rmap.backend.solver.KeyframeData`), row k = keyframe k: the reference the backend's resident planes
+    are compared with. ``keyframes``: list of `pow3rmap.mapping.keyframes.Keyframe`, one image size."""
+    from .backend.planes import anchored_rows
+    from .backend.solver import KeyframeData
+    from .geometry.camera import pixel_rays
+
+    rows = [anchored_rows(kf, anchor, device) for kf in keyframes]
+    first = keyframes[0]
+    H, W = first.pointmap.C.shape
+    K = torch.as_tensor(first.K, dtype=torch.float64)
+    return KeyframeData(torch.stack([z for z, _ in rows]), torch.stack([C for _, C in rows]),
+                        pixel_rays(H, W, K).float().to(device), K.float().to(device), H, W)

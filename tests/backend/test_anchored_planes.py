@@ -9,28 +9,17 @@ import numpy as np
 import torch
 
 import pow3rmap.backend.planes as planes_module
-from pow3rmap.backend.planes import AnchoredPlanes, anchored_rows
-from pow3rmap.backend.solver import KeyframeData, solve_graph
+from pow3rmap.backend.planes import AnchoredPlanes
+from pow3rmap.backend.solver import solve_graph
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.config import BackendConfig
 from pow3rmap.frames import Frame
-from pow3rmap.geometry.camera import pixel_rays
 from pow3rmap.geometry.lie import Sim3
 from pow3rmap.mapping.keyframes import Keyframe
+from pow3rmap.testing import keyframe_data
 from pow3rmap.types import Pointmap
 
 CPU = torch.device("cpu")
-
-
-def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device) -> KeyframeData:
-    """The keyframes' anchored rows (`planes.anchored_rows`) stacked into the solve's view, row k = keyframe k:
-    the reference the backend's resident planes are compared with."""
-    rows = [anchored_rows(kf, anchor, device) for kf in keyframes]
-    first = keyframes[0]
-    H, W = first.pointmap.C.shape
-    K = torch.as_tensor(first.K, dtype=torch.float64)
-    return KeyframeData(torch.stack([z for z, _ in rows]), torch.stack([C for _, C in rows]),
-                        pixel_rays(H, W, K).float().to(device), K.float().to(device), H, W)
 
 
 def _keyframes(G, scale: float = 1.1) -> list[Keyframe]:

@@ -13,14 +13,12 @@ import pytest
 import torch
 
 from pow3rmap.backend.graph import LOOP
-from pow3rmap.backend.planes import anchored_rows
-from pow3rmap.backend.solver import KeyframeData, solve_graph
+from pow3rmap.backend.solver import solve_graph
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.cli import main
 from pow3rmap.config import BackendConfig, load_config
 from pow3rmap.eval.trajectory import ape
 from pow3rmap.frames import Frame
-from pow3rmap.geometry.camera import pixel_rays
 from pow3rmap.geometry.lie import Sim3
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.trajectory import read_tum
@@ -29,7 +27,7 @@ from pow3rmap.models import make_predictor
 from pow3rmap.tracking.frontends import make_frontend
 from pow3rmap.types import Pointmap
 from pow3rmap.pipeline import LOST, RELOCALISED, Pipeline
-from pow3rmap.testing import REPO, SHARED_DATA
+from pow3rmap.testing import REPO, SHARED_DATA, keyframe_data
 
 KT0 = SHARED_DATA / "icl_nuim_lr_kt0_5frames"
 TUM = SHARED_DATA / "tum_fr1_rpy_first30"
@@ -53,16 +51,6 @@ def _synthetic_keyframes(G, wrong_scale: dict[int, float]) -> list[Keyframe]:
         pm = Pointmap(X=X, C=torch.ones(H, W), rgb=torch.zeros(H, W, 3, dtype=torch.uint8))
         out.append(Keyframe(k, float(k), Sim3(G.poses[k]).matrix().numpy(), K, pm, frame))
     return out
-
-
-def keyframe_data(keyframes: list[Keyframe], anchor: bool, device: torch.device) -> KeyframeData:
-    """The keyframes' anchored rows (`planes.anchored_rows`) stacked into the solve's view, row k = keyframe k."""
-    rows = [anchored_rows(kf, anchor, device) for kf in keyframes]
-    first = keyframes[0]
-    H, W = first.pointmap.C.shape
-    K = torch.as_tensor(first.K, dtype=torch.float64)
-    return KeyframeData(torch.stack([z for z, _ in rows]), torch.stack([C for _, C in rows]),
-                        pixel_rays(H, W, K).float().to(device), K.float().to(device), H, W)
 
 
 def test_anchoring_pulls_a_wrongly_scaled_keyframe_back_to_metric():
