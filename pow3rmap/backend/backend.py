@@ -8,7 +8,7 @@ On every new keyframe k (paper Sec. III-E; docs/backend.md §On every new keyfra
    new edges touch or over the whole graph, when and where `solve_schedule` says.
 
 A lost frame is relocalised against the map (`relocalisation`). The ``auto`` settings are resolved once, by
-`settings.resolve_settings`, and kept as `Backend.resolved`.
+`settings.resolve_settings`, kept as `Backend.settings` and reported as `Backend.resolved`.
 
 Modes: ``single`` runs the solve inside `add_keyframe` (deterministic); ``thread`` runs it on one
 background thread, so the front end goes on tracking. Edges are always built on the caller's thread
@@ -75,7 +75,6 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         self.settings = resolve_settings(cfg, solve_policy=frontend.solve_policy, metric_depth=frontend.metric_depth,
                                          pixel_stride=frontend.pixel_stride, correspondences=frontend.correspondences,
                                          device=device)
-        self.resolved: dict = self.settings.as_dict()  # setting → what auto became, for summary.json
         self._features: dict[int, object] = {}
         self._frozen = 0  # keyframes below this index came from a resumed map: no solve moves them
         self._adjacent: dict[int, set[int]] = {}  # every edge's keyframes (solve windows, redundancy)
@@ -130,13 +129,18 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         with self._lock:
             return self.map.keyframes[k].T_WC.copy()
 
+    @property
+    def resolved(self) -> dict:
+        """Setting → what its "auto" became (`settings.ResolvedSettings.as_dict`), for summary.json."""
+        return self.settings.as_dict()
+
     def summary(self) -> dict:
         """Counters and timings for summary.json's ``backend``; ``resolved`` holds what the "auto" settings
         resolved to in this run (config.yaml keeps what was asked for)."""
         s = self.stats.as_dict()
         s.update(edges=len(self.graph), consecutive_edges=self.graph.count(CONSECUTIVE),
                  reloc_edges=self.graph.count(RELOC), mode=self.cfg.mode,
-                 correspondences=sum(len(d) for d in self.graph.directed()), resolved=dict(self.resolved))
+                 correspondences=sum(len(d) for d in self.graph.directed()), resolved=self.resolved)
         with self._lock:
             ms = np.array(list(self.keyframe_ms.values()), dtype=np.float64)
         if ms.size:

@@ -94,7 +94,6 @@ class BackendState:
     stats: BackendStats
     weights: MatchWeights
     settings: ResolvedSettings
-    resolved: dict
     keyframe_ms: dict[int, float]
     solves: list[SolveRecord]
     timer: StageTimer

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,7 +23,7 @@ log = logging.getLogger(__package__)  # the pipeline's logger: log lines name ``
 
 class LostFrames:
     """The pipeline's handling of frames whose tracking failed (a base class of `Pipeline`, which sets the
-    attributes below in its ``__init__`` and defines the two methods it calls)."""
+    attributes below in its ``__init__`` and defines the two methods declared last)."""
 
     cfg: Config
     frontend: FrontEnd
@@ -37,11 +38,9 @@ class LostFrames:
     _lost_recent: list[tuple[int, Frame, object]]  # (result position, frame, prediction) since the last tracked one
     _T_kf_prev: np.ndarray
 
-    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> int:
-        raise NotImplementedError  # `Pipeline._add_keyframe`
-
-    def _keyframe_pose(self, k: int) -> np.ndarray:
-        raise NotImplementedError  # `Pipeline._keyframe_pose`
+    if TYPE_CHECKING:  # defined by `Pipeline`; declared here, as `backend.state.BackendState` declares its parts'
+        def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> int: ...
+        def _keyframe_pose(self, k: int) -> np.ndarray: ...
 
     def _lost(self, frame: Frame, reason: str, score: float, prediction=None, reinit: bool = True,
               strict: bool | None = None) -> tuple[StepResult, AddedKeyframe | None]:
