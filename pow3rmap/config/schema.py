@@ -60,16 +60,22 @@ def doc(text: str, *, ge: float | None = None, gt: float | None = None, le: floa
     return field(metadata=metadata, **kwargs)
 
 
+def broken_rule(rule: Rule | None, value: Any, annotation: Any) -> str | None:
+    """'must be >= 1, got 0' when ``value`` breaks ``rule`` (None always passes), else None; ``annotation``, the
+    field's type, says whether the message adds 'or null'."""
+    if rule is None or value is None or rule.admits(value):
+        return None
+    return f"{rule.text(type(None) in typing.get_args(annotation))}, got {value!r}"
+
+
 def rule_problems(obj: Any) -> list[tuple[str, str]]:
     """(field name, 'must be >= 1, got 0') for every field of the dataclass ``obj`` that breaks its rule."""
     problems = []
     for f in dataclasses.fields(obj):
-        rule = f.metadata.get("rule")
-        value = getattr(obj, f.name)
-        if rule is None or value is None or rule.admits(value):
-            continue
-        nullable = type(None) in typing.get_args(typing.get_type_hints(type(obj))[f.name])
-        problems.append((f.name, f"{rule.text(nullable)}, got {value!r}"))
+        rule, value = f.metadata.get("rule"), getattr(obj, f.name)
+        if rule is not None and value is not None and not rule.admits(value):  # the annotation only when broken
+            problem = broken_rule(rule, value, typing.get_type_hints(type(obj))[f.name])
+            problems.append((f.name, problem))
     return problems
 
 
@@ -149,9 +155,9 @@ def coerce_fields(cls: type, values: dict[str, Any]) -> tuple[dict[str, Any], li
         except ConfigError as exc:
             problems.append((key, exc.rule))
             continue
-        rule = rules[key]
-        if rule is not None and value is not None and not rule.admits(value):
-            problems.append((key, f"{rule.text(type(None) in typing.get_args(hints[key]))}, got {value!r}"))
+        problem = broken_rule(rules[key], value, hints[key])
+        if problem is not None:
+            problems.append((key, problem))
             continue
         good[key] = value
     return good, problems
