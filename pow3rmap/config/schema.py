@@ -9,6 +9,7 @@ that tie fields together. Panel files (`pow3rmap.eval.panel.spec`) use the same 
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -99,6 +100,9 @@ class Section:
         """Rules across this section's fields (overridden where a section has them)."""
 
 
+_EXPONENT_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 def coerce(value: Any, tp: Any) -> Any:
     """``value`` checked against the annotation ``tp``, int -> float and list -> tuple converted.
 
@@ -136,6 +140,8 @@ def coerce(value: Any, tp: Any) -> Any:
     if tp not in checks:
         raise TypeError(f"unsupported config annotation {tp!r}")  # a bug in a schema, not user input
     ok, what = checks[tp]
+    if tp is float and isinstance(value, str) and _EXPONENT_FLOAT.fullmatch(value.strip()):
+        value = float(value)  # YAML 1.2 reads 1e-4 as a number, PyYAML (YAML 1.1) as a string
     if not ok(value):
         raise ConfigError(f"must be {what}, got {value!r}")
     return float(value) if tp is float else value

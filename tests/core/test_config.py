@@ -70,6 +70,17 @@ def test_set_overrides_are_typed_and_checked():
         load_config(overrides=["stride=2"])
 
 
+def test_a_number_in_exponent_form_is_a_number_in_a_file_and_on_the_command_line(tmp_path):
+    # PyYAML (YAML 1.1) reads "1e-4" as a string; YAML 1.2 and every user read it as 0.0001.
+    assert load_config(overrides=["icp.converged=1e-4"]).icp.converged == pytest.approx(1e-4, rel=1e-12)
+    (tmp_path / "e.yaml").write_text("icp: {huber: 5E-2}\n")
+    assert load_config(tmp_path / "e.yaml").icp.huber == pytest.approx(0.05, rel=1e-12)
+    with pytest.raises(ConfigError, match="icp.huber must be a number, got '5e-2m'"):
+        load_config(overrides=["icp.huber=5e-2m"])
+    with pytest.raises(ConfigError, match="data.stride must be an integer"):
+        load_config(overrides=["data.stride=1e1"])
+
+
 def test_resolved_config_round_trips_through_yaml(tmp_path):
     cfg = load_config(overrides=["data.stride=3", "model.name=oracle"])
     path = tmp_path / "config.yaml"
