@@ -18,6 +18,8 @@ icp:
   - 10
   - 6
   - 4
+  source_stride: 2
+  converged: 0.0003
   huber: 0.05
   gate: 0.07
   depth_max: 6.0
@@ -108,6 +110,8 @@ hybrid:
     - 6
     - 4
     - 3
+    source_stride: 1
+    converged: 0.0
     huber: 0.02
     gate: 0.1
     depth_max: 6.0
@@ -120,7 +124,7 @@ hybrid:
     model_keyframes: 3
 backend:
   enabled: true
-  mode: single
+  mode: auto
   solve: auto
   scope: local
   scale: auto
@@ -177,4 +181,3 @@ viewer:
   max_rate_hz: 2.0
   points_per_keyframe: 20000
   image_stride: 4
-

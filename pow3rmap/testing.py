@@ -133,14 +133,18 @@ def synthetic_frames(n: int = 2, h: int = 64, w: int = 96, seed: int = 0, focal:
     return frames
 
 
-def held_run_env(event: Path, after: int = 1) -> dict[str, str]:
+def held_run_env(event: Path, after: int = 1, release: Path | None = None) -> dict[str, str]:
     """Environment for a subprocess whose ``pow3rmap run`` processes ``after`` frames, creates ``event`` and then
     waits for a signal (tests/hooks/sitecustomize.py): a test interrupts it inside its frame loop by waiting for
-    ``event`` to exist, on a loaded machine as on an idle one. Needs the repository's tests/ folder."""
+    ``event`` to exist, on a loaded machine as on an idle one. With ``release``, the run waits for that file
+    instead and then finishes. Needs the repository's tests/ folder."""
     hooks = REPO / "tests" / "hooks"
     path = os.pathsep.join(p for p in (str(hooks), os.environ.get("PYTHONPATH", "")) if p)
-    return {**os.environ, "PYTHONPATH": path, "POW3RMAP_TEST_HOLD_EVENT": str(event),
-            "POW3RMAP_TEST_HOLD_AFTER": str(after)}
+    env = {**os.environ, "PYTHONPATH": path, "POW3RMAP_TEST_HOLD_EVENT": str(event),
+           "POW3RMAP_TEST_HOLD_AFTER": str(after)}
+    if release is not None:
+        env["POW3RMAP_TEST_RELEASE_EVENT"] = str(release)
+    return env
 
 
 def wait_for_file(path: Path, proc, deadline_s: float = 300.0) -> None:

@@ -10,7 +10,9 @@ On every new keyframe k (paper Sec. III-E; docs/backend.md §On every new keyfra
 A lost frame is relocalised against the map (`relocalisation`). The ``auto`` settings are resolved once, by
 `settings.resolve_settings`, kept as `Backend.settings` and reported as `Backend.resolved`.
 
-Modes: ``single`` runs the solve inside `add_keyframe` (deterministic); ``thread`` runs it on one
+Modes: ``single`` runs the solve inside `add_keyframe` (deterministic); ``deferred`` runs all of
+`add_keyframe`'s work on one background thread, joined at points the pipeline defines (`deferred`: outputs
+identical to ``single``, while the front end tracks on the other core); ``thread`` runs the solve on one
 background thread, so the front end goes on tracking. Edges are always built on the caller's thread
 (they use the network, which is not shared between threads); the solve works on a snapshot of poses
 and keyframe depths and writes back under a lock, carrying keyframes added meanwhile along with the
@@ -41,6 +43,7 @@ from .planes import AnchoredPlanes
 from .relocalisation import Relocalisation, Relocalising
 from .settings import resolve_settings
 from .solve_schedule import SolveScheduling
+from .deferred import DeferredWork
 from .solve_worker import SolveWorker
 from .state import BackendStats, SolveRecord
 
@@ -74,7 +77,7 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         self.weights = MatchWeights(phi, cfg.q_min)
         self.settings = resolve_settings(cfg, solve_policy=frontend.solve_policy, metric_depth=frontend.metric_depth,
                                          pixel_stride=frontend.pixel_stride, correspondences=frontend.correspondences,
-                                         device=device)
+                                         concurrent=frontend.concurrent_backend, device=device)
         self._features: dict[int, object] = {}
         self._frozen = 0  # keyframes below this index came from a resumed map: no solve moves them
         self._adjacent: dict[int, set[int]] = {}  # every edge's keyframes (solve windows, redundancy)
@@ -85,6 +88,7 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         self.timer = StageTimer(sync=sync)  # describe, query, verify, edges, check (ms, all keyframes); solves: stats.solve_ms
         self._lock = threading.Lock()  # keyframe poses: written by the solve, read by the front end
         self._worker: SolveWorker | None = None
+        self._deferred = DeferredWork() if self.settings.mode == "deferred" else None
         if cfg.mode == "thread":
             self._worker = SolveWorker(self._lock, lambda window: self._solve(window, len(self.map) - 1))
 
@@ -95,7 +99,17 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
 
         ``tracked`` is False for a keyframe started at a guessed pose after tracking was lost: it gets no
         consecutive edge (matches made at a guessed pose measure nothing and would fight a later loop edge),
-        so it starts a part of the graph of its own until a loop edge joins it to the rest."""
+        so it starts a part of the graph of its own until a loop edge joins it to the rest.
+
+        Deferred mode: the work runs on the background thread; the previous keyframe's is joined first."""
+        if self._deferred is None:
+            self._connect(k, reloc, tracked)
+            return
+        self._deferred.join()
+        self._deferred.submit(lambda: self._connect(k, reloc, tracked))
+
+    def _connect(self, k: int, reloc: Relocalisation | None, tracked: bool) -> None:
+        """`add_keyframe`'s work."""
         t0 = time.perf_counter()
         new: list[Edge] = []
         if reloc is not None:
@@ -139,13 +153,16 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         resolved to in this run (config.yaml keeps what was asked for)."""
         s = self.stats.as_dict()
         s.update(edges=len(self.graph), consecutive_edges=self.graph.count(CONSECUTIVE),
-                 reloc_edges=self.graph.count(RELOC), mode=self.cfg.mode,
+                 reloc_edges=self.graph.count(RELOC), mode=self.settings.mode,
                  correspondences=sum(len(d) for d in self.graph.directed()), resolved=self.resolved)
         with self._lock:
             ms = np.array(list(self.keyframe_ms.values()), dtype=np.float64)
         if ms.size:
             s.update(keyframe_ms_median=float(np.median(ms)), keyframe_ms_p95=float(np.percentile(ms, 95)),
                      keyframe_ms_max=float(ms.max()))
+        if self._deferred is not None:
+            d = self._deferred
+            s.update(joins=d.joins, joins_waited=d.waited, join_wait_ms=round(1e3 * d.wait_s, 3))
         stages = {**self.timer.totals_ms, "solve": self.stats.solve_ms} if self.stats.solves else self.timer.totals_ms
         s["stage_ms"] = {k: round(v, 3) for k, v in stages.items()}  # totals over the run
         return s

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from ..config import BackendConfig
+from ..errors import ConfigError
 from .solver import solves_on_device
 
 
@@ -21,6 +22,8 @@ class ResolvedSettings:
     """What the backend runs with.
 
     Attributes:
+        mode: ``single``, ``deferred`` or ``thread`` (``backend.mode``; auto = deferred when the front end's keyframe
+            work may run beside its tracking, else single).
         solve: ``every_keyframe`` or ``on_loop`` (``backend.solve``; auto = the front end's ``solve_policy``).
         scale: ``fixed`` (SE(3), every scale held) or ``free`` (Sim(3)) (``backend.scale``; auto = fixed for
             metric depth).
@@ -32,6 +35,7 @@ class ResolvedSettings:
             auto = device on CUDA).
     """
 
+    mode: str
     solve: str
     scale: str
     pixel_stride: int
@@ -52,19 +56,27 @@ class ResolvedSettings:
 
 
 def resolve_settings(cfg: BackendConfig, *, solve_policy: str, metric_depth: bool, pixel_stride: int,
-                     correspondences: int | None, device: torch.device) -> ResolvedSettings:
+                     correspondences: int | None, concurrent: bool, device: torch.device) -> ResolvedSettings:
     """The ``backend`` section's ``auto`` and unset values resolved; no side effects.
 
     Args:
         cfg: the ``backend`` section.
-        solve_policy, metric_depth, pixel_stride, correspondences: what the front end declares
-            (`tracking.protocols.PairSource`).
+        solve_policy, metric_depth, pixel_stride, correspondences, concurrent: what the front end declares
+            (`tracking.protocols.PairSource`; ``concurrent`` is its ``concurrent_backend``).
         device: where the solves run.
+
+    Raises:
+        ConfigError: ``mode: deferred`` with a front end whose keyframe work cannot run beside its tracking.
     """
+    if cfg.mode == "deferred" and not concurrent:
+        raise ConfigError("backend.mode deferred needs a front end whose keyframe work runs without the network and "
+                          "whose tracking reads no keyframe's world pose (the sensor front end with icp.target "
+                          "keyframe); use single or thread")
+    mode = ("deferred" if concurrent else "single") if cfg.mode == "auto" else cfg.mode
     solve = solve_policy if cfg.solve == "auto" else cfg.solve
     fixed = metric_depth if cfg.scale == "auto" else cfg.scale == "fixed"
     stride = cfg.pixel_stride if cfg.pixel_stride is not None else pixel_stride
     budget = cfg.max_correspondences if cfg.max_correspondences is not None else correspondences
-    return ResolvedSettings(solve=solve, scale="fixed" if fixed else "free", pixel_stride=stride,
+    return ResolvedSettings(mode=mode, solve=solve, scale="fixed" if fixed else "free", pixel_stride=stride,
                             max_correspondences=budget or None,  # 0: every correspondence
                             solve_on="device" if solves_on_device(cfg, device) else "host")

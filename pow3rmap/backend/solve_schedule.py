@@ -5,7 +5,8 @@ or when a loop or relocalisation edge arrived. With ``backend.scope: local`` the
 the new edges touch and their neighbours within ``local_hops`` edges (`SolveScheduling._solve_window`); a new
 constraint the current poses do not explain (more than ``global_px`` off) makes it global.
 
-``backend.mode: single`` solves at once, on the caller's thread; ``thread`` hands the window to `SolveWorker`,
+``backend.mode: single`` solves at once, on the caller's thread; ``deferred`` runs the whole keyframe's work,
+solve included, on a background thread and writes its poses at the pipeline's next join (`deferred`); ``thread`` hands the window to `SolveWorker`,
 one background thread, and windows asked for while a solve runs are merged into the next one. A solve works
 on a snapshot of poses and anchored depths (`planes.AnchoredPlanes`) and writes back under the backend's lock,
 carrying keyframes added meanwhile along with the keyframe they were tracked from.
@@ -37,8 +38,16 @@ class SolveScheduling(BackendState):
     ``_frozen``, and `keyframe_edges.EdgeBuilding`'s ``_within``, ``_keyframe`` and ``_pose_error_px``.
     """
 
+    def join(self) -> None:
+        """Deferred mode: wait for the keyframe work on the background thread and write its poses (`deferred`);
+        nothing otherwise."""
+        if self._deferred is not None:
+            self._deferred.join()
+
     def wait(self) -> None:
-        """Block until no solve is pending or running (thread mode); re-raise a worker failure."""
+        """Block until no solve is pending or running (thread mode), or the deferred work is joined; re-raise a
+        worker failure."""
+        self.join()
         if self._worker is not None:
             self._worker.wait()
             if self._worker.error is not None:
@@ -50,6 +59,8 @@ class SolveScheduling(BackendState):
         if self._worker is not None:
             self._worker.stop()
             self._worker = None
+        if self._deferred is not None:
+            self._deferred.close()
 
     def _solve_window(self, k: int, new: list[Edge], constraints: list[Edge]) -> set[int] | None:
         """The keyframes the solve for keyframe k frees: None (all) for a global solve."""
@@ -135,7 +146,14 @@ class SolveScheduling(BackendState):
 
     def _write_back(self, new: np.ndarray, local: dict[int, int], free: set[int], N: int) -> None:
         """The solved poses ``new`` (rows ``local``) of the ``free`` keyframes into the map; keyframes added while
-        solving (index ≥ N) move with the last solved keyframe, the one they were tracked from."""
+        solving (index ≥ N) move with the last solved keyframe, the one they were tracked from. In deferred mode
+        the write waits for the join (`deferred.DeferredWork.hold`)."""
+        if self._deferred is not None:
+            self._deferred.hold(lambda: self._apply_poses(new, local, free, N))
+        else:
+            self._apply_poses(new, local, free, N)
+
+    def _apply_poses(self, new: np.ndarray, local: dict[int, int], free: set[int], N: int) -> None:
         with self._lock:
             keyframes = self.map.keyframes
             last = N - 1

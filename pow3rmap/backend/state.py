@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from .graph import FactorGraph
     from .planes import AnchoredPlanes
     from .settings import ResolvedSettings
+    from .deferred import DeferredWork
     from .solve_worker import SolveWorker
 
 
@@ -104,6 +105,7 @@ class BackendState:
     _rays: torch.Tensor | None
     _lock: threading.Lock
     _worker: SolveWorker | None
+    _deferred: DeferredWork | None
 
     if TYPE_CHECKING:  # defined by the parts; declared here for the parts that call them
         def pose(self, k: int) -> np.ndarray: ...  # backend

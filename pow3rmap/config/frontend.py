@@ -18,6 +18,16 @@ class IcpConfig(Section, key="icp"):
         "Gauss-Newton iterations per pyramid level, coarse to fine; its length is the number of levels.",
         default=(10, 6, 4),
     )
+    source_stride: int = doc(
+        "Frame tracking aligns every this-many-th source pixel on every level but the coarsest, against every "
+        "target pixel: 2 reads a quarter of the points for 1 % of ATE (docs/performance.md §Two cores); loop and "
+        "relocalisation checks align every pixel. 1 = every pixel everywhere.",
+        choices=(1, 2), default=2,
+    )
+    converged: float = doc(
+        "A pyramid level stops before its iterations are done when one step moves the pose by less than this "
+        "(metres of translation and radians of rotation); 0 = every iteration.", ge=0, default=3e-4,
+    )
     huber: float = doc("Huber threshold on the point-to-plane distance (metres).", gt=0, default=0.05)
     gate: float = doc("Associations whose depth differs by more than this are rejected (metres).", gt=0, default=0.07)
     depth_max: float = doc("Sensor depth beyond this is ignored by ICP (metres).", gt=0, default=6.0)
@@ -144,8 +154,10 @@ class HybridConfig(Section, key="hybrid"):
 
 # The paper's ICP settings for hybrid frames (Sec. III-G): fewer iterations and a tighter Huber threshold than
 # the sensor front end's, whose frames have no network pass to fall back on.
-HYBRID_ICP = IcpConfig(iterations=(6, 4, 3), huber=0.02, gate=0.10, depth_max=6.0, normal_filter=5, normal_sigma=0.05,
-                       max_cost_rise=0.05, cost_floor=1e-4, min_inlier_fraction=0.30)
+# Every pixel and every iteration, as the paper's (and the torch kernel, which has no convergence test, reads only
+# iterations).
+HYBRID_ICP = IcpConfig(iterations=(6, 4, 3), source_stride=1, converged=0.0, huber=0.02, gate=0.10, depth_max=6.0,
+                       normal_filter=5, normal_sigma=0.05, max_cost_rise=0.05, cost_floor=1e-4, min_inlier_fraction=0.30)
 
 
 @dataclass(frozen=True)

@@ -49,10 +49,14 @@ class BackendConfig(Section, key="backend"):
     """The global Sim(3) optimisation over keyframes (paper Sec. III-E, Eq. 5-7)."""
 
     enabled: bool = doc("Run the backend after every new keyframe (false = front end only).", default=True)
-    mode: Literal["single", "thread"] = doc(
-        "single = the front end waits for each solve (deterministic, the paper's evaluation mode); "
-        "thread = solves run on a background thread behind the same interface.",
-        default="single",
+    mode: Literal["auto", "single", "deferred", "thread"] = doc(
+        "single = the front end waits for each keyframe's backend work (deterministic, the paper's evaluation "
+        "mode); deferred = that work runs on a background thread while the front end tracks, and is joined at "
+        "points the code defines (the next keyframe, a lost frame, the end), so the outputs are single's, byte "
+        "for byte (docs/backend.md §Two cores); thread = solves run on a background thread and land when they "
+        "finish (not deterministic); auto = deferred for the sensor front end tracking against its keyframe, "
+        "single for the two-view front ends (their edges need the network, which tracking uses).",
+        default="auto",
     )
     solve: Literal["auto", "every_keyframe", "on_loop"] = doc(
         "When to solve: every_keyframe (the paper), on_loop (only when a loop or relocalisation edge arrives); "

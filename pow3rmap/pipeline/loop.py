@@ -179,7 +179,7 @@ class Pipeline(LostFrames):
         return FrameOutcome(position, result.status, result, frame, new[-1] if new else None)
 
     def finish(self) -> None:
-        """Let a background solve finish (poses are final afterwards). Safe to call more than once."""
+        """Let background backend work finish (poses are final afterwards). Safe to call more than once."""
         if self.backend is not None:
             self.backend.close()
 
@@ -250,9 +250,11 @@ class Pipeline(LostFrames):
         if not track.ok:
             return self._lost(frame, track.reason, track.score, prediction)
         self._consecutive_lost = 0
-        T_WC = self._keyframe_pose(reference) @ track.T_kf
         with self.timer("decide"):
             new_keyframe = self.frontend.is_new_keyframe(track)
+        if new_keyframe:
+            self._join_backend()  # the new keyframe's world pose composes the solved one of its reference
+        T_WC = self._keyframe_pose(reference) @ track.T_kf
         self._lost_recent.clear()
         if new_keyframe:
             k = self._add_keyframe(frame, T_WC, prediction)
@@ -310,6 +312,13 @@ class Pipeline(LostFrames):
         """Keyframe and map-only pixels above map.conf_threshold so far (before voxel down-sampling); one host
         read when pointmaps were added since the last call, none otherwise."""
         return self._points.total
+
+    def _join_backend(self) -> None:
+        """Deferred mode: wait for the last keyframe's backend work and write its poses (`backend.deferred`); the
+        pipeline joins only here, at the points it defines, so the outputs do not depend on the scheduler."""
+        if self.backend is not None:
+            with self.timer("join"):
+                self.backend.join()
 
     def _keyframe_pose(self, k: int) -> np.ndarray:
         if self.backend is not None:

@@ -41,12 +41,14 @@ class LostFrames:
     if TYPE_CHECKING:  # defined by `Pipeline`; declared here, as `backend.state.BackendState` declares its parts'
         def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> int: ...
         def _keyframe_pose(self, k: int) -> np.ndarray: ...
+        def _join_backend(self) -> None: ...
 
     def _lost(self, frame: Frame, reason: str, score: float, prediction=None, reinit: bool = True,
               strict: bool | None = None) -> tuple[StepResult, AddedKeyframe | None]:
         """A lost frame: relocalised (a new keyframe built from its ``prediction``: the sensor front end's
         pyramid and SIFT are reused), re-anchored after too many in a row (a keyframe at a guessed pose, which
         the backend gets without a consecutive edge), or kept at the last tracked pose."""
+        self._join_backend()  # relocalisation reads the backend's database and poses
         self.lost_frames += 1
         self._consecutive_lost += 1
         self.frontend.on_lost()

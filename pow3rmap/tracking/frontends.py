@@ -64,6 +64,12 @@ class IcpFrontEnd:
         self._pyramids: dict[int, tuple[Frame, object]] = {}  # a few keyframes' pyramids (loop candidates recur)
         self._geometries: dict[int, tuple[Frame, GeometryFeatures]] = {}  # the same for geometric features
 
+    @property
+    def concurrent_backend(self) -> bool:
+        """No network anywhere; tracking against the keyframe alone reads no world pose (a local model renders
+        the recent keyframes at their world poses, which a solve moves)."""
+        return self.icp_cfg.target == "keyframe"
+
     def fresh_pointmap(self, frame: Frame) -> Pointmap:
         return self.predictor.keyframe_pointmap(frame)
 
@@ -124,7 +130,8 @@ class IcpFrontEnd:
             guess = None if pose is None else pose.T_ab
         if guess is None:
             return None
-        r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess)
+        # Every source pixel (icp.source_stride is for tracking): a loop edge moves the whole graph.
+        r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess, stride=1)
         return r.T_target_source if r.ok else None
 
     def low_texture(self, features) -> bool:
@@ -195,6 +202,7 @@ class PointmapFrontEnd:
     solve_policy: Literal["every_keyframe", "on_loop"] = "every_keyframe"  # the paper
     pixel_stride = 1  # every pixel (the paper)
     correspondences = 8192  # per edge direction: per-pixel network noise wants more averaging than sensor depth
+    concurrent_backend = False  # edges are network passes, and the network is tracking's
 
     def __init__(self, sites: SitesConfig, keyframe_rule: KeyframeConfig, tracking: TrackingConfig,
                  matching: MatchingConfig, predictor: PairPredictor):

@@ -41,11 +41,16 @@ class IcpResult:
 
 
 class DepthPyramid:
-    """Vertex and normal maps of one depth image at ``levels`` resolutions (finest first).
+    """Vertex and normal maps of one depth image at ``levels`` resolutions (finest first), built on first use.
 
     Each coarser level keeps every second pixel of the finer one (no smoothing), so depth is never
     averaged across object boundaries or into holes; with integer pixel centres that subsampling maps
     pixel u' to 2u', hence fx' = fx/2 and cx' = cx/2 exactly.
+
+    A frame that is only tracked needs neither its normals (point-to-plane ICP reads the target's) nor, with
+    ``icp.source_stride`` 2, its finest vertex map; a keyframe needs both. Building each map when it is first
+    read therefore costs a tracked frame a quarter of what building them all did (17 ms → 4 ms per 512×384
+    frame, one core of a 2-core EPYC), and the maps are the same ones.
     """
 
     def __init__(self, depth: np.ndarray, K: np.ndarray, levels: int, depth_max: float, o3d_device,
@@ -56,39 +61,57 @@ class DepthPyramid:
 
         if depth.ndim != 2 or K.shape != (3, 3):
             raise ValueError(f"expected depth (H, W) and K (3, 3), got {depth.shape} and {K.shape}")
-        self.vertices, self.normals, self.intrinsics, self.valid_counts = [], [], [], []
+        self._depth_max, self._normal_filter, self._normal_sigma = depth_max, normal_filter, normal_sigma
+        self._device = o3d_device
+        self._depths: list[np.ndarray] = []
+        self.intrinsics, self.valid_counts = [], []
         d, k = depth, K.astype(np.float64).copy()
         for _ in range(levels):
-            k_t = o3d.core.Tensor(k, device=o3d_device)
-            img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(d, dtype=np.float32), device=o3d_device))
-            # clip_transform marks 0 and > depth_max as NaN, which the kernels skip as invalid.
-            img = img.clip_transform(1.0, 0.0, depth_max, math.nan)
-            vertex = img.create_vertex_map(k_t, math.nan)
-            self.vertices.append(vertex)
-            self.normals.append(self._normals(d, k_t, vertex, depth_max, normal_filter, normal_sigma, o3d_device))
-            self.intrinsics.append(k_t)
+            self._depths.append(np.ascontiguousarray(d, dtype=np.float32))
+            self.intrinsics.append(o3d.core.Tensor(k, device=o3d_device))
             self.valid_counts.append(int(np.count_nonzero((d > 0) & (d <= depth_max))))
             d = d[::2, ::2]
             k = k.copy()
             k[:2] /= 2.0
-
-    @staticmethod
-    def _normals(depth, k_t, vertex, depth_max, normal_filter, normal_sigma, o3d_device):
-        """Normal map of one level. Central differences of raw Kinect depth are too noisy to steer
-        point-to-plane ICP (measured on TUM fr1/rpy: 26 cm ATE raw vs 1.2 cm smoothed), so the normals
-        come from an edge-preserving (bilateral) smoothed copy; the vertices stay raw."""
-        import open3d as o3d
-
-        if normal_filter <= 0:
-            return vertex.create_normal_map(math.nan)
-        img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32), device=o3d_device))
-        smooth = img.filter_bilateral(normal_filter, normal_sigma, float(normal_filter) / 2.0 + 0.5)
-        smooth = smooth.clip_transform(1.0, 0.0, depth_max, math.nan)
-        return smooth.create_vertex_map(k_t, math.nan).create_normal_map(math.nan)
+        self._vertices: list = [None] * levels
+        self._normals: list = [None] * levels
 
     @property
     def levels(self) -> int:
-        return len(self.vertices)
+        return len(self._depths)
+
+    def shape(self, level: int) -> tuple[int, int]:
+        """(rows, columns) of ``level``."""
+        return self._depths[level].shape
+
+    def vertex(self, level: int):
+        """The Open3D (H_l, W_l, 3) vertex image of ``level`` (NaN where the depth is 0 or beyond depth_max)."""
+        if self._vertices[level] is None:
+            img = self._image(self._depths[level])
+            # clip_transform marks 0 and > depth_max as NaN, which the kernels skip as invalid.
+            img = img.clip_transform(1.0, 0.0, self._depth_max, math.nan)
+            self._vertices[level] = img.create_vertex_map(self.intrinsics[level], math.nan)
+        return self._vertices[level]
+
+    def normal(self, level: int):
+        """The Open3D (H_l, W_l, 3) normal image of ``level``. Central differences of raw Kinect depth are too
+        noisy to steer point-to-plane ICP (measured on TUM fr1/rpy: 26 cm ATE raw vs 1.2 cm smoothed), so the
+        normals come from an edge-preserving (bilateral) smoothed copy; the vertices stay raw."""
+        if self._normals[level] is None:
+            if self._normal_filter <= 0:
+                self._normals[level] = self.vertex(level).create_normal_map(math.nan)
+            else:
+                f = self._normal_filter
+                smooth = self._image(self._depths[level]).filter_bilateral(f, self._normal_sigma, float(f) / 2.0 + 0.5)
+                smooth = smooth.clip_transform(1.0, 0.0, self._depth_max, math.nan)
+                self._normals[level] = smooth.create_vertex_map(self.intrinsics[level], math.nan).create_normal_map(
+                    math.nan)
+        return self._normals[level]
+
+    def _image(self, depth: np.ndarray):
+        import open3d as o3d
+
+        return o3d.t.geometry.Image(o3d.core.Tensor(depth, device=self._device))
 
 
 class ProjectiveIcp:
@@ -103,19 +126,21 @@ class ProjectiveIcp:
         return DepthPyramid(depth, K, len(c.iterations), c.depth_max, self.device, c.normal_filter, c.normal_sigma)
 
     def align(self, source: DepthPyramid, target: DepthPyramid, init_T_target_source: np.ndarray,
-              coarse_factor: int = 1) -> IcpResult:
+              coarse_factor: int = 1, stride: int | None = None) -> IcpResult:
         """Estimate T_target_source, starting from ``init_T_target_source`` (4, 4); ``coarse_factor`` multiplies
-        the coarsest level's iterations (a start that no motion model predicted is further from the pose)."""
+        the coarsest level's iterations (a start that no motion model predicted is further from the pose);
+        ``stride``: the source pixel stride (`_source_level`; None = ``icp.source_stride``, 1 = every pixel)."""
         import open3d as o3d
 
         T = o3d.core.Tensor(np.asarray(init_T_target_source, dtype=np.float64), device=self.device)
         finest_costs: list[float] = []
         fitness = 0.0
         iterations = (self.cfg.iterations[0] * coarse_factor, *self.cfg.iterations[1:])
+        stride = self.cfg.source_stride if stride is None else stride
         # iterations are configured coarse→fine: level L-1 first.
         for level, n_iter in zip(reversed(range(source.levels)), iterations):
             for _ in range(n_iter):
-                r = self._step(source, target, level, T)
+                r = self._step(source, target, level, T, stride)
                 if r is None:
                     return IcpResult(T.cpu().numpy(), 0.0, math.nan, ok=False,
                                      reason=f"singular normal equations at pyramid level {level}")
@@ -123,8 +148,12 @@ class ProjectiveIcp:
                 if level == 0:
                     finest_costs.append(float(r.inlier_rmse))
                     fitness = float(r.fitness)
+                # Converged: the level's remaining steps would not move the pose (the finest level takes two at
+                # least, so that its cost-rise test has two costs).
+                if (level > 0 or len(finest_costs) > 1) and self._converged(r.transformation):
+                    break
         T_np = T.cpu().numpy()
-        inlier_fraction = self._inlier_fraction(source, fitness)
+        inlier_fraction = self._inlier_fraction(source, self._source_level(source, 0, stride), fitness)
         rmse = finest_costs[-1] if finest_costs else math.nan
         reason = ""
         if not np.all(np.isfinite(T_np)):
@@ -137,23 +166,42 @@ class ProjectiveIcp:
         return IcpResult(T_np, inlier_fraction, rmse, ok=not reason, reason=reason)
 
     def overlap(self, source: DepthPyramid, target: DepthPyramid, T_target_source: np.ndarray) -> float:
-        """The inlier fraction of ``source`` against ``target`` at a given pose (one finest-level association,
-        the pose is not moved): the keyframe criterion of a frame aligned with something else."""
+        """The inlier fraction of ``source`` against ``target`` at a given pose (one finest-level association at
+        ``icp.source_stride``, the pose is not moved): the keyframe criterion of a frame aligned with something
+        else."""
         import open3d as o3d
 
         T = o3d.core.Tensor(np.asarray(T_target_source, dtype=np.float64), device=self.device)
-        r = self._step(source, target, 0, T)
-        return 0.0 if r is None else self._inlier_fraction(source, float(r.fitness))
+        stride = self.cfg.source_stride
+        r = self._step(source, target, 0, T, stride)
+        return 0.0 if r is None else self._inlier_fraction(source, self._source_level(source, 0, stride),
+                                                           float(r.fitness))
 
-    def _step(self, source: DepthPyramid, target: DepthPyramid, level: int, T):
-        """One Gauss-Newton step of Open3D's kernel at ``level`` from pose T (an o3d Tensor), or None when its
-        normal equations are singular."""
+    def _converged(self, increment) -> bool:
+        """Does one step's increment (an Open3D (4, 4) tensor; the kernel returns it on the host) move the pose by
+        less than ``icp.converged`` (metres of translation, radians of rotation)?"""
+        if self.cfg.converged <= 0:
+            return False
+        D = increment.cpu().numpy()
+        rotation = np.linalg.norm(D[:3, :3] - np.eye(3)) / math.sqrt(2.0)  # the angle, for small angles
+        return max(rotation, float(np.linalg.norm(D[:3, 3]))) < self.cfg.converged
+
+    @staticmethod
+    def _source_level(source: DepthPyramid, level: int, stride: int) -> int:
+        """The source level associated with the target's ``level``: one coarser (every 2nd source pixel, projected
+        into the full-resolution target) on every level but the coarsest when ``stride`` is 2."""
+        return min(level + stride.bit_length() - 1, source.levels - 1)
+
+    def _step(self, source: DepthPyramid, target: DepthPyramid, level: int, T, stride: int):
+        """One Gauss-Newton step of Open3D's kernel at the target's ``level`` from pose T (an o3d Tensor), or None
+        when its normal equations are singular. The source points are projected with the target level's
+        intrinsics, so a source sampled more sparsely (`_source_level`) still lands on the target's pixels."""
         import open3d as o3d
 
         try:
             return o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane(
-                source.vertices[level].as_tensor(), target.vertices[level].as_tensor(),
-                target.normals[level].as_tensor(), source.intrinsics[level], T, self.cfg.gate, self.cfg.huber)
+                source.vertex(self._source_level(source, level, stride)).as_tensor(), target.vertex(level).as_tensor(),
+                target.normal(level).as_tensor(), target.intrinsics[level], T, self.cfg.gate, self.cfg.huber)
         except RuntimeError as exc:
             # Open3D reports a degenerate system (a single plane, too few associations) only as a
             # RuntimeError whose text says so; that is a tracking failure, anything else a bug.
@@ -162,7 +210,8 @@ class ProjectiveIcp:
             return None
 
     @staticmethod
-    def _inlier_fraction(source: DepthPyramid, fitness: float) -> float:
-        """Open3D's fitness (inliers / all finest-level pixels) as a fraction of the valid source pixels."""
-        inliers = fitness * source.vertices[0].rows * source.vertices[0].columns
-        return inliers / max(source.valid_counts[0], 1)
+    def _inlier_fraction(source: DepthPyramid, level: int, fitness: float) -> float:
+        """Open3D's fitness (inliers / all pixels of the source level it read) as a fraction of that level's
+        valid pixels."""
+        rows, columns = source.shape(level)
+        return fitness * rows * columns / max(source.valid_counts[level], 1)

@@ -16,6 +16,9 @@ What differs between front ends is declared as attributes, never read from a nam
 - ``pixel_stride``, ``correspondences``: ``backend.pixel_stride`` and ``backend.max_correspondences`` when
   they are null.
 - ``two_view``: the front end runs network passes (hybrid mode alternates them with ICP frames).
+- ``concurrent_backend``: the backend's keyframe work (edges, loop verification) needs no network pass and the
+  front end's tracking reads no keyframe's world pose, so that work may run beside tracking (``backend.mode:
+  auto`` resolves to ``deferred``).
 """
 
 from __future__ import annotations
@@ -39,6 +42,9 @@ class PairSource(Protocol):
     solve_policy: Literal["every_keyframe", "on_loop"]
     pixel_stride: int
     correspondences: int
+
+    @property
+    def concurrent_backend(self) -> bool: ...
 
     def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray,
                   pixels: torch.Tensor | None = None) -> PairPass:

@@ -83,7 +83,7 @@ class SensorFrame:
         """The conditioning of the frame's coarsest pyramid level (ICP's first and widest basin)."""
         if self.conditioning is None:
             p = self.pyramid
-            self.conditioning = pyramid_conditioning(p.vertices[-1], p.normals[-1], weak_ratio)
+            self.conditioning = pyramid_conditioning(p.vertex(p.levels - 1), p.normal(p.levels - 1), weak_ratio)
         return self.conditioning
 
 

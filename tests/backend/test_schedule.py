@@ -28,10 +28,15 @@ CPU = torch.device("cpu")
 
 
 def _run(frames, *sets):
-    pipeline = Pipeline(load_config(None, list(sets)), CPU)
-    for frame in frames:
-        pipeline.step(frame)
-    pipeline.finish()
+    # Open3D on one thread, as `pow3rmap run` (runtime.deterministic): its threaded ICP sums in a varying order,
+    # and two runs compared here must differ by their schedule alone.
+    from pow3rmap.device import deterministic_open3d
+
+    with deterministic_open3d(True):
+        pipeline = Pipeline(load_config(None, list(sets)), CPU)
+        for frame in frames:
+            pipeline.step(frame)
+        pipeline.finish()
     return pipeline
 
 

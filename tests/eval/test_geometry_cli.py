@@ -8,12 +8,19 @@ import pytest
 from pow3rmap.cli import main
 from pow3rmap.testing import BUNDLED_SAMPLE
 
+LOW_NOISE_TRACKING = ["--set", "icp.source_stride=1", "--set", "icp.converged=0"]
+
 
 @pytest.fixture(scope="module")
 def run_and_reference(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("geo")
     run = tmp / "run"
-    assert main(["-q", "run", str(BUNDLED_SAMPLE), "--out", str(run), "--max-frames", "5"]) == 0
+    # These tests measure the geometry tool. Its alignment from 5 GT poses on a 3.5 cm line leaves the rotation
+    # about that line to the tracking noise, which it amplifies about 100-fold at the map (0.06 mm of noise: a
+    # 1.06 cm Chamfer; the default icp.source_stride's 0.11 mm: 5.6 cm). So the run tracks with every pixel and
+    # iteration, which keeps that noise at its floor on clean synthetic depth.
+    assert main(["-q", "run", str(BUNDLED_SAMPLE), "--out", str(run), "--max-frames", "5",
+                 *LOW_NOISE_TRACKING]) == 0
     ref = tmp / "ref.ply"
     # GT exists for frames 0-4 only; every 2nd of them. Clean synthetic depth = exact geometry.
     assert main(["-q", "eval", "reference", str(BUNDLED_SAMPLE), "--out", str(ref), "--every", "2"]) == 0

@@ -4,7 +4,9 @@ A test that interrupts a run (Ctrl-C, SIGTERM) must do it after some frames are 
 on any machine, loaded or not: so it waits for an event, not a time. With this folder on PYTHONPATH and
 POW3RMAP_TEST_HOLD_EVENT naming a file, a ``pow3rmap ... run`` process creates that file once
 POW3RMAP_TEST_HOLD_AFTER frames (default 1) are processed, then waits for a signal, whose handler raises
-(KeyboardInterrupt or Terminated) as it would anywhere in the loop. See `pow3rmap.testing.held_run_env`.
+(KeyboardInterrupt or Terminated) as it would anywhere in the loop; with POW3RMAP_TEST_RELEASE_EVENT naming a
+file it waits for that file instead and then goes on (a test looks at a run in progress, e.g. its live page).
+See `pow3rmap.testing.held_run_env`.
 """
 
 import importlib.abc
@@ -12,19 +14,28 @@ import importlib.machinery
 import os
 import signal
 import sys
+import time
 
 _EVENT = os.environ.get("POW3RMAP_TEST_HOLD_EVENT")
 _AFTER = int(os.environ.get("POW3RMAP_TEST_HOLD_AFTER", "1"))
+_RELEASE = os.environ.get("POW3RMAP_TEST_RELEASE_EVENT")  # when set: wait for this file instead, then go on
 
 
 def _hold(pipeline_class) -> None:
     process = pipeline_class.process
 
+    held = [False]
+
     def held_process(self, read):
         outcome = process(self, read)
-        if len(self.results) >= _AFTER:
+        if len(self.results) >= _AFTER and not held[0]:
+            held[0] = True
             with open(_EVENT, "w"):
                 pass
+            if _RELEASE:  # the test looks at the running process, then lets it finish
+                while not os.path.exists(_RELEASE):
+                    time.sleep(0.05)
+                return outcome
             while True:  # until a signal's handler raises
                 signal.pause()
         return outcome

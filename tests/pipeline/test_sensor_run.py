@@ -227,8 +227,10 @@ def test_the_progress_bar_counts_map_points():
 
 def _without_timings(summary: dict) -> dict:
     """summary.json less what measures time (it differs run to run by nature)."""
+    # joins_waited and join_wait_ms: whether the deferred keyframe work was done when the tracker reached a join
+    # depends on the scheduler (what the work computed does not: the files are compared in full).
     timed = ("wall_s", "fps", "stage_ms", "keyframe_ms_median", "keyframe_ms_p95", "keyframe_ms_max", "solve_ms",
-             "output_s")
+             "output_s", "joins_waited", "join_wait_ms")
     out = {k: v for k, v in summary.items() if k not in timed}
     if "backend" in out:
         out["backend"] = _without_timings(out["backend"])

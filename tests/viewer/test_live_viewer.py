@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pow3rmap.testing import REPO
+from pow3rmap.testing import REPO, held_run_env
 
 pytest.importorskip("viser", reason="the viewer-web extra (viser) is not installed")
 
@@ -37,6 +37,7 @@ needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="no chromium to loa
 
 SIZE = (800, 600)  # the browser window, pixels
 MIN_CHANGED = 0.02  # share of the page's pixels the map must change
+HELD_AT = 60  # of the bounced sample's 118 frames: the run waits there until the page has drawn the map
 # Where the best screenshot is kept (docs/viewer.png is one of them); a temporary folder when unset.
 SHOTS = os.environ.get("POW3RMAP_SCREENSHOTS")
 
@@ -151,11 +152,11 @@ def bounced_sample(folder: Path) -> Path:
     return folder
 
 
-def start_run(out: Path, *flags: str) -> tuple[subprocess.Popen, list[str]]:
+def start_run(out: Path, *flags: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, list[str]]:
     """``pow3rmap run`` in the background (``flags`` may name the sequence); its stderr lines are collected as
     they come."""
     proc = subprocess.Popen([sys.executable, "-m", "pow3rmap", "-q", "run", "--out", str(out), "--no-mesh", *flags],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True).start()
     return proc, lines
@@ -226,20 +227,26 @@ def test_the_page_shows_the_map_while_the_run_goes_on(kind, tmp_path, browser):
         reference = settle(browser, 5.0)
     source, resumed_keyframes = prepared_source(kind, tmp_path)
     out = tmp_path / "out"
-    proc, lines = start_run(out, *source, "--viewer", "0")
+    # The run holds after HELD_AT frames, inside its frame loop, until the page has drawn the map (or a deadline
+    # that only a hang reaches): on a fast machine the 118 frames were done before the page drew one of them.
+    held, release = tmp_path / "held", tmp_path / "release"
+    proc, lines = start_run(out, *source, "--viewer", "0", env=held_run_env(held, after=HELD_AT, release=release))
     try:
         url = wait_for_url(proc, lines)
         port = int(url.rsplit(":", 1)[1])
         assert url.startswith("http://127.0.0.1:") and listening_address(port) in ("127.0.0.1", "?")
         browser.open(url)
-        shots = []  # (share of pixels changed, status line, screenshot) while the server is up
-        while proc.poll() is None:
+        shots = []  # (share of pixels changed, status line, screenshot) while the run is tracking
+        deadline = time.monotonic() + 300
+        while not (held.exists() and shots and shots[-1][0] >= MIN_CHANGED and "pow3rmap: frame " in shots[-1][1]):
+            assert proc.poll() is None, "".join(lines)
+            assert time.monotonic() < deadline, f"the page never drew the map: {[s for _, s, _ in shots][-5:]}"
             browser.dismiss_notices()
             # Status after the screenshot: a status of a frame (not 'finished') means the shot is of tracking too.
             shot, status = browser.screenshot(), browser.status()
-            if proc.poll() is None:  # else the server may have closed during the screenshot
-                shots.append((changed_share(shot, reference), status, shot))
+            shots.append((changed_share(shot, reference), status, shot))
             time.sleep(0.3)
+        release.touch()
         assert proc.wait(timeout=300) == 0, "".join(lines)
     finally:
         if proc.poll() is None:
