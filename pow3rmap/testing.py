@@ -133,6 +133,22 @@ def synthetic_frames(n: int = 2, h: int = 64, w: int = 96, seed: int = 0, focal:
     return frames
 
 
+def deterministic_run(frames, *overrides: str, device: torch.device | None = None):
+    """A `pow3rmap.pipeline.Pipeline` (default config with ``overrides``, ``section.key=value``) fed ``frames`` and
+    finished, with Open3D on one thread as `pow3rmap run` has it (``runtime.deterministic``): its threaded sums
+    would make two runs that a test compares differ by themselves."""
+    from .config import load_config
+    from .device import deterministic_open3d
+    from .pipeline import Pipeline
+
+    with deterministic_open3d(True):
+        pipeline = Pipeline(load_config(None, list(overrides)), device or torch.device("cpu"))
+        for frame in frames:
+            pipeline.step(frame)
+        pipeline.finish()
+    return pipeline
+
+
 def held_run_env(event: Path, after: int = 1, release: Path | None = None) -> dict[str, str]:
     """Environment for a subprocess whose ``pow3rmap run`` processes ``after`` frames, creates ``event`` and then
     waits for a signal (tests/hooks/sitecustomize.py): a test interrupts it inside its frame loop by waiting for

@@ -10,17 +10,14 @@ import threading
 
 import numpy as np
 import pytest
-import torch
 
 from pow3rmap.backend.deferred import SWITCH_INTERVAL_S, DeferredWork
-from pow3rmap.config import load_config
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import FrameStatus, Pipeline
-from pow3rmap.testing import SHARED_DATA
+from pow3rmap.testing import SHARED_DATA, deterministic_run
 
 KITCHEN = SHARED_DATA / "7scenes_redkitchen_first500"
 needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason="../shared/data/7scenes_redkitchen_first500 is not present")
-CPU = torch.device("cpu")
 
 
 def test_held_writes_wait_for_the_join_and_run_on_the_callers_thread():
@@ -71,14 +68,7 @@ def test_the_switch_interval_is_short_only_while_the_thread_exists():
 
 
 def _run(frames, mode: str) -> Pipeline:
-    from pow3rmap.device import deterministic_open3d
-
-    with deterministic_open3d(True):  # as `pow3rmap run`: Open3D's threaded sums would differ by themselves
-        pipeline = Pipeline(load_config(None, [f"backend.mode={mode}"]), CPU)
-        for frame in frames:
-            pipeline.step(frame)
-        pipeline.finish()
-    return pipeline
+    return deterministic_run(frames, f"backend.mode={mode}")
 
 
 @needs_kitchen

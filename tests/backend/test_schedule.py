@@ -17,10 +17,9 @@ import torch
 
 from pow3rmap.backend.solver import solve_graph
 from pow3rmap.backend.synthetic import make_graph, perturb
-from pow3rmap.config import BackendConfig, load_config
+from pow3rmap.config import BackendConfig
 from pow3rmap.io.datasets import open_sequence
-from pow3rmap.pipeline import Pipeline
-from pow3rmap.testing import SHARED_DATA
+from pow3rmap.testing import SHARED_DATA, deterministic_run
 
 KITCHEN = SHARED_DATA / "7scenes_redkitchen_first500"
 needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason="../shared/data/7scenes_redkitchen_first500 is not present")
@@ -28,16 +27,7 @@ CPU = torch.device("cpu")
 
 
 def _run(frames, *sets):
-    # Open3D on one thread, as `pow3rmap run` (runtime.deterministic): its threaded ICP sums in a varying order,
-    # and two runs compared here must differ by their schedule alone.
-    from pow3rmap.device import deterministic_open3d
-
-    with deterministic_open3d(True):
-        pipeline = Pipeline(load_config(None, list(sets)), CPU)
-        for frame in frames:
-            pipeline.step(frame)
-        pipeline.finish()
-    return pipeline
+    return deterministic_run(frames, *sets)  # two schedules compared: Open3D's threaded sums would differ too
 
 
 @needs_kitchen
