@@ -20,7 +20,7 @@ def test_the_benchmark_prints_its_table_and_counts_what_it_ran(tmp_path, capsys)
         assert p["mode"] == "deferred"  # the sensor front end's default: what a user runs
         assert p["fps"] > 0 and r["open3d_fps"] > 0
         # All three products were written, after the loop; their share is of the loop plus them.
-        assert set(p["output_parts_s"]) >= {"store", "cloud", "mesh", "all"}
+        assert set(p["output_parts_s"]) == {"store", "cloud", "mesh"}
         assert 0 < p["output_share"] < 1
         assert p["stage_ms"]["track"] > 0
         # --realtime on the folder: every frame offered was either processed (12 at most) or dropped.
