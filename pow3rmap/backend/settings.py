@@ -22,8 +22,8 @@ class ResolvedSettings:
     """What the backend runs with.
 
     Attributes:
-        mode: ``single``, ``deferred`` or ``thread`` (``backend.mode``; auto = deferred when the front end's keyframe
-            work may run beside its tracking, else single).
+        mode: ``single``, ``deferred`` or ``thread`` (``backend.mode``; auto = deferred on a CPU when the front end's
+            keyframe work may run beside its tracking, else single).
         solve: ``every_keyframe`` or ``on_loop`` (``backend.solve``; auto = the front end's ``solve_policy``).
         scale: ``fixed`` (SE(3), every scale held) or ``free`` (Sim(3)) (``backend.scale``; auto = fixed for
             metric depth).
@@ -72,7 +72,9 @@ def resolve_settings(cfg: BackendConfig, *, solve_policy: str, metric_depth: boo
         raise ConfigError("backend.mode deferred needs a front end whose keyframe work runs without the network and "
                           "whose tracking reads no keyframe's world pose (the sensor front end with icp.target "
                           "keyframe); use single or thread")
-    mode = ("deferred" if concurrent else "single") if cfg.mode == "auto" else cfg.mode
+    # auto: the two cores of a CPU are what deferred work is for (measured there); CUDA runs keep single until a GPU
+    # measurement says otherwise.
+    mode = ("deferred" if concurrent and device.type == "cpu" else "single") if cfg.mode == "auto" else cfg.mode
     solve = solve_policy if cfg.solve == "auto" else cfg.solve
     fixed = metric_depth if cfg.scale == "auto" else cfg.scale == "fixed"
     stride = cfg.pixel_stride if cfg.pixel_stride is not None else pixel_stride

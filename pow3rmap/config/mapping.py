@@ -54,8 +54,8 @@ class BackendConfig(Section, key="backend"):
         "mode); deferred = that work runs on a background thread while the front end tracks, and is joined at "
         "points the code defines (the next keyframe, a lost frame, the end), so the outputs are single's, byte "
         "for byte (docs/backend.md §Two cores); thread = solves run on a background thread and land when they "
-        "finish (not deterministic); auto = deferred for the sensor front end tracking against its keyframe, "
-        "single for the two-view front ends (their edges need the network, which tracking uses).",
+        "finish (not deterministic); auto = deferred for the sensor front end tracking against its keyframe on a "
+        "CPU, else single (two-view edges need the network, which tracking uses; CUDA is not measured yet).",
         default="auto",
     )
     solve: Literal["auto", "every_keyframe", "on_loop"] = doc(

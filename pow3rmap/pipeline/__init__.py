@@ -8,7 +8,7 @@
     backend  → on a new keyframe: consecutive and loop edges, the global solve (`pow3rmap.backend`);
                on a lost frame: relocalisation against the keyframe database
 
-One process; with the sensor front end the backend's keyframe work runs on one background thread while the
+One process; with the sensor front end on a CPU the backend's keyframe work runs on one background thread while the
 next frames are tracked, joined at the next keyframe, a lost frame and the end (``backend.mode: deferred``,
 deterministic); ``thread`` runs only the solves there, landing when they finish.
 The pipeline holds no global state. `Pipeline.run` is the loop (the runner, the evaluation panel's runs

@@ -48,6 +48,12 @@ def test_deferred_work_needs_a_front_end_that_can_track_beside_it():
     assert resolve_settings(BackendConfig(mode="deferred"), **SENSOR, device=CPU).mode == "deferred"
 
 
+def test_deferred_work_is_the_default_on_a_cpu_only():
+    # Measured on two CPU cores; a CUDA run keeps single until a GPU measures deferred.
+    assert resolve_settings(BackendConfig(), **SENSOR, device=torch.device("cuda")).mode == "single"
+    assert resolve_settings(BackendConfig(mode="deferred"), **SENSOR, device=torch.device("cuda")).mode == "deferred"
+
+
 def test_solve_on_auto_follows_the_device():
     assert resolve_settings(BackendConfig(), **SENSOR, device=torch.device("cuda")).solve_on == "device"
     assert resolve_settings(BackendConfig(solve_on="host"), **SENSOR, device=torch.device("cuda")).solve_on == "host"
