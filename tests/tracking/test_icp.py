@@ -45,6 +45,36 @@ def test_recovers_the_ground_truth_motion(frames):
     assert _rotation_deg(err[:3, :3]) < 0.05
 
 
+def test_every_pixel_and_every_iteration_land_where_the_defaults_do(frames):
+    # icp.source_stride 2 (every 2nd source pixel on the finer levels) and icp.converged (a level ends once a step
+    # moves the pose by < 0.3 mm) trade no accuracy on this 9 cm motion: both stay within the 1 mm / 0.05 deg of
+    # the GT that the full alignment reaches, and within 0.5 mm of it.
+    a, b = frames[0], frames[4]
+    T_gt = np.linalg.inv(a.pose_gt) @ b.pose_gt
+    poses = {}
+    for name, cfg in {"defaults": IcpConfig(), "every pixel": IcpConfig(source_stride=1),
+                      "every iteration": IcpConfig(converged=0.0),
+                      "full": IcpConfig(source_stride=1, converged=0.0)}.items():
+        icp = _icp(cfg)
+        res = icp.align(icp.pyramid(b.depth, b.K), icp.pyramid(a.depth, a.K), np.eye(4))
+        err = np.linalg.inv(T_gt) @ res.T_target_source
+        assert res.ok and res.inlier_fraction > 0.9, name
+        assert np.linalg.norm(err[:3, 3]) < 1e-3 and _rotation_deg(err[:3, :3]) < 0.05, name
+        poses[name] = res.T_target_source
+    for name, T in poses.items():
+        assert np.linalg.norm(T[:3, 3] - poses["full"][:3, 3]) < 5e-4, name
+
+
+def test_a_tracked_frame_builds_neither_its_normals_nor_its_finest_vertices(frames):
+    # Point-to-plane ICP reads the target's normals; with source_stride 2 the source's finest level is never read.
+    icp = _icp()
+    a, b = frames[0], frames[4]
+    source, target = icp.pyramid(b.depth, b.K), icp.pyramid(a.depth, a.K)
+    icp.align(source, target, np.eye(4))
+    assert source._normals == [None] * source.levels and source._vertices[0] is None
+    assert all(n is not None for n in target._normals)
+
+
 def test_inlier_fraction_is_relative_to_valid_pixels(frames):
     icp = _icp()
     a = frames[0]
