@@ -58,15 +58,16 @@ class DeferredWork:
 
     def join(self) -> None:
         """Wait for the running job, if any, re-raise its failure, then apply its held writes in order."""
-        job, self._job = self._job, None
+        job = self._job
         if job is None:
             return
-        self.joins += 1
         if not job.done():
-            self.waited += 1
             t0 = time.perf_counter()
-            job.exception()  # waits
+            job.exception()  # waits; a Ctrl-C here leaves the job to the next join (the run's finish)
+            self.waited += 1
             self.wait_s += time.perf_counter() - t0
+        self._job = None
+        self.joins += 1
         held, self._held = self._held, []
         job.result()  # a failure in the job is raised here, on the caller's thread
         for write in held:

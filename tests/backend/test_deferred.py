@@ -58,6 +58,32 @@ def test_a_failure_in_the_job_is_raised_by_the_join_and_drops_its_writes():
     work.close()
 
 
+def test_a_ctrl_c_while_joining_leaves_the_work_to_the_runs_finish(monkeypatch):
+    # Ctrl-C arrives while the tracker waits at a join: the run's finish (close) must still apply the work's poses,
+    # so the interrupted run writes what the backend computed. The wait itself is made to raise, as the signal
+    # handler would raise in it.
+    import concurrent.futures
+
+    work, log, release = DeferredWork(), [], threading.Event()
+
+    def job():
+        release.wait()
+        work.hold(lambda: log.append("write"))
+
+    def interrupted(self, timeout=None):
+        raise KeyboardInterrupt
+
+    work.submit(job)
+    with monkeypatch.context() as m:
+        m.setattr(concurrent.futures.Future, "exception", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            work.join()
+    assert log == [] and work.joins == 0
+    release.set()
+    work.close()
+    assert log == ["write"] and work.joins == 1
+
+
 def test_the_switch_interval_is_short_only_while_the_thread_exists():
     before = sys.getswitchinterval()
     work = DeferredWork()
