@@ -26,13 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
-
-import numpy as np
 
 from pow3rmap.config import load_config
 from pow3rmap.device import deterministic_open3d, resolve_device
@@ -58,13 +55,11 @@ def pow3rmap_run(frames, cfg, device) -> dict:
             write_outputs(Path(tmp) / "run", cfg, pipeline, summary)
             output_s = time.perf_counter() - t0
     backend = pipeline.summary().get("backend", {})
-    per_kf = [ms for k, ms in sorted(pipeline.backend.keyframe_ms.items())] if pipeline.backend else []
     return {
         "frames": len(frames), "fps": len(frames) / loop_s, "loop_s": loop_s, "keyframes": len(pipeline.map),
         "lost": pipeline.lost_frames, "loop_edges": backend.get("loop_edges", 0), "mode": backend.get("mode"),
         "stage_ms": {k: v / len(frames) for k, v in pipeline.timer.totals_ms.items()},  # per frame, all frames
-        "keyframe_ms_median": statistics.median(per_kf) if per_kf else None,
-        "keyframe_ms_p95": float(np.percentile(per_kf, 95)) if per_kf else None,
+        "keyframe_ms_median": backend.get("keyframe_ms_median"), "keyframe_ms_p95": backend.get("keyframe_ms_p95"),
         "joins_waited": backend.get("joins_waited"), "join_wait_ms": backend.get("join_wait_ms"),
         "output_s": output_s, "output_parts_s": summary.get("output_s", {}),
         "output_share": output_s / (loop_s + output_s),
