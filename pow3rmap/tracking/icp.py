@@ -49,8 +49,9 @@ class DepthPyramid:
 
     A frame that is only tracked needs neither its normals (point-to-plane ICP reads the target's) nor, with
     ``icp.source_stride`` 2, its finest vertex map; a keyframe needs both. Building each map when it is first
-    read therefore costs a tracked frame a quarter of what building them all did (17 ms → 4 ms per 512×384
-    frame, one core of a 2-core EPYC), and the maps are the same ones.
+    read is what a tracked frame then pays for (building the whole pyramid took 16.7 ms per 512×384 frame on
+    one core of a 2-core EPYC; the kitchen's predict stage fell from 11.1 to 0.7 ms a frame), and the maps are
+    the same ones.
     """
 
     def __init__(self, depth: np.ndarray, K: np.ndarray, levels: int, depth_max: float, o3d_device,
