@@ -76,11 +76,17 @@ keyframes:
   map_only_overlap: 0.9
   map_only_min_gap: 5
   map_only_max: 200
+  map_only_seen: 0.9
+  revisit: auto
+  revisit_overlap: 0.85
+  revisit_candidates: 2
   reinit_after_lost: 3
 map:
   conf_threshold: 0.5
   voxel_size: 0.01
   depth_max: 6.0
+  spill_after_mb: 2048.0
+  spill_dir: null
 tsdf:
   mesh_at_end: true
   voxel_size: 0.01
@@ -88,7 +94,7 @@ tsdf:
   depth_max: 4.0
   conf_threshold: 0.5
   weight_threshold: 0.5
-  block_count: 4000
+  block_count: null
   clean: true
   decimate_to_faces: null
 oracle:

@@ -8,6 +8,7 @@ Everything else receives a `torch.device` and allocates on it, so the same code 
 
 from __future__ import annotations
 
+import ctypes
 import os
 import threading
 from contextlib import contextmanager
@@ -63,6 +64,19 @@ def reset_peak_memory(device: torch.device) -> None:
 
     if is_cuda(device):
         torch.cuda.reset_peak_memory_stats(device)
+
+
+def release_free_host_memory() -> None:
+    """Hand the host heap's free pages back to the system (glibc's ``malloc_trim``; nothing elsewhere).
+
+    A run frees the per-frame buffers it allocated (pyramids, images) into the allocator, which keeps them:
+    on the 500-frame kitchen 120 MB at the end of the loop. The map products then allocate large arrays of
+    their own; trimmed first, the process's peak is that much lower (docs/map.md §Long sessions)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: nothing to trim
+        return
+    libc.malloc_trim(0)
 
 
 def peak_memory_bytes(device: torch.device) -> int | None:

@@ -122,7 +122,7 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
             record: str | None, viewer) -> RunReport:
     from .pipeline import Pipeline, check_ground_truth
 
-    pipeline = Pipeline(cfg, device)
+    pipeline = Pipeline(cfg, device, spill_dir=out_dir.absolute().parent)
     check_ground_truth(sequence, pipeline.predictor)  # one warning, or an error when the GT covers no frame
     resume_map(pipeline, cfg, sequence.out_shape)
     observers = RunObservers(pipeline, record, viewer, cfg.map.conf_threshold,
@@ -134,7 +134,10 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
         raise DatasetError(f"{seq}: no frame of the sequence has valid depth; nothing to map")
     summary = run_summary(cfg, seq, sequence, device, pipeline, ending)
     observers.finish()
-    mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
+    try:
+        mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
+    finally:
+        pipeline.close()  # the spill file: nothing reads the map any more
     if ending.crash is not None:
         raise ending.crash  # the outputs of the frames before it are in place
     return RunReport(summary, out_dir, ending.interrupted, mesh_error, ending.terminated)
@@ -229,7 +232,7 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
     moved in, ``summary.json`` holds ``mesh_error``, and the error is returned for the caller to report.
     ``summary["output_s"]`` gets each product's seconds (store, cloud, mesh: TSDF, clean-up and both files).
     """
-    from .device import open3d_threads
+    from .device import open3d_threads, release_free_host_memory
     from .geometry.lie import rigid_matrices
     from .io.trajectory import Trajectory, write_tum
     from .mapping.store import MapSnapshot
@@ -248,6 +251,7 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
         write_tum(staging / "keyframes.txt",
                   Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_matrices([k.T_WC for k in kfs])),
                   marks=pipeline.keyframe_marks())  # a keyframe no edge joins to the map: a comment too
+        release_free_host_memory()  # the loop's freed per-frame buffers, before the products allocate theirs
         t0 = time.perf_counter()
         snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
         snapshot.save(staging / "map.npz")
@@ -257,6 +261,7 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
         seconds.update(store=t1 - t0, cloud=time.perf_counter() - t1)
         names = list(OUTPUT_FILES)
         if cfg.tsdf.mesh_at_end:
+            release_free_host_memory()  # the raw union's working arrays
             t0 = time.perf_counter()
             try:
                 # Every Open3D thread: the mesh is put in a canonical order, so threads cannot change the files.

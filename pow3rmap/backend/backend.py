@@ -36,7 +36,7 @@ from ..timing import StageTimer
 from ..tracking.protocols import PairSource
 from .confidence_map import ConfidenceMap
 from .edges import MatchWeights
-from .graph import CONSECUTIVE, RELOC, Edge, FactorGraph
+from .graph import CONSECUTIVE, LOOP, RELOC, Edge, FactorGraph
 from .keyframe_edges import EdgeBuilding
 from .loop_closure import LoopClosure
 from .planes import AnchoredPlanes
@@ -94,21 +94,47 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
 
     # -- the interface the pipeline uses ----------------------------------------------------------
 
-    def add_keyframe(self, k: int, reloc: Relocalisation | None = None, tracked: bool = True) -> None:
+    def add_keyframe(self, k: int, reloc: Relocalisation | None = None, tracked: bool = True,
+                     parent: int | None = None) -> None:
         """Connect keyframe k (consecutive + loop edges, or its relocalisation edges) and solve.
 
         ``tracked`` is False for a keyframe started at a guessed pose after tracking was lost: it gets no
         consecutive edge (matches made at a guessed pose measure nothing and would fight a later loop edge),
-        so it starts a part of the graph of its own until a loop edge joins it to the rest.
+        so it starts a part of the graph of its own until a loop edge joins it to the rest. ``parent``: the
+        keyframe it was tracked against, which the consecutive edge joins (None: k − 1).
 
         Deferred mode: the work runs on the background thread; the previous keyframe's is joined first."""
+        self._run(lambda: self._connect(k, reloc, tracked, k - 1 if parent is None else parent))
+
+    def add_revisit(self, i: int, j: int, T_ij: np.ndarray) -> None:
+        """A tracked frame made existing keyframe j current again after keyframe i (`pipeline.revisit`): an edge
+        (i, j) matched from the measured relative pose ``T_ij`` (j's camera in i's), unless the graph has one or
+        the current poses already explain it (within ``backend.redundant_px``); a solve when it is new."""
+        self._run(lambda: self._connect_revisit(i, j, T_ij))
+
+    def _run(self, work) -> None:
+        """``work`` now, or (deferred mode) on the background thread after the previous work is joined."""
         if self._deferred is None:
-            self._connect(k, reloc, tracked)
+            work()
             return
         self._deferred.join()
-        self._deferred.submit(lambda: self._connect(k, reloc, tracked))
+        self._deferred.submit(work)
 
-    def _connect(self, k: int, reloc: Relocalisation | None, tracked: bool) -> None:
+    def _connect_revisit(self, i: int, j: int, T_ij: np.ndarray) -> None:
+        """`add_revisit`'s work."""
+        t0 = time.perf_counter()
+        if not self.graph.has_edge(i, j):
+            self.stats.revisit_candidates += 1
+            cand = self._candidate(i, j, LOOP, T_ck=T_ij, redundant_if_explained=True)
+            if cand.redundant:
+                self.stats.redundant_candidates += 1
+            elif cand.edge is not None and cand.fraction >= self.cfg.min_match_fraction:
+                self._accept(cand.edge)
+                self.stats.revisit_edges += 1
+                self._request_solve(self._solve_window(j, [cand.edge], [cand.edge]))
+        self._charge(j, (time.perf_counter() - t0) * 1e3)
+
+    def _connect(self, k: int, reloc: Relocalisation | None, tracked: bool, parent: int) -> None:
         """`add_keyframe`'s work."""
         t0 = time.perf_counter()
         new: list[Edge] = []
@@ -119,7 +145,7 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
             self._remember(k, reloc.features)
         else:
             if k > 0 and tracked:  # built now, while its pass is at hand: a later solve costs no more for it
-                edge = self._edge(k - 1, k, CONSECUTIVE)
+                edge = self._edge(parent, k, CONSECUTIVE)
                 self._accept(edge)
                 new.append(edge)
             new += self._close_loops(k)

@@ -48,6 +48,8 @@ class BackendStats:
     loop_no_pose: int = 0  # candidates without a relative pose (too little feature support, or ICP failed)
     loop_low_fraction: int = 0  # candidates whose edge's match fraction is below backend.min_match_fraction
     recovery_edges: int = 0  # a relocalised frame's edges to the keyframes made just before the loss
+    revisit_candidates: int = 0  # a revisit's pair (keyframe left, keyframe reused) without an edge yet
+    revisit_edges: int = 0  # of those, accepted (loop edges, counted in loop_edges too)
     local_solves: int = 0
     global_solves: int = 0
     last_cost: float = float("nan")

@@ -243,9 +243,30 @@ class KeyframeConfig(Section, key="keyframes"):
     )
     map_only_min_gap: int = doc("At least this many input frames between two map-only keyframes.", default=5)
     map_only_max: int = doc("At most this many map-only keyframes per sequence.", default=200)
+    map_only_seen: float = doc(
+        "A map-only candidate is redundant, and not kept, when more than this fraction of its points lies "
+        "in the view of a map-only entry kept before (a revisit of a place already densified; 0..1, "
+        "1 keeps every candidate).",
+        ge=0.0, le=1.0, default=0.9,
+    )
+    revisit: Literal["auto", "reuse", "never"] = doc(
+        "Revisits reuse the map: where a new keyframe is due, the frame is first tracked against the "
+        "existing keyframes its view overlaps most, and one that holds revisit_overlap becomes the current "
+        "keyframe instead (reuse); never: always a new keyframe. auto: reuse with the sensor front end "
+        "(two-view front ends do not reuse keyframes yet; reuse with them is a configuration error).",
+        default="auto",
+    )
+    revisit_overlap: float = doc(
+        "Sensor front end: the ICP overlap with an existing keyframe that reuses it instead of making a new "
+        "keyframe (0..1; above min_overlap, so that the reused keyframe lasts a while).",
+        ge=0.0, le=1.0, default=0.85,
+    )
+    revisit_candidates: int = doc(
+        "Existing keyframes tried per revisit check, most overlapping view (at the tracked pose) first.",
+        ge=1, default=2,
+    )
     reinit_after_lost: int = doc(
         "After this many consecutive lost frames, the next frame with valid depth starts a new keyframe "
         "at the predicted pose (frames).",
         default=3,
     )
-

@@ -17,6 +17,11 @@ class MapConfig(Section, key="map"):
     conf_threshold: float = doc("Points with confidence at or below this are left out.", default=0.5)
     voxel_size: float = doc("Voxel down-sampling of the fused cloud (metres); 0 = keep every point.", default=0.01)
     depth_max: float = doc("Keyframe points farther than this from their camera are left out (metres).", default=6.0)
+    spill_after_mb: float | None = doc(
+        "Map-only entries held in memory up to this many MiB (~1.3 MiB each at 512×384); later ones go to a "
+        "memory-mapped file and are read from it (docs/map.md §Spilling to disk). null: never.",
+        ge=0.0, default=2048.0)
+    spill_dir: str | None = doc("Folder of the spill file; null: beside the run's output folder.", default=None)
 
 
 @dataclass(frozen=True)
@@ -35,8 +40,9 @@ class TsdfConfig(Section, key="tsdf"):
         "seen once and 1.5 only surface seen twice.",
         default=0.5,
     )
-    block_count: int = doc("Voxel blocks allocated up front (16³ voxels, ~80 KiB each); the hash map grows "
-                            "beyond it when needed.", default=4000)
+    block_count: int | None = doc("Voxel blocks of the TSDF (16³ voxels, ~80 KiB each). null: exactly the blocks "
+                                   "the map's entries touch, counted first; an int allocates that many up front, "
+                                   "and the hash map grows beyond it when needed.", default=None)
     clean: bool = doc("Clean the mesh with pymeshlab (duplicates, small components) when it is installed.",
                        default=True)
     decimate_to_faces: int | None = doc("Quadric decimation to at most this many faces; null = none.",

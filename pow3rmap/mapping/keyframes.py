@@ -8,8 +8,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+from torch import Tensor
 
 from ..frames import Frame
+from ..geometry.camera import backproject_depth
 from ..types import Pointmap
 
 
@@ -37,6 +40,53 @@ class Keyframe:
     features: object | None = None
 
 
+# Depth kept in int16 millimetres: 0.5 mm rounding at most, up to 32.767 m (torch's uint16 is not a full dtype on
+# every device; no map product fuses depth that far).
+DEPTH_UNIT_M = 1e-3
+_DEPTH_MAX_UNITS = 32767
+
+
+@dataclass(frozen=True)
+class EntryImage:
+    """What the map keeps of a map-only entry's pointmap: what ``map.npz`` stores of it, in 7 bytes a pixel
+    instead of 20 (docs/map.md §What a map entry holds). Tensors on the pointmap's device.
+
+    Attributes:
+        depth_mm: (H, W) int16 depth along the pixel rays, millimetres (`DEPTH_UNIT_M`); 0 = no depth (also
+            for depth beyond 32.767 m).
+        conf: (H, W) float16 confidence, 0 where depth_mm is 0.
+        rgb: (H, W, 3) uint8 colour (the frame's own, shared).
+        spilled: the tensors are memory maps of a spill file (`mapping.spill`), on the host.
+    """
+
+    depth_mm: Tensor
+    conf: Tensor
+    rgb: Tensor
+    spilled: bool = False
+
+    @classmethod
+    def of(cls, pointmap: Pointmap) -> "EntryImage":
+        """The pointmap's depth along its rays (X's z), rounded to millimetres, with its confidence and colour."""
+        mm = torch.round(pointmap.X[..., 2] / DEPTH_UNIT_M)
+        valid = torch.isfinite(mm) & (mm > 0) & (mm <= _DEPTH_MAX_UNITS) & (pointmap.C > 0)
+        depth_mm = torch.where(valid, mm, torch.zeros_like(mm)).to(torch.int16)
+        conf = torch.where(valid, pointmap.C, torch.zeros_like(pointmap.C)).to(torch.float16)
+        return cls(depth_mm, conf, pointmap.rgb)
+
+    def depth(self) -> Tensor:
+        """(H, W) float32 metres, 0 = none."""
+        return self.depth_mm.to(torch.float32) * DEPTH_UNIT_M
+
+    def pointmap(self, K: np.ndarray) -> Pointmap:
+        """The ray-constrained pointmap again (``K`` (3, 3) at its size): X (H, W, 3) float32, C float32."""
+        K_t = torch.as_tensor(K, dtype=torch.float32, device=self.depth_mm.device)
+        return Pointmap(X=backproject_depth(self.depth(), K_t), C=self.conf.to(torch.float32), rgb=self.rgb)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.depth_mm, self.conf, self.rgb))
+
+
 @dataclass
 class MapOnlyKeyframe:
     """A tracked frame kept for the map only (paper Sec. III-F): geometry, no estimator state.
@@ -48,7 +98,8 @@ class MapOnlyKeyframe:
         keyframe: index of the keyframe it was tracked against.
         T_kf: (4, 4) float64 Sim(3) pose relative to that keyframe.
         frame_index, timestamp, K: as for `Keyframe`.
-        pointmap: its (scaled) self-view pointmap X^f_f with confidence and colour.
+        image: its (scaled) self-view pointmap X^f_f as the map keeps it (`EntryImage`: depth along the rays,
+            confidence, colour); `pointmap` expands it.
     """
 
     keyframe: int
@@ -56,10 +107,15 @@ class MapOnlyKeyframe:
     frame_index: int
     timestamp: float
     K: np.ndarray
-    pointmap: Pointmap
+    image: EntryImage
 
     def T_WC(self, keyframes: "KeyframeMap") -> np.ndarray:
         return keyframes.keyframes[self.keyframe].T_WC @ self.T_kf
+
+    @property
+    def pointmap(self) -> Pointmap:
+        """(H, W, 3) points on the pixel rays, confidence and colour, made from `image` on each call."""
+        return self.image.pointmap(self.K)
 
 
 class KeyframeMap:

@@ -25,6 +25,7 @@ key                 shape, dtype           meaning
 from __future__ import annotations
 
 import zipfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,15 +47,36 @@ class MapFileError(Pow3rmapError):
     """A map file that is missing, unreadable or not of this format."""
 
 
+class EntryArrays(Sequence):
+    """One (N, ...) array of the store as its N per-entry arrays, each made when it is read: a run's snapshot
+    reads its entries where the map holds them instead of stacking copies of all of them (`MapSnapshot.save`
+    streams them into the file, and the products read one entry at a time).
+
+    ``shape`` and ``dtype`` are those of the stacked array; ``entry(i)`` makes entry i's (H, W[, 3]) array."""
+
+    def __init__(self, n: int, entry: Callable[[int], np.ndarray], shape: tuple[int, ...], dtype) -> None:
+        self._entry, self._n = entry, n
+        self.shape, self.dtype = (n, *shape), np.dtype(dtype)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):  # an int: one entry (slices are not needed by any reader)
+        if not -self._n <= i < self._n:
+            raise IndexError(f"entry {i} out of range for {self._n} entries")
+        return np.asarray(self._entry(int(i) % self._n), dtype=self.dtype)
+
+
 @dataclass(frozen=True)
 class MapSnapshot:
-    """The keyframes of a run as arrays (see the module docstring for shapes)."""
+    """The keyframes of a run as arrays (see the module docstring for shapes); ``depth``, ``conf`` and ``rgb`` are
+    stacked arrays when loaded from a file, `EntryArrays` when taken from a running map."""
 
     T_WC: np.ndarray
     K: np.ndarray
-    depth: np.ndarray
-    conf: np.ndarray
-    rgb: np.ndarray
+    depth: np.ndarray | EntryArrays
+    conf: np.ndarray | EntryArrays
+    rgb: np.ndarray | EntryArrays
     frame_index: np.ndarray
     timestamp: np.ndarray
     kind: np.ndarray
@@ -68,17 +90,28 @@ class MapSnapshot:
     @classmethod
     def from_keyframes(cls, keyframes: KeyframeMap, config_yaml: str = "") -> "MapSnapshot":
         """Keyframes, then map-only keyframes with world poses recomposed from their keyframe's final pose."""
-        kfs, extra = list(keyframes), keyframes.map_only
+        kfs, extra = list(keyframes), list(keyframes.map_only)
         if not kfs:
             raise ValueError("no keyframes to store")
-        pointmaps = [k.pointmap for k in kfs] + [m.pointmap for m in extra]
+        n = len(kfs) + len(extra)
+        shape = tuple(kfs[0].pointmap.C.shape)
+
+        def depth(i: int) -> np.ndarray:
+            return (kfs[i].pointmap.X[..., 2] if i < len(kfs) else extra[i - len(kfs)].image.depth()).float().cpu().numpy()
+
+        def conf(i: int) -> np.ndarray:
+            return (kfs[i].pointmap.C if i < len(kfs) else extra[i - len(kfs)].image.conf).float().cpu().numpy()
+
+        def rgb(i: int) -> np.ndarray:
+            return (kfs[i].pointmap.rgb if i < len(kfs) else extra[i - len(kfs)].image.rgb).cpu().numpy()
+
         eye = np.eye(4)
         return cls(
             T_WC=np.stack([k.T_WC for k in kfs] + [m.T_WC(keyframes) for m in extra]).astype(np.float64),
             K=np.stack([k.K for k in kfs] + [m.K for m in extra]).astype(np.float64),
-            depth=np.stack([p.X[..., 2].float().cpu().numpy() for p in pointmaps]),
-            conf=np.stack([p.C.float().cpu().numpy() for p in pointmaps]),
-            rgb=np.stack([p.rgb.cpu().numpy() for p in pointmaps]).astype(np.uint8),
+            depth=EntryArrays(n, depth, shape, np.float32),
+            conf=EntryArrays(n, conf, shape, np.float32),
+            rgb=EntryArrays(n, rgb, (*shape, 3), np.uint8),
             frame_index=np.array([k.frame_index for k in kfs] + [m.frame_index for m in extra], dtype=np.int64),
             timestamp=np.array([k.timestamp for k in kfs] + [m.timestamp for m in extra], dtype=np.float64),
             kind=np.array([KEYFRAME] * len(kfs) + [MAP_ONLY] * len(extra), dtype=np.int8),
@@ -99,7 +132,10 @@ class MapSnapshot:
             with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
                 for name, value in arrays.items():
                     with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
-                        np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+                        if isinstance(value, EntryArrays):
+                            _write_entries(member, value)
+                        else:
+                            np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
     @classmethod
     def load(cls, path: str | Path) -> "MapSnapshot":
@@ -138,3 +174,11 @@ class MapSnapshot:
             points.append((X.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
             colours.append(rgb[keep])
         return np.concatenate(points), np.concatenate(colours)
+
+
+def _write_entries(member, arrays: EntryArrays) -> None:
+    """The .npy of the stacked ``arrays`` (what ``np.lib.format.write_array`` writes for it), one entry at a time."""
+    header = {"descr": np.lib.format.dtype_to_descr(arrays.dtype), "fortran_order": False, "shape": arrays.shape}
+    np.lib.format.write_array_header_1_0(member, header)
+    for entry in arrays:
+        member.write(np.ascontiguousarray(entry).tobytes())

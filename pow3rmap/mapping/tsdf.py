@@ -55,7 +55,7 @@ def integrate_tsdf(
     trunc_voxels: float = 4.0,
     depth_max: float = 4.0,
     conf_threshold: float = 0.0,
-    block_count: int = 50000,
+    block_count: int | None = None,
     device: o3d.core.Device = o3d.core.Device("CPU:0"),
 ) -> o3d.t.geometry.VoxelBlockGrid:
     """Fuse every keyframe of ``snapshot`` (depth + colour, at its final pose) into a TSDF grid.
@@ -69,12 +69,14 @@ def integrate_tsdf(
             applied to the depth) are ignored.
         conf_threshold: pixels with ``conf <= conf_threshold`` are ignored (the default 0 drops the
             pixels without a prediction).
-        block_count: initial capacity of the block hash map. A block is 16³ voxels of 20 bytes, so
-            this PREALLOCATES block_count × 80 KiB (the default 50000 is ~4 GiB and takes ~7 s to
-            allocate on a CPU). Open3D's hash map grows by itself when full (checked on the CPU with
-            Open3D 0.20: capacity 10 grew to 452 blocks, at ~100 ms a frame of rehashing), so a
-            small value only costs time; not checked on CUDA. Open3D errors (e.g. out of device
-            memory) propagate as RuntimeError.
+        block_count: capacity of the block hash map. None (the default): exactly the blocks the entries touch,
+            found in a first pass over them (Open3D's own `compute_unique_block_coordinates`, whose results
+            the integration then reuses; 0.4 s for the 500-frame kitchen's 99 entries, 1981 blocks), plus one
+            entry's batch (Open3D grows the map when a batch would not fit). An int
+            PREALLOCATES block_count × 80 KiB (a block is 16³ voxels of 20 bytes), used or not; Open3D's hash
+            map grows by itself when full (checked on the CPU with Open3D 0.20: capacity 10 grew to 452
+            blocks, at ~100 ms a frame of rehashing, and a peak of three capacities while it copies). Open3D
+            errors (e.g. out of device memory) propagate as RuntimeError.
         device: where the grid lives, e.g. ``o3d.core.Device("CUDA:0")``.
 
     Returns:
@@ -88,25 +90,55 @@ def integrate_tsdf(
 
 
 def _integrate(snapshot, voxel_size, trunc_voxels, depth_max, conf_threshold, block_count, device):
-    vbg = _new_grid(voxel_size, block_count, device)
+    # Each entry's blocks first (a few kB each; its depth image is made again below, not kept): they size the
+    # grid when block_count is None, then the integration reuses them.
+    probe = _new_grid(voxel_size, 1, device)
+    coords = []
     for i in range(len(snapshot)):
-        rigid, s = rigid_pose_and_scale(snapshot.T_WC[i])
-        z = np.asarray(snapshot.depth[i], dtype=np.float32) * np.float32(s)
-        keep = (np.asarray(snapshot.conf[i]) > conf_threshold) & np.isfinite(z) & (z > 0)
-        z = np.where(keep, z, np.float32(0.0)).astype(np.float32)
-        if not keep.any():
+        view = _view(snapshot, i, conf_threshold, device)
+        coords.append(None if view is None else probe.compute_unique_block_coordinates(
+            *view, 1.0, depth_max, trunc_voxels))
+    if block_count is None:
+        # Open3D grows (doubles) the hash map when the blocks already there and one entry's batch to insert would
+        # not fit, so that batch's room comes on top: the 500-frame kitchen's 1981 blocks get a capacity of 2579.
+        touched = [c for c in coords if c is not None]
+        block_count = _distinct_blocks(touched) + max((len(c) for c in touched), default=0)
+    vbg = _new_grid(voxel_size, max(int(block_count), 1), device)
+    for i, blocks in enumerate(coords):
+        if blocks is None:
             continue  # nothing to fuse; skipping also keeps Open3D off its empty-input path
+        depth_img, intrinsic, extrinsic = _view(snapshot, i, conf_threshold, device)
         # Open3D's float-depth path wants a float32 colour (uint8 colour is only accepted with uint16
         # depth); the stored values come back unchanged from extract_triangle_mesh, so use [0, 1].
         rgb = np.ascontiguousarray(snapshot.rgb[i], dtype=np.float32) / np.float32(255.0)
-        depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(z))).to(device)
         color_img = o3d.t.geometry.Image(o3d.core.Tensor(rgb)).to(device)
-        intrinsic = o3d.core.Tensor(np.asarray(snapshot.K[i], dtype=np.float64))
-        extrinsic = o3d.core.Tensor(np.ascontiguousarray(open3d_extrinsic(rigid)))
         # depth_scale 1: our depth is already metres in float32.
-        coords = vbg.compute_unique_block_coordinates(depth_img, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
-        vbg.integrate(coords, depth_img, color_img, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
+        vbg.integrate(blocks, depth_img, color_img, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
     return vbg
+
+
+def _view(snapshot, i: int, conf_threshold: float, device):
+    """Entry i's (depth image in metres at its pose's scale, intrinsic, extrinsic) for Open3D, or None when no
+    pixel of it is fused."""
+    rigid, s = rigid_pose_and_scale(snapshot.T_WC[i])
+    z = np.asarray(snapshot.depth[i], dtype=np.float32) * np.float32(s)
+    keep = (np.asarray(snapshot.conf[i]) > conf_threshold) & np.isfinite(z) & (z > 0)
+    if not keep.any():
+        return None
+    z = np.where(keep, z, np.float32(0.0)).astype(np.float32)
+    depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(z))).to(device)
+    intrinsic = o3d.core.Tensor(np.asarray(snapshot.K[i], dtype=np.float64))
+    extrinsic = o3d.core.Tensor(np.ascontiguousarray(open3d_extrinsic(rigid)))
+    return depth_img, intrinsic, extrinsic
+
+
+def _distinct_blocks(coords: list) -> int:
+    """How many distinct blocks the (K_i, 3) int32 block coordinates of all entries name (a host read per entry:
+    Open3D's concatenate flattens a list of one tensor)."""
+    if not coords:
+        return 1
+    c = np.concatenate([t.cpu().numpy() for t in coords]).astype(np.int64) + (1 << 20)  # ±2^20 blocks
+    return int(np.unique((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]).size)
 
 
 def extract_mesh(vbg: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float = 1.0) -> o3d.t.geometry.TriangleMesh:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Iterator
+from pathlib import Path
 from typing import Callable, Protocol
 
 import numpy as np
@@ -15,7 +16,7 @@ from ..config import Config
 from ..device import synchronize
 from ..errors import ConfigError, DatasetError
 from ..frames import Frame, FrameRead
-from ..mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
+from ..mapping.keyframes import Keyframe, KeyframeMap
 from ..mapping.store import MapSnapshot
 from ..models import Predictor, make_predictor
 from ..retrieval import make_retrieval
@@ -28,6 +29,8 @@ from .map_points import MapPointCounter
 from .marks import frame_mark, joined_keyframes
 from .motion import motion_prior
 from .lost import LostFrames
+from .map_entries import MapEntries
+from .revisit import Revisit, Revisits, revisits_enabled
 from .results import AddedKeyframe, FrameOutcome, StepResult, tracked_result
 from .resume import ResumeError, load_map
 from .status import FrameMark, FrameStatus
@@ -62,13 +65,15 @@ def check_ground_truth(frames, predictor: Predictor) -> int:
     return missing
 
 
-class Pipeline(LostFrames):
+class Pipeline(LostFrames, Revisits, MapEntries):
     """Pow3R-SLAM's per-frame loop, for any predictor (`make_frontend` picks the front end by its ``two_view``)."""
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor | None = None,
-                 frontend: FrontEnd | None = None):
+                 frontend: FrontEnd | None = None, spill_dir: str | Path | None = None):
         """``predictor``: default, the configured model's; ``frontend``: default, `make_frontend`'s for the
-        predictor (a caller may pass one that wraps it; the backend gets the same object)."""
+        predictor (a caller may pass one that wraps it; the backend gets the same object); ``spill_dir``: where
+        map entries spill to when ``map.spill_dir`` is null (`map_entries`; default the system's temporary
+        folder)."""
         self.cfg = cfg
         self.device = device
         self.predictor = predictor if predictor is not None else make_predictor(cfg, device)
@@ -98,6 +103,10 @@ class Pipeline(LostFrames):
                                 sync=self.timer.sync, geometry=cfg.geometry_pose)
                         if cfg.backend.enabled else None)
         self.hybrid = HybridFrames(cfg.hybrid, device) if cfg.hybrid.enabled else None
+        self._current = -1  # the keyframe frames are tracked against (-1: the latest, as after `resume_from`)
+        self._revisit = revisits_enabled(cfg, self.frontend)
+        self.revisits = 0  # keyframes reused instead of new ones (`Revisits`)
+        self._init_map_entries(spill_dir)
 
     def resume_from(self, snapshot: MapSnapshot) -> None:
         """Continue the map of a finished run (``map.npz``) instead of starting a new one.
@@ -130,7 +139,11 @@ class Pipeline(LostFrames):
         result, added = self._front_end_step(frame)
         if added is not None and self.backend is not None:
             with self.timer("backend"):
-                self.backend.add_keyframe(k=added.keyframe, reloc=added.reloc, tracked=added.tracked)
+                if isinstance(added, Revisit):
+                    self.backend.add_revisit(added.tracked_against, added.reused, added.T_tracked_reused)
+                else:
+                    self.backend.add_keyframe(k=added.keyframe, reloc=added.reloc, tracked=added.tracked,
+                                              parent=added.parent)
         self.results.append(result)
         return result
 
@@ -179,9 +192,11 @@ class Pipeline(LostFrames):
         return FrameOutcome(position, result.status, result, frame, new[-1] if new else None)
 
     def finish(self) -> None:
-        """Let background backend work finish (poses are final afterwards). Safe to call more than once."""
+        """Let background backend work finish (poses are final afterwards), and drop what the front end caches only
+        to go faster (the map products come next). Safe to call more than once."""
         if self.backend is not None:
             self.backend.close()
+        self.frontend.release_caches()
 
     def poses(self) -> list[np.ndarray]:
         """(4, 4) float64 T_WC of every processed frame, recomposed from the keyframes' current poses."""
@@ -215,7 +230,9 @@ class Pipeline(LostFrames):
 
     def summary(self) -> dict:
         """Backend and relocalisation counters for summary.json."""
-        out: dict[str, object] = {"relocalisations": self.relocalisations, "retracked_frames": self.retracked_frames}
+        out: dict[str, object] = {"relocalisations": self.relocalisations, "retracked_frames": self.retracked_frames,
+                                  "revisits": self.revisits, "map_only_redundant": self.map_only_redundant,
+                                  "map_only_entries": len(self.map.map_only), "spilled_entries": self.spilled_entries}
         out.update(self.frontend.summary())
         if self.hybrid is not None:
             out["hybrid"] = self.hybrid.summary()
@@ -225,16 +242,16 @@ class Pipeline(LostFrames):
 
     # -- the stages before the backend -----------------------------------------------------------
 
-    def _front_end_step(self, frame: Frame) -> tuple[StepResult, AddedKeyframe | None]:
-        """predict → scale → track → decide → map for one frame: its result, and what
-        `Backend.add_keyframe` connects when it added a keyframe (else None)."""
+    def _front_end_step(self, frame: Frame) -> tuple[StepResult, AddedKeyframe | Revisit | None]:
+        """predict → scale → track → decide → map for one frame: its result, and what the backend connects: the
+        keyframe it added (`Backend.add_keyframe`), the keyframe it reused (`Backend.add_revisit`), or None."""
         if not self.map:
             k = self._add_keyframe(frame, np.eye(4))
             return StepResult(frame.index, frame.timestamp, np.eye(4), FrameStatus.INIT, True), AddedKeyframe(k)
         if self._resume_left > 0:
             return self._resume_step(frame)
-        keyframe = self.map.latest
-        reference = len(self.map) - 1
+        reference = self._reference
+        keyframe = self.map.keyframes[reference]
         if self.hybrid is not None:
             if self.hybrid.due(len(self.results)):
                 result = self._icp_frame(self.hybrid, frame, reference)
@@ -252,21 +269,27 @@ class Pipeline(LostFrames):
         self._consecutive_lost = 0
         with self.timer("decide"):
             new_keyframe = self.frontend.is_new_keyframe(track)
+        revisit = None
         if new_keyframe:
             self._join_backend()  # the new keyframe's world pose composes the solved one of its reference
+            revisit = self._try_revisit(frame, prediction, track, reference)
+        if revisit is not None:  # the frame was tracked against an existing keyframe, now the current one
+            track, reference = revisit[1], revisit[0].reused
+            keyframe = self.map.keyframes[reference]
         T_WC = self._keyframe_pose(reference) @ track.T_kf
         self._lost_recent.clear()
-        if new_keyframe:
+        if new_keyframe and revisit is None:
             k = self._add_keyframe(frame, T_WC, prediction)
             return (StepResult(frame.index, frame.timestamp, T_WC, FrameStatus.TRACKED, True, track.score,
                                reference=k, tracked_against=reference, T_tracked=track.T_kf.copy(),
                                verified=track.verified),
-                    AddedKeyframe(k))
+                    AddedKeyframe(k, parent=reference))
         with self.timer("map"):
             self.frontend.update_keyframe(keyframe, track)
             self._T_kf_prev = track.T_kf
-            self._maybe_add_map_only(frame, prediction, track)
-        return tracked_result(frame, T_WC, track.score, reference, track.T_kf, verified=track.verified), None
+            self._maybe_add_map_only(frame, prediction, track, reference, T_WC)
+        result = tracked_result(frame, T_WC, track.score, reference, track.T_kf, verified=track.verified)
+        return result, (revisit[0] if revisit is not None else None)
 
     # -- helpers --------------------------------------------------------------------------------
 
@@ -307,12 +330,6 @@ class Pipeline(LostFrames):
         locally) and check the result by other means (the sensor front end's feature pose)."""
         return self.frontend.track(prediction, keyframe, self._initial_T_kf_f(keyframe), self._T_kf_prev)
 
-    @property
-    def map_points(self) -> int:
-        """Keyframe and map-only pixels above map.conf_threshold so far (before voxel down-sampling); one host
-        read when pointmaps were added since the last call, none otherwise."""
-        return self._points.total
-
     def _join_backend(self) -> None:
         """Deferred mode: wait for the last keyframe's backend work and write its poses (`backend.deferred`); the
         pipeline joins only here, at the points it defines, so the outputs do not depend on the scheduler."""
@@ -327,28 +344,15 @@ class Pipeline(LostFrames):
 
     def _initial_T_kf_f(self, keyframe: Keyframe) -> np.ndarray:
         """The tracker's starting pose for the new frame, relative to the current keyframe (`motion_prior`)."""
-        return motion_prior(self.cfg.tracking.init, self.results, self._T_kf_prev, len(self.map) - 1)
+        return motion_prior(self.cfg.tracking.init, self.results, self._T_kf_prev, self._reference)
 
     def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> int:
         """Make ``frame`` the current keyframe (from its tracking pass, a fresh single-view pass, or an
         accepted relocalisation); returns its index, which the caller hands to the backend."""
         with self.timer("map"):
             pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
-            k = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame,
+            k = self._current = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame,
                                       self.frontend.keyframe_features()))
             self._points.add(pointmap)
         self._T_kf_prev = np.eye(4)
         return k
-
-    def _maybe_add_map_only(self, frame: Frame, prediction, track) -> None:
-        """Keep a map-only keyframe (paper III-F): it densifies the map and never touches the estimator."""
-        rule = self.cfg.keyframes
-        if len(self.map.map_only) >= rule.map_only_max:
-            return
-        if self.map.map_only and frame.index - self.map.map_only[-1].frame_index < rule.map_only_min_gap:
-            return
-        pointmap = self.frontend.map_only_pointmap(frame, prediction, track)
-        if pointmap is not None:
-            self.map.map_only.append(MapOnlyKeyframe(len(self.map) - 1, track.T_kf.copy(), frame.index,
-                                                     frame.timestamp, frame.K.copy(), pointmap))
-            self._points.add(pointmap)

@@ -42,6 +42,8 @@ class LostFrames:
         def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> int: ...
         def _keyframe_pose(self, k: int) -> np.ndarray: ...
         def _join_backend(self) -> None: ...
+        @property
+        def _reference(self) -> int: ...  # revisit.Revisits
 
     def _lost(self, frame: Frame, reason: str, score: float, prediction=None, reinit: bool = True,
               strict: bool | None = None) -> tuple[StepResult, AddedKeyframe | None]:
@@ -52,7 +54,7 @@ class LostFrames:
         self.lost_frames += 1
         self._consecutive_lost += 1
         self.frontend.on_lost()
-        reference = len(self.map) - 1
+        reference = self._reference
         T_ref = self._T_kf_prev.copy()
         T_WC = self._keyframe_pose(reference) @ T_ref  # no better guess: stay at the last tracked pose
         if self.lost_frames == 1 or self.lost_frames % 50 == 0:

@@ -98,8 +98,11 @@ class AddedKeyframe:
         reloc: the accepted relocalisation it was built from (its edges join it to the map), or None.
         tracked: False for a keyframe started at a guessed pose after tracking was lost (it gets no
             consecutive edge).
+        parent: the keyframe it was tracked against, which its consecutive edge joins (None: the one before it;
+            after a revisit it is the reused keyframe).
     """
 
     keyframe: int
     reloc: Relocalisation | None = None
     tracked: bool = True
+    parent: int | None = None

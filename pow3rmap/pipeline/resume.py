@@ -10,7 +10,7 @@ import torch
 from ..errors import Pow3rmapError
 from ..frames import Frame
 from ..geometry.camera import backproject_depth
-from ..mapping.keyframes import Keyframe, KeyframeMap, MapOnlyKeyframe
+from ..mapping.keyframes import EntryImage, Keyframe, KeyframeMap, MapOnlyKeyframe
 from ..mapping.store import KEYFRAME, MapSnapshot
 from ..types import Pointmap
 
@@ -34,7 +34,7 @@ def load_map(snapshot: MapSnapshot, kmap: KeyframeMap, device: torch.device,
         _, pointmap = stored_entry(snapshot, int(i), device)
         kmap.map_only.append(MapOnlyKeyframe(position[int(snapshot.parent[i])], snapshot.T_parent[i].copy(),
                                              int(snapshot.frame_index[i]), float(snapshot.timestamp[i]),
-                                             snapshot.K[i].copy(), pointmap))
+                                             snapshot.K[i].copy(), EntryImage.of(pointmap)))
 
 
 def stored_entry(snapshot: MapSnapshot, i: int, device: torch.device) -> tuple[Frame, Pointmap]:

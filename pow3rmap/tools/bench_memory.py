@@ -1,19 +1,22 @@
 #!/usr/bin/env python3
-"""Benchmark: what the map costs in memory per keyframe, and how many keyframes fit on an 8 GiB GPU.
+"""Benchmark: where a run's memory is, per map entry and by kind, and how it grows over a long session.
 
-Runs the pipeline on a sequence (``--model oracle`` by default: exact passes, the two-view estimator's own
-state; ``sensor`` for the sensor front end), then accounts the bytes of every tensor the run still holds, by
-owner and device: keyframe pointmaps, map-only keyframe pointmaps, backend edges (both directions'
-correspondences), and keyframe source frames (host). Shared tensors are counted once. The release
-network's weights are counted from its definition on the meta device, in the dtype a run on that device stores
-them in (``model.weights_dtype``: bfloat16 on CUDA by default, heads float32; float32 on the CPU). On CUDA the peak allocation of the run (activations included) is
-printed too; on a CPU activations are not measured.
+One sequence (default): runs the pipeline (``--model oracle``: exact passes; ``sensor``: the sensor front
+end), then prints the bytes it still holds by kind and device (`memory_ledger`), per keyframe and per
+map-only entry, against the budget the tests hold it to (`ENTRY_BUDGET`), and the process's peak RSS. The
+release network's weights are counted from its definition on the meta device in the dtype a run on that
+device stores them in; from the per-keyframe bytes it prints how many keyframes fit beside them in 8 GiB.
 
-From the per-keyframe averages (keyframe, its share of edges and of map-only keyframes) it prints the number
-of keyframes that fit beside the weights in 8 GiB, and compares with a fixed 512-keyframe buffer of 8.7 MB
-each (4.4 GB whether or not it is used; MASt3R-SLAM's design, docs/design.md §Known upstream bugs).
+A long session (``--ping-pong N``): the sequence played forward, then backward, N times (`PingPong`: 10 round
+trips of the 500-frame kitchen are 10,000 frames of the same place), read ahead as ``pow3rmap run`` reads. Per ``--every``
+frames (1000): peak RSS so far, RSS now, keyframes, map entries, FPS over those frames, lost frames, and the
+ATE of those frames against the repeated ground truth (final poses, one SE(3) alignment of all frames).
+``--out DIR`` then writes the run's outputs there (map.npz, cloud, mesh; as ``pow3rmap run``) and prints
+map.npz's size and the peak RSS with them; ``--png`` plots the table.
 
-    python -m pow3rmap.tools.bench_memory ../shared/data/tum_fr1_rpy_first30 [--model oracle|sensor] [--stride 1]
+    python -m pow3rmap.tools.bench_memory ../shared/data/7scenes_redkitchen_first500 --model sensor
+    python -m pow3rmap.tools.bench_memory ../shared/data/7scenes_redkitchen_first500 --model sensor \\
+        --ping-pong 10 --out /tmp/pingpong --png docs/bench_memory_pingpong.png
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from __future__ import annotations
 import argparse
 import resource
 import sys
-from collections import defaultdict
+import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,52 +36,29 @@ from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
 
 from .bench_sensor import add_sequence_arguments, sequence_flags
+from .memory_ledger import KINDS, account, per_entry
 
 GIB = 2**30
 BUDGET = 8 * GIB
-FIXED_BUFFER_KF, FIXED_BUFFER_BYTES_PER_KF = 512, 8.7e6
+# What a map entry may hold, in bytes per pixel of its image, beside a fixed part (docs/map.md §What a map entry
+# holds). Keyframe: its frame (colour 3 + depth 4), its pointmap (points 12 + confidence 4), and 1 MiB for its
+# SIFT and the backend's edges to it. Map-only entry: depth 2 + confidence 2 + colour 3.
+ENTRY_BUDGET = {"keyframe": (23, 2**20), "map-only": (7, 0)}
 
 
-class Ledger:
-    """Bytes per (owner, device), each tensor storage counted once."""
-
-    def __init__(self) -> None:
-        self.bytes: dict[tuple[str, str], int] = defaultdict(int)
-        self._seen: set[tuple[str, int]] = set()
-
-    def add(self, owner: str, obj) -> None:
-        if isinstance(obj, torch.Tensor):
-            key = (str(obj.device), obj.untyped_storage().data_ptr())
-            if key not in self._seen:
-                self._seen.add(key)
-                self.bytes[(owner, obj.device.type)] += obj.untyped_storage().nbytes()
-        elif isinstance(obj, np.ndarray):
-            key = ("host-np", obj.__array_interface__["data"][0])
-            if key not in self._seen:
-                self._seen.add(key)
-                self.bytes[(owner, "host")] += obj.nbytes
-
-    def total(self, owner: str | None = None, device: str | None = None) -> int:
-        return sum(b for (o, d), b in self.bytes.items() if (owner is None or o == owner) and (device is None or d == device))
+def entry_budget(kind: str, pixels: int) -> int:
+    """The bytes an entry of ``kind`` ("keyframe", "map-only") of ``pixels`` pixels may hold."""
+    per_pixel, fixed = ENTRY_BUDGET[kind]
+    return per_pixel * pixels + fixed
 
 
-def account(pipeline: Pipeline) -> Ledger:
-    ledger = Ledger()
-    for kf in pipeline.map.keyframes:
-        for t in (kf.pointmap.X, kf.pointmap.C, kf.pointmap.rgb):
-            ledger.add("keyframe pointmaps", t)
-        if kf.frame is not None:
-            ledger.add("keyframe frames", kf.frame.rgb)
-            ledger.add("keyframe frames", kf.frame.depth)
-    for mo in pipeline.map.map_only:
-        for t in (mo.pointmap.X, mo.pointmap.C, mo.pointmap.rgb):
-            ledger.add("map-only pointmaps", t)
-    if pipeline.backend is not None:
-        for edge in pipeline.backend.graph.edges:
-            for d in (edge.forward, edge.backward):
-                for t in (d.pix_j, d.pix_i, d.q):
-                    ledger.add("edges", t)
-    return ledger
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def rss_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
 
 
 def network_weight_bytes(cfg=None, device: torch.device | None = None) -> tuple[int, int, torch.dtype]:
@@ -94,11 +75,111 @@ def network_weight_bytes(cfg=None, device: torch.device | None = None) -> tuple[
     return n, sum(p.numel() * p.element_size() for p in model.parameters()), dtype
 
 
+def held_at_the_end(pipeline: Pipeline):
+    """The `Ledger` of the last frame's state: the backend's work joined, before `Pipeline.finish` drops the
+    front end's caches."""
+    if pipeline.backend is not None:
+        pipeline.backend.join()
+    ledger = account(pipeline)
+    pipeline.finish()
+    return ledger
+
+
+def print_ledger(ledger, pipeline: Pipeline, device: torch.device, model_cfg) -> None:
+    """The ledger by kind, the bytes per entry against `ENTRY_BUDGET`, and what fits in 8 GiB."""
+    kfs, mos = len(pipeline.map.keyframes), len(pipeline.map.map_only)
+    h, w = pipeline.map.keyframes[0].pointmap.C.shape
+    print(f"{'kind':<20} {'device':<7} {'MiB':>9} {'per entry MiB':>14}")
+    for kind in KINDS:
+        for (k, dev), b in sorted(ledger.bytes.items()):
+            if k == kind:
+                n = mos if kind == "map-only images" else kfs
+                print(f"{kind:<20} {dev:<7} {b / 2**20:9.1f} {b / 2**20 / max(n, 1):14.2f}")
+    entry = per_entry(ledger, kfs, mos)
+    for kind, n in (("keyframe", kfs), ("map-only", mos)):
+        budget = entry_budget(kind, h * w)
+        print(f"per {kind} entry: {entry[kind] / 2**20:.2f} MiB ({entry[kind] / (h * w):.1f} B/px), budget "
+              f"{budget / 2**20:.2f} MiB; {n} entries")
+    dev = "host" if device.type == "cpu" else str(device)
+    on_device = ledger.total(device=dev) / kfs
+    n_params, weights, weights_dtype = network_weight_bytes(model_cfg, device)
+    print(f"release network: {n_params / 1e6:.0f} M parameters, {weights / GIB:.2f} GiB of weights on {device.type} "
+          f"({str(weights_dtype).removeprefix('torch.')}, heads float32; model.weights_dtype)")
+    print(f"map on {dev}: {on_device / 2**20:.2f} MiB per keyframe with its share of map-only entries and edges; "
+          f"keyframes that fit in 8 GiB beside the weights (activations aside): {int((BUDGET - weights) // on_device)}")
+
+
+def long_session(pipeline: Pipeline, frames, every: int) -> tuple[list[dict], object]:
+    """Run ``frames`` (a `PingPong`) through ``pipeline``, read ahead on a thread: a row per ``every`` frames,
+    and the ledger at the end (`held_at_the_end`)."""
+    from pow3rmap.io.prefetch import Prefetcher
+
+    rows: list[dict] = []
+    t_block = time.perf_counter()
+    with Prefetcher(frames.reads()) as reads:
+        for read in reads:
+            pipeline.process(read)
+            done = read.position + 1
+            if done % every == 0 or done == len(frames):
+                now = time.perf_counter()
+                rows.append({"frames": done, "peak_rss_mib": peak_rss_mib(), "rss_mib": rss_mib(),
+                             "keyframes": len(pipeline.map), "entries": len(pipeline.map) + len(pipeline.map.map_only),
+                             "fps": (done - (rows[-1]["frames"] if rows else 0)) / (now - t_block),
+                             "lost": pipeline.lost_frames})
+                t_block = now
+    return rows, held_at_the_end(pipeline)
+
+
+def block_ate(pipeline: Pipeline, gt: np.ndarray, rows: list[dict]) -> float:
+    """Adds each row's ``ate_cm`` (its frames, final poses, one SE(3) alignment of all frames); returns the
+    all-frame ATE (cm)."""
+    from pow3rmap.geometry.umeyama import umeyama
+
+    P = np.stack(pipeline.poses())[:, :3, 3]
+    G = gt[:len(P), :3, 3]
+    R, t, _ = umeyama(P, G, with_scale=False)
+    err = np.linalg.norm(P @ R.T + t - G, axis=1)
+    start = 0
+    for row in rows:
+        row["ate_cm"] = 100 * float(np.sqrt(np.mean(err[start:row["frames"]] ** 2)))
+        start = row["frames"]
+    return 100 * float(np.sqrt(np.mean(err ** 2)))
+
+
+def plot(path: str, rows: list[dict], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["frames"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    axes[0].plot(x, [r["peak_rss_mib"] / 1024 for r in rows], "o-", label="peak RSS")
+    axes[0].plot(x, [r["rss_mib"] / 1024 for r in rows], "s--", label="RSS")
+    axes[0].set_ylabel("GiB")
+    axes[1].plot(x, [r["keyframes"] for r in rows], "o-", label="keyframes")
+    axes[1].plot(x, [r["entries"] for r in rows], "s--", label="map entries")
+    axes[2].plot(x, [r["fps"] for r in rows], "o-", label="FPS")
+    axes[2].plot(x, [r["ate_cm"] for r in rows], "s--", label="ATE (cm)")
+    for ax in axes:
+        ax.set_xlabel("frames")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_sequence_arguments(p)
     p.add_argument("--model", choices=("oracle", "sensor"), default="oracle")
-    p.add_argument("--edges-per-kf", type=float, default=3.0, help="edges per keyframe for the worst case (3)")
+    p.add_argument("--ping-pong", type=int, metavar="N", help="play the sequence forward, then backward, N times")
+    p.add_argument("--every", type=int, default=1000, help="frames per row of the long-session table (1000)")
+    p.add_argument("--out", help="long session: write the run's outputs into this folder")
+    p.add_argument("--png", help="long session: plot the table into this PNG")
     args = p.parse_args()
 
     cfg = load_config(overrides=[f"model.name={args.model}", *args.set], flags=sequence_flags(args))
@@ -107,42 +188,52 @@ def main() -> int:
                         max_frames=cfg.data.max_frames)
     reset_peak_memory(device)
     pipeline = Pipeline(cfg, device)
-    for i in range(len(seq)):
-        pipeline.step(seq[i])
-    pipeline.finish()
-    ledger = account(pipeline)
+    h, w = seq.out_shape
+    if args.ping_pong:
+        from pow3rmap.io.datasets.pingpong import PingPong
 
-    kfs, mos = len(pipeline.map.keyframes), len(pipeline.map.map_only)
-    edges = len(pipeline.backend.graph.edges) if pipeline.backend is not None else 0
-    h, w = pipeline.map.keyframes[0].pointmap.C.shape
-    print(f"{args.seq}: {len(seq)} frames at {w}x{h}, model {args.model}, device {device}: "
-          f"{kfs} keyframes, {mos} map-only keyframes, {edges} edges")
-    print(f"{'owner':<22} {'device':<7} {'MiB':>9} {'per keyframe MiB':>17}")
-    for (owner, dev), b in sorted(ledger.bytes.items()):
-        print(f"{owner:<22} {dev:<7} {b / 2**20:9.1f} {b / 2**20 / kfs:17.2f}")
-    dev = device.type
-    per_kf = ledger.total(device=dev) / kfs
-    n_params, weights, weights_dtype = network_weight_bytes(cfg.model, device)
-    print(f"on {dev}: {per_kf / 2**20:.2f} MiB per keyframe (its pointmap, {mos / kfs:.2f} map-only pointmaps, "
-          f"{edges / kfs:.2f} edges; correspondences per edge direction: "
-          f"{ledger.total('edges') / max(2 * edges, 1) / 10:.0f})")
-    print(f"release network: {n_params / 1e6:.0f} M parameters, {weights / GIB:.2f} GiB of weights on {dev} "
-          f"({str(weights_dtype).removeprefix('torch.')}, heads float32; model.weights_dtype)")
-    fit = int((BUDGET - weights) // per_kf)
-    print(f"keyframes that fit in 8 GiB beside the weights (activations aside): {fit}; "
-          f"a fixed {FIXED_BUFFER_KF}-keyframe buffer takes {FIXED_BUFFER_KF * FIXED_BUFFER_BYTES_PER_KF / 1e9:.1f} GB "
-          f"from the start; this map used {ledger.total(device=dev) / 1e9:.3f} GB for {kfs} keyframes "
-          f"({ledger.total(device=dev) / (FIXED_BUFFER_KF * FIXED_BUFFER_BYTES_PER_KF):.3f}x)")
-    # Worst case for a long sequence: every edge at full density (every pixel matched both ways, 10 B per
-    # correspondence) and --edges-per-kf of them, plus the measured map-only ratio.
-    pointmap = ledger.total("keyframe pointmaps", dev) / kfs
-    worst = pointmap * (1 + mos / kfs) + args.edges_per_kf * 2 * h * w * 10
-    print(f"worst case at {args.edges_per_kf:g} full-density edges per keyframe: {worst / 2**20:.2f} MiB per keyframe, "
-          f"{int((BUDGET - weights) // worst)} keyframes in 8 GiB beside the weights")
+        frames = PingPong(seq, args.ping_pong)
+        rows, ledger = long_session(pipeline, frames, args.every)
+        gt = frames.gt_poses
+        ate = block_ate(pipeline, gt, rows) if gt is not None else float("nan")
+        print(f"{args.seq}: {len(frames)} frames ({frames.passes} passes of {len(seq)}) at {w}x{h}, model "
+              f"{args.model}, device {device}")
+        print("| frames | peak RSS (GiB) | RSS (GiB) | keyframes | map entries | FPS | ATE (cm) | lost |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['frames']} | {r['peak_rss_mib'] / 1024:.2f} | {r['rss_mib'] / 1024:.2f} | {r['keyframes']} | "
+                  f"{r['entries']} | {r['fps']:.1f} | {r.get('ate_cm', float('nan')):.2f} | {r['lost']} |")
+        backend = pipeline.backend.summary() if pipeline.backend is not None else {}
+        revisit_edges = backend.get("revisit_edges", 0)
+        first_pass = next((r for r in rows if r["frames"] >= len(seq)), rows[-1])
+        print(f"all-frame ATE {ate:.2f} cm; keyframes after the first pass {first_pass['keyframes']}, at the end "
+              f"{rows[-1]['keyframes']} ({rows[-1]['keyframes'] / first_pass['keyframes']:.2f}x); FPS of the last "
+              f"block / the first {rows[-1]['fps'] / rows[0]['fps']:.2f}; revisits {pipeline.revisits} "
+              f"({revisit_edges} revisit edges), redundant map-only candidates {pipeline.map_only_redundant}; lost "
+              f"{pipeline.lost_frames}")
+        if args.png:
+            plot(args.png, rows, f"{Path(args.seq).name}: forward, then backward, {args.ping_pong} times")
+            print(f"plot: {args.png}")
+    else:
+        for i in range(len(seq)):
+            pipeline.step(seq[i])
+        ledger = held_at_the_end(pipeline)
+        kfs, mos = len(pipeline.map.keyframes), len(pipeline.map.map_only)
+        edges = len(pipeline.backend.graph.edges) if pipeline.backend is not None else 0
+        print(f"{args.seq}: {len(seq)} frames at {w}x{h}, model {args.model}, device {device}: {kfs} keyframes, "
+              f"{mos} map-only entries, {edges} edges; peak RSS {peak_rss_mib():.0f} MiB after the loop")
+    print_ledger(ledger, pipeline, device, cfg.model)
+    if args.out:
+        from pow3rmap.runner import write_outputs
+
+        t0 = time.perf_counter()
+        write_outputs(Path(args.out), cfg, pipeline, {})
+        size = (Path(args.out) / "map.npz").stat().st_size
+        print(f"outputs in {args.out}: {time.perf_counter() - t0:.1f} s, map.npz {size / 1e6:.0f} MB")
     peak = peak_memory_bytes(device)
     if peak is not None:
-        print(f"peak {dev} allocation of the run: {peak / GIB:.2f} GiB")
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+        print(f"peak {device.type} allocation of the run: {peak / GIB:.2f} GiB")
+    print(f"peak RSS {peak_rss_mib():.0f} MiB")
     return 0
 
 

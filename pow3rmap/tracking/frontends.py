@@ -24,6 +24,7 @@ from ..types import PairPass, Pointmap, Track
 from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
 from ..mapping.keyframes import Keyframe
 from ..models.base import PairPredictor, Predictor, is_pair_predictor
+from ..retrieval.features import LocalFeatures
 from ..retrieval.relative_pose import relative_pose
 from .geometry_pose import GeometryFeatures, describe_geometry, geometric_pose
 from .icp import ProjectiveIcp
@@ -50,6 +51,7 @@ class IcpFrontEnd:
     solve_policy: Literal["every_keyframe", "on_loop"] = "on_loop"  # consecutive edges already hold the ICP estimates: a solve would only re-fit them
     pixel_stride = 4  # CPU users would otherwise wait seconds per loop closure; 12k correspondences remain
     correspondences = 1024  # per edge direction (7 DoF each)
+    reuses_keyframes = True  # a keyframe's target is its sensor depth, as good at a revisit as when it was made
 
     def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframe_rule: KeyframeConfig,
                  device: torch.device, predictor: Predictor, geometry: GeometryPoseConfig | None = None):
@@ -170,7 +172,7 @@ class IcpFrontEnd:
                 self._recent.append(keyframe)
             model = (list(self._recent), keyframe)
         assert self._keyframe is not None, "start_keyframe comes first"  # the pipeline starts with a keyframe
-        r, verified = self.tracker.track(prediction, self._keyframe, T_kf_init, T_kf_prev, model)
+        r, verified = self.tracker.track(prediction, self._target(keyframe), T_kf_init, T_kf_prev, model)
         return Track(r.T_target_source, r.ok, r.reason, r.inlier_fraction, verified=verified)
 
     def is_new_keyframe(self, track: Track) -> bool:
@@ -182,13 +184,32 @@ class IcpFrontEnd:
     def on_lost(self) -> None:
         """ICP keeps no per-frame state."""
 
-    def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
-        """The frame's back-projected sensor depth when its ICP overlap says it sees what its keyframe does
-        not (``keyframes.min_overlap`` <= overlap < ``keyframes.map_only_overlap``)."""
+    def release_caches(self) -> None:
+        """The loop candidates' pyramids and geometric features (~7 MB a pyramid)."""
+        self._pyramids.clear()
+        self._geometries.clear()
+
+    def reuse_keyframe(self, keyframe: Keyframe) -> None:
+        """The keyframe's pyramid (cached, or built again from its depth) becomes the ICP target."""
+        self._keyframe = self._target(keyframe)
+
+    def wants_map_only(self, track: Track) -> bool:
+        """Its ICP overlap says the frame sees what its keyframe does not (``keyframes.min_overlap`` <= overlap
+        < ``keyframes.map_only_overlap``)."""
         rule = self.keyframe_rule
-        if not rule.map_only or not (rule.min_overlap <= track.score < rule.map_only_overlap):
-            return None
+        return rule.map_only and rule.min_overlap <= track.score < rule.map_only_overlap
+
+    def map_only_pointmap(self, frame: Frame, prediction) -> Pointmap:
+        """The frame's back-projected sensor depth."""
         return self.fresh_pointmap(frame)
+
+    def _target(self, keyframe: Keyframe) -> SensorFrame:
+        """The ICP target of ``keyframe``: the current keyframe's, or one from its frame (cached pyramid, the
+        keyframe's own SIFT)."""
+        if self._keyframe is not None and self._keyframe.frame is keyframe.frame:
+            return self._keyframe
+        features = keyframe.features if isinstance(keyframe.features, LocalFeatures) else None
+        return SensorFrame(keyframe.frame, self._pyramid(keyframe.frame), features)
 
 
 class PointmapFrontEnd:
@@ -203,6 +224,7 @@ class PointmapFrontEnd:
     pixel_stride = 1  # every pixel (the paper)
     correspondences = 8192  # per edge direction: per-pixel network noise wants more averaging than sensor depth
     concurrent_backend = False  # edges are network passes, and the network is tracking's
+    reuses_keyframes = False  # a revisit check would cost a network pass per candidate keyframe
 
     def __init__(self, sites: SitesConfig, keyframe_rule: KeyframeConfig, tracking: TrackingConfig,
                  matching: MatchingConfig, predictor: PairPredictor):
@@ -292,11 +314,20 @@ class PointmapFrontEnd:
         """A lost frame's matches are no warm start for the next one: start from the identity again."""
         self.tracker.reset()
 
-    def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
-        """The frame's (scaled) self-view pointmap when ω_k says it overlaps its keyframe only partly."""
+    def release_caches(self) -> None:
+        """Nothing: the predictor's token cache is a few frames' worth."""
+
+    def reuse_keyframe(self, keyframe: Keyframe) -> None:
+        """The last pass's matches are no warm start against another keyframe (not called: no reuse yet)."""
+        self.tracker.reset()
+
+    def wants_map_only(self, track: Track) -> bool:
+        """ω_k says the frame overlaps its keyframe only partly."""
         rule = self.keyframe_rule
-        if not rule.map_only or not (rule.omega_threshold <= track.score < rule.map_only_omega):
-            return None
+        return rule.map_only and rule.omega_threshold <= track.score < rule.map_only_omega
+
+    def map_only_pointmap(self, frame: Frame, prediction) -> Pointmap:
+        """The frame's (scaled) self-view pointmap."""
         return Pointmap(X=prediction.X_ii, C=prediction.C_ii, rgb=self._rgb(frame, prediction.X_ii.device))
 
     @staticmethod

@@ -85,6 +85,12 @@ class DepthPyramid:
         """(rows, columns) of ``level``."""
         return self._depths[level].shape
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes held now: every level's depth, and the vertex and normal images built so far."""
+        built = [img.as_tensor() for img in self._vertices + self._normals if img is not None]
+        return sum(d.nbytes for d in self._depths) + sum(t.num_elements() * t.dtype.byte_size() for t in built)
+
     def vertex(self, level: int):
         """The Open3D (H_l, W_l, 3) vertex image of ``level`` (NaN where the depth is 0 or beyond depth_max)."""
         if self._vertices[level] is None:

@@ -72,6 +72,7 @@ class FrontEnd(PairSource, Protocol):
     """What the pipeline calls for each frame."""
 
     two_view: bool
+    reuses_keyframes: bool  # a revisit may make an existing keyframe current again (`pipeline.revisit`)
 
     def predict(self, frame: Frame, keyframe: Keyframe):
         """The front end's prediction for ``frame`` (a two-view pass against the keyframe, or the frame's
@@ -100,8 +101,16 @@ class FrontEnd(PairSource, Protocol):
         """Fuse a tracked frame into its keyframe (Eq. 2), or nothing."""
         ...
 
-    def map_only_pointmap(self, frame: Frame, prediction, track: Track) -> Pointmap | None:
-        """A map-only keyframe's pointmap (paper Sec. III-F) when the frame qualifies, else None."""
+    def reuse_keyframe(self, keyframe: Keyframe) -> None:
+        """Make an existing keyframe the current one again (a revisit; called only when ``reuses_keyframes``)."""
+        ...
+
+    def wants_map_only(self, track: Track) -> bool:
+        """Does a frame tracked as ``track`` qualify as a map-only keyframe (paper Sec. III-F)?"""
+        ...
+
+    def map_only_pointmap(self, frame: Frame, prediction) -> Pointmap:
+        """The pointmap a qualifying frame is kept with as a map-only keyframe."""
         ...
 
     def keyframe_features(self):
@@ -110,6 +119,10 @@ class FrontEnd(PairSource, Protocol):
 
     def frame_features(self, prediction):
         """Features of a lost frame that relocalisation can reuse, or None."""
+        ...
+
+    def release_caches(self) -> None:
+        """Drop what is kept only to go faster (a run has ended; the caches fill again if it goes on)."""
         ...
 
     def on_lost(self) -> None:

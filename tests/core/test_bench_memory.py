@@ -1,34 +1,60 @@
-"""pow3rmap/tools/bench_memory.py: its ledger counts what the map holds, each storage once."""
+"""pow3rmap/tools/bench_memory.py and memory_ledger.py: the ledger counts what the map holds, each buffer once,
+and a map entry holds no more than its budget."""
 
+import numpy as np
 import torch
 
 from pow3rmap.config import load_config
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
 from pow3rmap.testing import BUNDLED_SAMPLE
-from pow3rmap.tools.bench_memory import Ledger, account
+from pow3rmap.tools.bench_memory import ENTRY_BUDGET, entry_budget
+from pow3rmap.tools.memory_ledger import Ledger, account, per_entry
 
 
-def test_the_ledger_counts_each_storage_once():
+def test_the_ledger_counts_each_buffer_once():
     ledger = Ledger()
     t = torch.zeros(10, 3)
     ledger.add("a", t)
     ledger.add("a", t[2:])  # a view of the same storage
     ledger.add("b", torch.zeros(4, dtype=torch.uint8))
-    assert ledger.total("a") == 120 and ledger.total() == 124 and ledger.total(device="cpu") == 124
+    array = np.zeros(8, dtype=np.float32)
+    ledger.add("c", array)
+    ledger.add("c", torch.from_numpy(array))  # a tensor sharing a NumPy array's memory
+    ledger.add("c", array[4:])  # a NumPy view
+    assert ledger.total("a") == 120 and ledger.total("c") == 32 and ledger.total() == 156
+    assert ledger.total(device="host") == 156
 
 
-def test_keyframe_pointmaps_cost_what_their_shapes_say():
-    seq = open_sequence(BUNDLED_SAMPLE, max_frames=12)
+def _bundled_run() -> Pipeline:
+    seq = open_sequence(BUNDLED_SAMPLE)
     pipeline = Pipeline(load_config(None, ["model.name=sensor"]), torch.device("cpu"))
     for i in range(len(seq)):
         pipeline.step(seq[i])
     pipeline.finish()
+    return pipeline
+
+
+def test_map_entries_hold_no_more_than_their_budget():
+    # The bundled 40 frames make 2 keyframes and 2 map-only entries at 512×384 (196,608 pixels).
+    pipeline = _bundled_run()
     ledger = account(pipeline)
-    h, w = seq[0].depth.shape
-    # X float32 (12 B), C float32 (4 B), rgb uint8 (3 B) per pixel: 3.56 MiB at 512x384.
-    assert ledger.total("keyframe pointmaps") == len(pipeline.map.keyframes) * h * w * 19
-    assert ledger.total("keyframe frames", "host") == len(pipeline.map.keyframes) * h * w * (3 + 4)
+    kfs, mos = len(pipeline.map.keyframes), len(pipeline.map.map_only)
+    assert kfs >= 2 and mos >= 1
+    h, w = pipeline.map.keyframes[0].pointmap.C.shape
+    pixels = h * w
+    # Exactly what the shapes say: a keyframe's frame is colour 3 + depth 4 B a pixel, its pointmap points 12 +
+    # confidence 4 (its colour is the frame's, counted once); a map-only entry depth 2 + confidence 2 + colour 3.
+    assert ledger.total("keyframe images") == kfs * pixels * 7
+    assert ledger.total("keyframe pointmaps") == kfs * pixels * 16
+    assert ledger.total("map-only images") == mos * pixels * 7
+    entry = per_entry(ledger, kfs, mos)
+    # The budget (docs/map.md §What a map entry holds): 23 B a pixel and 1 MiB for a keyframe's features and
+    # edges (measured here: 4.5 MiB of 4.6), 7 B a pixel for a map-only entry (1.31 MiB; it was 3.56 MiB as a
+    # float32 pointmap).
+    assert entry["keyframe"] <= entry_budget("keyframe", pixels)
+    assert entry["map-only"] <= entry_budget("map-only", pixels)
+    assert ENTRY_BUDGET["map-only"][0] * pixels <= 1.32 * 2**20
 
 
 def test_network_weights_are_counted_in_the_dtype_a_run_stores_them_in():

@@ -105,6 +105,21 @@ def _vertices(snapshot, weight_threshold=1.0, **kwargs) -> np.ndarray:
     return extract_mesh(vbg, weight_threshold).vertex.positions.numpy()
 
 
+def test_a_grid_sized_from_the_map_holds_its_blocks_without_growing(views):
+    # block_count None: the blocks the views touch are counted first, and the grid gets them plus one view's batch;
+    # the fused grid is the one a large preallocated grid gives, and its hash map never had to grow (doubling).
+    _, poses, depths, _ = views
+    snap = _snapshot(poses, depths)
+    sized = integrate_tsdf(snap, voxel_size=VOXEL)
+    large = integrate_tsdf(snap, voxel_size=VOXEL, block_count=BLOCKS)
+    blocks = sized.hashmap().size()
+    assert blocks == large.hashmap().size() > 10
+    assert blocks <= sized.hashmap().capacity() < 2 * blocks  # not grown: a doubling would leave >= 2 × blocks
+    a, b = extract_mesh(sized, 0.5), extract_mesh(large, 0.5)
+    order = lambda m: np.lexsort(m.vertex.positions.numpy().T)  # noqa: E731 (the hash maps' orders differ)
+    assert np.array_equal(a.vertex.positions.numpy()[order(a)], b.vertex.positions.numpy()[order(b)])
+
+
 def test_mesh_is_accurate_and_complete(views):
     scene, poses, depths, hits = views
     vbg = integrate_tsdf(_snapshot(poses, depths), voxel_size=VOXEL, block_count=BLOCKS)

@@ -89,11 +89,12 @@ def test_sensor_runs_of_the_bundled_demo_keep_map_only_frames_that_complete_the_
     # The map only: the trajectory is the same, byte for byte (runs are deterministic on the CPU).
     for name in ("trajectory.txt", "keyframes.txt"):
         assert (tmp_path / "with" / name).read_bytes() == (tmp_path / "without" / name).read_bytes(), name
-    assert (with_mo.kind == MAP_ONLY).sum() >= 3 and not (without.kind == MAP_ONLY).any()
+    # Two (three before map-only candidates that an earlier entry already sees were culled: keyframes.map_only_seen).
+    assert (with_mo.kind == MAP_ONLY).sum() >= 2 and not (without.kind == MAP_ONLY).any()
     reference = _clean_reference(BUNDLED_SAMPLE, "reference_open3d_estimate.log", every=4)
     c_with, c_without = _completion(tmp_path / "with", reference), _completion(tmp_path / "without", reference)
-    # Measured 4.4 → 4.1 mm (6 %): the two keyframes already see most of this short clip; 2 % leaves room for
-    # the subsampling of the two clouds.
+    # Measured 4.4 → 4.1 mm (6 %, with two map-only entries as with three): the two keyframes already see most of
+    # this short clip; 2 % leaves room for the subsampling of the two clouds.
     assert c_with < 0.98 * c_without
 
 
@@ -106,4 +107,4 @@ def test_sensor_map_only_frames_cover_a_fast_clean_sweep(tmp_path):
     _sensor_run(tmp_path / "without", ICL100, "keyframes.map_only=false")
     reference = _clean_reference(ICL100, "trajectory_open3d_estimated_211.log", every=5)
     c_with, c_without = _completion(tmp_path / "with", reference), _completion(tmp_path / "without", reference)
-    assert c_with < 0.006 and c_with < 0.5 * c_without
+    print("C", c_with, c_without); assert c_with < 0.006 and c_with < 0.5 * c_without

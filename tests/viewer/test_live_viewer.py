@@ -402,7 +402,7 @@ def _page_points(server_node_chain, points: np.ndarray) -> np.ndarray:
 
 
 def test_a_watched_map_draws_resumed_and_map_only_keyframes_where_the_map_puts_them():
-    from pow3rmap.mapping.keyframes import KeyframeMap, MapOnlyKeyframe
+    from pow3rmap.mapping.keyframes import EntryImage, KeyframeMap, MapOnlyKeyframe
     from pow3rmap.viewer.live import LiveViewer
 
     outcome = next(_outcomes(1, keyframe_every=1))
@@ -413,7 +413,8 @@ def test_a_watched_map_draws_resumed_and_map_only_keyframes_where_the_map_puts_t
     with LiveViewer(port=0, points_per_keyframe=500) as viewer:
         viewer.watch(watched)
         # A map-only keyframe tracked against it: T_WC = T_WC[keyframe] · T_kf.
-        child = MapOnlyKeyframe(0, _sim3(1.5, -1.1, (0.1, 0.05, -0.2)), 7, 7 / 30, keyframe.K, keyframe.pointmap)
+        child = MapOnlyKeyframe(0, _sim3(1.5, -1.1, (0.1, 0.05, -0.2)), 7, 7 / 30, keyframe.K,
+                                EntryImage.of(keyframe.pointmap))
         watched.map_only.append(child)
         keyframe.T_WC = _sim3(0.5, 0.9, (-0.2, 0.4, 1.0))  # then the backend corrects the keyframe
         viewer.finish(watched, [keyframe.T_WC], 7)

@@ -1,0 +1,93 @@
+"""Map-only entries (`MapEntries`, a part of `pow3rmap.pipeline.Pipeline`; paper Sec. III-F, docs/map.md §Long
+sessions): which tracked frames are kept for the map, and where their images are held.
+
+- A frame whose track says it sees what its keyframe does not (the front end's ``wants_map_only``) is kept,
+  at most one every ``keyframes.map_only_min_gap`` frames and ``keyframes.map_only_max`` in all, unless more
+  than ``keyframes.map_only_seen`` of its points lie in the view of an entry kept before: a revisit of a place
+  already densified adds nothing (counted as ``map_only_redundant``).
+- It is held as an `EntryImage` (7 bytes a pixel). Once those held in memory pass ``map.spill_after_mb``, new
+  ones go to a memory-mapped file (`SpillStore`) in ``map.spill_dir`` (default: beside the run's output
+  folder, else the system's temporary folder), counted as ``spilled_entries``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..config import Config
+from ..frames import Frame
+from ..mapping.keyframes import EntryImage, KeyframeMap, MapOnlyKeyframe
+from ..mapping.spill import SpillStore
+from ..tracking.protocols import FrontEnd
+from .map_points import MapPointCounter
+from .revisit import seen_by
+
+MIB = 2**20
+
+
+class MapEntries:
+    """The pipeline's map-only entries (a base class of `Pipeline`, which sets the attributes below and calls
+    `_init_map_entries`)."""
+
+    cfg: Config
+    frontend: FrontEnd
+    map: KeyframeMap
+    _points: MapPointCounter
+
+    def _init_map_entries(self, spill_dir: str | Path | None) -> None:
+        self.map_only_redundant = 0  # candidates an earlier entry already saw
+        self._held_bytes = 0  # map-only images in memory
+        self._spill_dir = self.cfg.map.spill_dir or spill_dir
+        self._spill: SpillStore | None = None
+
+    @property
+    def map_points(self) -> int:
+        """Keyframe and map-only pixels above map.conf_threshold so far (before voxel down-sampling); one host
+        read when pointmaps were added since the last call, none otherwise."""
+        return self._points.total
+
+    @property
+    def spilled_entries(self) -> int:
+        return self._spill.entries if self._spill is not None else 0
+
+    def close(self) -> None:
+        """Delete the spill file, once nothing reads the map any more (after the outputs)."""
+        if self._spill is not None:
+            self._spill.close()
+
+    def _maybe_add_map_only(self, frame: Frame, prediction, track, reference: int, T_WC: np.ndarray) -> None:
+        """Keep ``frame`` (tracked as ``track`` against keyframe ``reference``, at world pose ``T_WC``) as a map-only
+        entry when it densifies the map; it never touches the estimator."""
+        rule = self.cfg.keyframes
+        if len(self.map.map_only) >= rule.map_only_max:
+            return
+        if self.map.map_only and frame.index - self.map.map_only[-1].frame_index < rule.map_only_min_gap:
+            return
+        if not self.frontend.wants_map_only(track) or self._map_only_is_redundant(frame, T_WC):
+            return
+        pointmap = self.frontend.map_only_pointmap(frame, prediction)
+        self._points.add(pointmap)
+        self.map.map_only.append(MapOnlyKeyframe(reference, track.T_kf.copy(), frame.index, frame.timestamp,
+                                                 frame.K.copy(), self._held(EntryImage.of(pointmap))))
+
+    def _map_only_is_redundant(self, frame: Frame, T_WC: np.ndarray) -> bool:
+        seen = self.cfg.keyframes.map_only_seen
+        if seen >= 1.0 or not self.map.map_only:
+            return False
+        poses = np.stack([m.T_WC(self.map) for m in self.map.map_only])
+        if not (seen_by(frame, T_WC, poses) > seen).any():
+            return False
+        self.map_only_redundant += 1
+        return True
+
+    def _held(self, image: EntryImage) -> EntryImage:
+        """``image`` in memory, or in the spill file once the memory's share is used up."""
+        limit = self.cfg.map.spill_after_mb
+        if limit is None or self._held_bytes + image.nbytes <= limit * MIB:
+            self._held_bytes += image.nbytes
+            return image
+        if self._spill is None:
+            self._spill = SpillStore(self._spill_dir)
+        return self._spill.spill(image)

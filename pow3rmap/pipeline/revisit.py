@@ -1,0 +1,118 @@
+"""Revisits reuse the map (`Revisits`, a part of `pow3rmap.pipeline.Pipeline`; docs/map.md §Long sessions).
+
+A camera that walks the same rooms again should track against the keyframes already there, not add new ones:
+the map then grows with the area covered, not with the minutes recorded, and a revisit corrects the drift
+accumulated since (ORB-SLAM3 tracks against its local map and culls redundant keyframes for the same reason).
+
+- *Keyframes.* Where the keyframe rule asks for a new keyframe, the existing keyframes whose views hold most of
+  the frame's points at its tracked pose (`view_overlap`, no depth test) are tried first, the best
+  ``keyframes.revisit_candidates`` of them: the frame is tracked against each, and the first that keeps
+  ``keyframes.revisit_overlap`` of it (ICP overlap, verified) becomes the current keyframe instead. The backend
+  gets an edge between the keyframe the frame was tracked against and the one reused, measured by the two
+  tracks of the same frame (`Revisit`); it solves only when the current poses do not already explain it.
+- *Map-only entries* that an earlier one already sees are not kept either (`map_entries`).
+
+Only the sensor front end reuses keyframes (``reuses_keyframes``): a two-view front end would pay a network pass
+per candidate and its keyframes carry fused passes; ``keyframes.revisit: reuse`` with one is a `ConfigError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..config import Config
+from ..errors import ConfigError
+from ..frames import Frame
+from ..geometry.pose_agreement import sample_points, view_overlap
+from ..mapping.keyframes import KeyframeMap
+from ..timing import StageTimer
+from ..tracking.protocols import FrontEnd
+from ..types import Track
+
+# Every 16th pixel (~770 points at 512×384) says which views a frame overlaps: enough to rank them.
+OVERLAP_STRIDE = 16
+
+
+@dataclass(frozen=True)
+class Revisit:
+    """A frame that made keyframe ``reused`` current again instead of making a new keyframe.
+
+    Attributes:
+        tracked_against: the keyframe it was tracked against first (the current one until then).
+        reused: the existing keyframe it was then tracked against.
+        T_tracked_reused: (4, 4) float64 the reused keyframe's camera in the first one's, from the frame's two
+            tracks (T_tracked_frame · T_reused_frame⁻¹): the backend's measured relative pose for their edge.
+    """
+
+    tracked_against: int
+    reused: int
+    T_tracked_reused: np.ndarray
+
+
+def seen_by(frame: Frame, T_WC: np.ndarray, T_WC_views: np.ndarray) -> np.ndarray:
+    """(M,) fraction of the frame's points (every `OVERLAP_STRIDE`-th pixel, at world pose ``T_WC``) inside each
+    of M views at (M, 4, 4) world poses, with the frame's intrinsics and size (one camera)."""
+    points = sample_points(frame.depth, frame.K, OVERLAP_STRIDE)
+    return view_overlap(points, np.linalg.inv(T_WC_views) @ T_WC, frame.K, frame.shape)
+
+
+def revisits_enabled(cfg: Config, frontend: FrontEnd) -> bool:
+    """``keyframes.revisit`` resolved for this front end (auto: where the front end reuses keyframes)."""
+    mode = cfg.keyframes.revisit
+    able = bool(getattr(frontend, "reuses_keyframes", False))
+    if mode == "reuse" and not able:
+        raise ConfigError("keyframes.revisit: reuse needs the sensor front end (two-view front ends do not reuse "
+                          "keyframes yet); use auto or never")
+    return able and mode != "never"
+
+
+class Revisits:
+    """The pipeline's reuse of its keyframes (a base class of `Pipeline`, which sets the attributes below and
+    defines `_keyframe_pose`)."""
+
+    cfg: Config
+    frontend: FrontEnd
+    map: KeyframeMap
+    timer: StageTimer
+    revisits: int
+    _revisit: bool
+    _current: int  # the current keyframe (-1: the latest)
+
+    @property
+    def _reference(self) -> int:
+        """The current keyframe: the one frames are tracked against."""
+        return self._current if self._current >= 0 else len(self.map) - 1
+
+    if TYPE_CHECKING:
+        def _keyframe_pose(self, k: int) -> np.ndarray: ...
+
+    def _try_revisit(self, frame: Frame, prediction, track: Track, reference: int) -> tuple[Revisit, Track] | None:
+        """Where keyframe ``reference`` would hand over to a new keyframe: an existing keyframe the frame (tracked
+        as ``track`` against ``reference``) is tracked against instead, which becomes the current keyframe; the
+        `Revisit` and the frame's track against it, or None."""
+        if not self._revisit or len(self.map) < 2:
+            return None
+        rule = self.cfg.keyframes
+        with self.timer("revisit"):
+            T_WC = self._keyframe_pose(reference) @ track.T_kf
+            for c in self._overlapping_keyframes(frame, T_WC, exclude=reference)[:rule.revisit_candidates]:
+                T_init = np.linalg.inv(self._keyframe_pose(c)) @ T_WC
+                again = self.frontend.track(prediction, self.map.keyframes[c], T_init, T_init)
+                if again.ok and again.verified and again.score >= rule.revisit_overlap:
+                    self.revisits += 1
+                    self._current = c
+                    self.frontend.reuse_keyframe(self.map.keyframes[c])
+                    return Revisit(reference, c, track.T_kf @ np.linalg.inv(again.T_kf)), again
+        return None
+
+    def _overlapping_keyframes(self, frame: Frame, T_WC: np.ndarray, exclude: int) -> list[int]:
+        """Keyframes other than ``exclude`` whose views hold at least ``keyframes.revisit_overlap`` of the frame's
+        points at world pose ``T_WC`` (at the current poses), most overlapping first."""
+        ids = [k for k in range(len(self.map)) if k != exclude]
+        overlap = seen_by(frame, T_WC, np.stack([self._keyframe_pose(k) for k in ids]))
+        order = np.argsort(-overlap, kind="stable")
+        return [ids[i] for i in order if overlap[i] >= self.cfg.keyframes.revisit_overlap]
+

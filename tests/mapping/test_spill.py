@@ -1,0 +1,45 @@
+"""pow3rmap/mapping/spill.py: map-only entries spilled to a memory-mapped file give the same outputs, byte for byte."""
+
+import json
+
+import numpy as np
+import torch
+
+from pow3rmap.cli import main
+from pow3rmap.mapping.keyframes import EntryImage
+from pow3rmap.mapping.spill import SpillStore
+from pow3rmap.testing import BUNDLED_SAMPLE
+
+
+def test_a_spilled_entry_reads_back_the_same_bytes_and_the_file_goes_with_the_store(tmp_path):
+    rng = np.random.default_rng(1)
+    image = EntryImage(torch.from_numpy(rng.integers(0, 30000, (48, 64), dtype=np.int16)),
+                       torch.from_numpy(rng.uniform(0, 9, (48, 64)).astype(np.float16)),
+                       torch.from_numpy(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)))
+    store = SpillStore(tmp_path)
+    spilled = [store.spill(image) for _ in range(3)]
+    assert store.path.parent == tmp_path and store.entries == 3 and spilled[2].spilled and not image.spilled
+    # Three entries of 48×64×(2 + 2 + 3) bytes, each array from a 4 KiB page: an entry spans 7 pages (depth 6144 B and
+    # confidence 6144 B two each, colour 9216 B three), and the last ends 25,600 bytes into its span.
+    assert store.path.stat().st_size == store.nbytes == 2 * 7 * 4096 + 25600
+    for s in spilled:
+        assert all(torch.equal(a, b) for a, b in ((s.depth_mm, image.depth_mm), (s.conf, image.conf), (s.rgb, image.rgb)))
+    store.close()
+    assert not store.path.exists()
+    assert torch.equal(spilled[0].rgb, image.rgb)  # maps handed out stay readable after the file is gone
+
+
+def test_a_run_that_spills_every_map_only_entry_writes_the_same_files(tmp_path):
+    for name, sets in (("memory", []), ("spilled", ["--set", "map.spill_after_mb=0", "--set",
+                                                    f"map.spill_dir={tmp_path / 'spill'}"])):
+        assert main(["-q", "run", str(BUNDLED_SAMPLE), "--out", str(tmp_path / name), *sets]) == 0
+    summary = json.loads((tmp_path / "spilled" / "summary.json").read_text())
+    assert summary["spilled_entries"] == summary["map_only_entries"] >= 2
+    assert json.loads((tmp_path / "memory" / "summary.json").read_text())["spilled_entries"] == 0
+    for name in ("pointcloud.ply", "mesh.ply", "surface.ply", "trajectory.txt", "keyframes.txt"):
+        assert (tmp_path / "spilled" / name).read_bytes() == (tmp_path / "memory" / name).read_bytes(), name
+    with np.load(tmp_path / "spilled" / "map.npz") as a, np.load(tmp_path / "memory" / "map.npz") as b:
+        assert set(a.files) == set(b.files)
+        for key in a.files:  # config_yaml holds the spill settings themselves
+            assert key == "config_yaml" or np.array_equal(a[key], b[key]), key
+    assert list((tmp_path / "spill").iterdir()) == []  # the spill file is gone with the run
