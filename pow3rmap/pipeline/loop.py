@@ -30,7 +30,7 @@ from .marks import frame_mark, joined_keyframes
 from .motion import motion_prior
 from .lost import LostFrames
 from .map_entries import MapEntries
-from .revisit import Revisit, Revisits, revisits_enabled
+from .revisit import Revisit, Revisits
 from .results import AddedKeyframe, FrameOutcome, StepResult, tracked_result
 from .resume import ResumeError, load_map
 from .status import FrameMark, FrameStatus
@@ -103,9 +103,7 @@ class Pipeline(LostFrames, Revisits, MapEntries):
                                 sync=self.timer.sync, geometry=cfg.geometry_pose)
                         if cfg.backend.enabled else None)
         self.hybrid = HybridFrames(cfg.hybrid, device) if cfg.hybrid.enabled else None
-        self._current = -1  # the keyframe frames are tracked against (-1: the latest, as after `resume_from`)
-        self._revisit = revisits_enabled(cfg, self.frontend)
-        self.revisits = 0  # keyframes reused instead of new ones (`Revisits`)
+        self._init_revisits()
         self._init_map_entries(spill_dir)
 
     def resume_from(self, snapshot: MapSnapshot) -> None:

@@ -70,16 +70,18 @@ def revisits_enabled(cfg: Config, frontend: FrontEnd) -> bool:
 
 
 class Revisits:
-    """The pipeline's reuse of its keyframes (a base class of `Pipeline`, which sets the attributes below and
-    defines `_keyframe_pose`)."""
+    """The pipeline's reuse of its keyframes (a base class of `Pipeline`, which sets the attributes below, calls
+    `_init_revisits` and defines `_keyframe_pose`)."""
 
     cfg: Config
     frontend: FrontEnd
     map: KeyframeMap
     timer: StageTimer
-    revisits: int
-    _revisit: bool
-    _current: int  # the current keyframe (-1: the latest)
+
+    def _init_revisits(self) -> None:
+        self._current = -1  # the keyframe frames are tracked against (-1: the latest, as after `resume_from`)
+        self._revisit = revisits_enabled(self.cfg, self.frontend)
+        self.revisits = 0  # keyframes reused instead of new ones
 
     @property
     def _reference(self) -> int:
