@@ -17,6 +17,18 @@ The library never configures logging handlers; only the CLI does.
 
 import logging
 
-__version__ = "0.1.0"
+from .version import __version__
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
+
+__all__ = ["Mapper", "TrackResult", "__version__"]
+
+
+def __getattr__(name: str):
+    """``pow3rmap.Mapper`` and ``pow3rmap.TrackResult`` (pow3rmap/api.py), imported on first use: ``import pow3rmap``
+    itself stays light (no torch, no Open3D)."""
+    if name in ("Mapper", "TrackResult"):
+        from . import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

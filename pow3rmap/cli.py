@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
-from . import __version__
+from .version import __version__
 from .device import DEVICE_NAMES
 from .errors import Pow3rmapError, Terminated
 
@@ -201,7 +201,7 @@ def _add_export(sub, common: argparse.ArgumentParser) -> None:
     exp.add_argument("--pcd", metavar="PATH", help="point cloud to write (default: RUN_DIR/pointcloud.ply)")
     exp.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C")
     exp.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling in metres (0 = none)")
-    exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh (.ply/.obj); "
+    exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh (.ply/.obj/.glb/.gltf); "
                      "settings in the tsdf config section")
     exp.set_defaults(handler=_cmd_export)
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from .version import __version__
 from .config import Config
 from .errors import DatasetError
 from .mapping.export import export_mesh, export_point_cloud
@@ -144,7 +144,7 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
 
 
 @dataclass
-class _Ending:
+class RunEnding:
     """How `_drive`'s loop ended: stopped early (Ctrl-C or SIGTERM), by which exception, after how long."""
 
     interrupted: bool = False
@@ -154,14 +154,14 @@ class _Ending:
     dropped_frames: int = 0
 
 
-def _drive(cfg: Config, sequence, pipeline, observers: RunObservers) -> _Ending:
+def _drive(cfg: Config, sequence, pipeline, observers: RunObservers) -> RunEnding:
     """Feed the sequence's frames (paced, read ahead as ``cfg.source`` says) through ``pipeline``; an interrupt
     or crash after the first frame is kept in the result so that the frames before it can be written."""
     from .errors import Terminated
     from .io.prefetch import Prefetcher, paced
     from .pipeline import ResumeError
 
-    ending = _Ending()
+    ending = RunEnding()
     reads = sequence.reads()
     if cfg.source.realtime and not sequence.live:
         reads = paced(reads)  # a recording or folder delivered as its camera did
@@ -193,7 +193,7 @@ def _drive(cfg: Config, sequence, pipeline, observers: RunObservers) -> _Ending:
     return ending
 
 
-def run_summary(cfg: Config, seq: str, sequence, device, pipeline, ending: _Ending) -> dict:
+def run_summary(cfg: Config, seq: str, sequence, device, pipeline, ending: RunEnding) -> dict:
     """summary.json's content (before the output timings `write_outputs` adds)."""
     wall_s = ending.wall_s
     summary = {

@@ -77,7 +77,7 @@ def count_host_reads(accelerator_policy: bool = True) -> Iterator[collections.Co
     the CPU: `pow3rmap.device.host_reads_are_free` answers False, so code that reads freely on the CPU only (an
     early return, a convergence test every iteration) takes its accelerator path, whose reads are then counted.
     """
-    from . import device as device_module
+    import pow3rmap.device as device_module  # the module itself (its functions are patched), not the root package
 
     counts: collections.Counter = collections.Counter()
     patched: list[tuple[object, str, object, bool]] = []

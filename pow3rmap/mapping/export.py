@@ -33,10 +33,10 @@ def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surfac
     fused surface, in the mesh's canonical order)."""
     from ..device import open3d_device
     from ..io.ply import write_point_cloud
-    from .tsdf import canonical_order, clean_mesh, extract_mesh, integrate_tsdf, write_mesh
+    from .tsdf import MESH_SUFFIXES, canonical_order, clean_mesh, extract_mesh, integrate_tsdf, write_mesh
 
-    if path.suffix.lower() not in (".ply", ".obj"):
-        raise OutputError("a mesh is written as .ply or .obj", path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise OutputError("a mesh is written as .ply, .obj, .glb or .gltf", path)
     vbg = integrate_tsdf(snapshot, voxel_size=cfg.voxel_size, trunc_voxels=cfg.trunc_voxels,
                          depth_max=cfg.depth_max, conf_threshold=conf_threshold, block_count=cfg.block_count,
                          device=open3d_device(device))

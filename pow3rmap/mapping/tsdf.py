@@ -32,7 +32,7 @@ __all__ = ["integrate_tsdf", "extract_mesh", "canonical_order", "clean_mesh", "w
 
 log = logging.getLogger(__name__)
 
-_MESH_SUFFIXES = (".ply", ".obj")
+MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf")  # glTF: what game engines and web viewers open
 
 
 def _new_grid(voxel_size: float, block_count: int, device: o3d.core.Device) -> o3d.t.geometry.VoxelBlockGrid:
@@ -160,7 +160,12 @@ def extract_mesh(vbg: o3d.t.geometry.VoxelBlockGrid, weight_threshold: float = 1
         mesh.vertex.colors = o3d.core.Tensor.zeros((0, 3), o3d.core.float32, device)
         mesh.triangle.indices = o3d.core.Tensor.zeros((0, 3), o3d.core.int32, device)
         return mesh
-    return canonical_order(vbg.extract_triangle_mesh(weight_threshold, -1))
+    mesh = vbg.extract_triangle_mesh(weight_threshold, -1)
+    if "colors" in mesh.vertex:
+        # The TSDF's running colour average rounds saturated channels to 1.0000001 in float32 (236 of 91,666
+        # vertices of the bundled map): in [0, 1] here, not clamped by the writer with a warning.
+        mesh.vertex.colors = mesh.vertex.colors.clip(0.0, 1.0)
+    return canonical_order(mesh)
 
 
 def canonical_order(mesh: o3d.t.geometry.TriangleMesh) -> o3d.t.geometry.TriangleMesh:
@@ -247,29 +252,31 @@ def clean_mesh(
 
 
 def write_mesh(path: str | Path, mesh: o3d.t.geometry.TriangleMesh) -> None:
-    """Write ``mesh`` atomically as binary ``.ply`` or ``.obj`` (chosen by the extension).
+    """Write ``mesh`` atomically as binary ``.ply``, ``.obj``, binary glTF ``.glb`` or text glTF ``.gltf`` (chosen
+    by the extension; glTF keeps the vertex colours as float RGBA, ``COLOR_0``).
 
     Open3D's OBJ writer also writes a material file ``<stem>.mtl`` beside the ``.obj`` (and names it
-    in the ``.obj``); it is moved next to the target too, replacing any file of that name.
+    in the ``.obj``), and its glTF writer the buffer ``<stem>.bin`` beside the ``.gltf``; they are moved next
+    to the target too, replacing any file of that name.
 
     Raises:
         ValueError: any other extension. OSError: Open3D could not write the file.
     """
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in _MESH_SUFFIXES:
-        raise ValueError(f"{path}: unsupported mesh format {path.suffix!r} (use .ply or .obj)")
+    if suffix not in MESH_SUFFIXES:
+        raise ValueError(f"{path}: unsupported mesh format {path.suffix!r} (use {', '.join(MESH_SUFFIXES)})")
     # Written under the final name in a temporary folder beside the target (same file system, and the
     # OBJ's reference to its .mtl stays right), then renamed, so a reader never sees half a file.
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         tmp = tmp_dir / path.name
-        # Binary PLY (small, exact floats); OBJ is text only, so Open3D's flag is not passed for it.
+        # Binary PLY (small, exact floats); OBJ and glTF have one encoding each, so Open3D's flag is not passed.
         options = {"write_ascii": False, "compressed": False} if suffix == ".ply" else {}
         if not o3d.t.io.write_triangle_mesh(str(tmp), mesh.cpu(), **options):
             raise OSError(f"{path}: Open3D could not write the mesh")
         side_files = [f for f in tmp_dir.iterdir() if f != tmp]
-        for f in side_files + [tmp]:  # the mesh last: when it appears, its .mtl is already there
+        for f in side_files + [tmp]:  # the mesh last: when it appears, its .mtl or .bin is already there
             os.chmod(f, 0o644)  # a mesh is meant to be shared, whatever the umask of the temp folder
             os.replace(f, path.parent / f.name)
     finally:

@@ -179,6 +179,6 @@ def _checked_output(out: Path) -> Path:
 
 
 def _version() -> str:
-    from .. import __version__
+    from ..version import __version__
 
     return __version__

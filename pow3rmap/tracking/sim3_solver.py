@@ -44,7 +44,7 @@ import numpy as np
 
 import torch
 
-from .. import device as device_module
+import pow3rmap.device as device_module  # the module (the tests patch its functions), not the root package
 from ..config import TrackingConfig
 from ..geometry.camera import project
 from ..geometry.lie import Sim3

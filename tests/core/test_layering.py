@@ -16,7 +16,10 @@ from pow3rmap.testing import REPO
 PACKAGE = REPO / "pow3rmap"
 
 # Modules at the bottom of the package: they import only each other.
-BASE = {"<root>", "errors", "config", "device", "frames", "timing", "types", "outputs"}
+BASE = {"<root>", "errors", "config", "device", "frames", "timing", "types", "outputs", "version"}
+# The root package re-exports the public API (``pow3rmap.Mapper``, imported on first use); no module imports the
+# root back (`test_nothing_imports_the_root_package`), so this edge closes no cycle.
+ROOT_EXPORTS = {"api"}
 # What each layer may import besides BASE and itself (geometry is the lowest layer).
 ALLOWED = {
     "geometry": set(),
@@ -111,7 +114,7 @@ def violations(graph: dict[str, set[str]]) -> list[str]:
         src = layer(module)
         for target in sorted(imports):
             dst = layer(target)
-            if dst == src or dst in BASE:
+            if dst == src or dst in BASE or (module == "" and target in ROOT_EXPORTS):
                 continue
             if src in BASE or (src in ALLOWED and dst not in ALLOWED[src]):
                 bad.append(f"{module or '<root>'} imports {target}")
@@ -129,6 +132,10 @@ def test_the_package_has_no_import_cycle(graph):
 
 def test_every_layer_imports_only_downward(graph):
     assert violations(graph) == []
+
+
+def test_nothing_imports_the_root_package(graph):
+    assert [m for m, imports in sorted(graph.items()) if "" in imports] == []
 
 
 def test_the_graph_sees_lazy_and_relative_imports(graph):

@@ -99,7 +99,7 @@ def test_export_mesh_from_a_run(run_dir, tmp_path):
 
 def test_export_mesh_rejects_other_formats(run_dir, tmp_path, capsys):
     assert main(["export", str(run_dir), "--mesh", str(tmp_path / "mesh.xyz")]) == 2
-    assert ".ply or .obj" in capsys.readouterr().err
+    assert ".ply, .obj, .glb or .gltf" in capsys.readouterr().err
 
 
 def test_run_can_write_the_mesh_at_the_end(tmp_path):

@@ -139,6 +139,16 @@ def test_mesh_is_accurate_and_complete(views):
     assert 0 < len(strict) <= len(V) and _distance_to(scene, strict).max() <= VOXEL
 
 
+def test_saturated_colours_stay_in_range(views):
+    # White (255) fused from four views: Open3D's float32 running average gives some vertices 1.0000001, which its
+    # PLY writer clamps with a warning; extract_mesh hands every writer colours in [0, 1].
+    _, poses, depths, _ = views
+    white = np.full((len(poses), H, W, 3), 255, np.uint8)
+    colours = extract_mesh(integrate_tsdf(_snapshot(poses, depths, rgb=white), voxel_size=VOXEL), 0.5).vertex.colors
+    C = colours.numpy()
+    assert len(C) > 1000 and C.max() <= 1.0 and C.min() >= 1.0 - 1e-6
+
+
 def test_sim3_pose_with_scaled_depth_matches_the_rigid_camera(views):
     scene, poses, depths, _ = views
     rigid = _vertices(_snapshot(poses, depths))

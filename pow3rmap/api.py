@@ -1,0 +1,260 @@
+"""The Python API for apps that feed their own frames: `Mapper` (docs/api.md).
+
+    import pow3rmap
+    with pow3rmap.Mapper(model="sensor") as m:
+        for rgb, depth, K, t in frames:          # rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = invalid)
+            r = m.track(rgb, depth, K, timestamp=t)
+        m.save("run_dir")
+
+`Mapper` is the `Pipeline` that ``pow3rmap run`` drives, with the same preprocessing (undistortion from ``K`` and
+``dist``, resizing to the network's resolution), the same skip policy and the same outputs: the same frames
+through `Mapper` and through ``pow3rmap run`` give the same files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import Config, load_config
+from .frames import Frame, FrameRead
+
+# A depth map whose median exceeds this many metres was given in millimetres (or raw sensor units) by mistake.
+MAX_MEDIAN_DEPTH_M = 20.0
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """What `Mapper.track` reports for one frame.
+
+    Attributes:
+        pose: (4, 4) float64 camera-to-world T_WC when the frame was processed (the backend may refine it later:
+            `Mapper.poses`); the last pose for a frame that was skipped.
+        status: ``init``, ``tracked``, ``lost``, ``relocalised``, or ``skipped`` (too little valid depth).
+        keyframe: the frame became a keyframe.
+        index: the frame's position among the frames given to the mapper.
+    """
+
+    pose: np.ndarray
+    status: str
+    keyframe: bool
+    index: int
+
+
+class Mapper:
+    """SLAM and dense mapping of frames handed in one at a time (the module docstring).
+
+    Args:
+        config: a YAML path, a dict ``{section: {key: value}}``, or a `Config`; None: the defaults.
+        model: ``sensor``, ``pow3r`` or ``oracle`` (``model.name``).
+        device: ``auto``, ``cpu`` or ``cuda``.
+        **overrides: ``section__key=value`` (or ``**{"section.key": value}``), applied last.
+
+    Raises:
+        ConfigError: an unknown or invalid setting.
+    """
+
+    def __init__(self, config: str | Path | dict | Config | None = None, model: str = "sensor", device: str = "auto",
+                 **overrides: Any):
+        import torch
+
+        from .device import deterministic_open3d, resolve_device
+        from .pipeline import Pipeline
+
+        self.cfg = _config(config, model, {"runtime.device": device, **overrides})
+        self.device = resolve_device(self.cfg.runtime.device)
+        if self.cfg.runtime.threads is not None:
+            torch.set_num_threads(self.cfg.runtime.threads)
+        # As `pow3rmap run`: Open3D on one thread while the mapper lives (runtime.deterministic), so that the same
+        # frames give the same files.
+        self._runtime = contextlib.ExitStack()
+        self._runtime.enter_context(deterministic_open3d(self.cfg.runtime.deterministic))
+        self.pipeline = Pipeline(self.cfg, self.device)
+        self._resampler = None
+        self._camera: tuple | None = None
+        self._seconds = 0.0
+        self._last_pose = np.eye(4)
+
+    # -- frames ------------------------------------------------------------------------------------
+
+    def track(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, timestamp: float | None = None,
+              dist: np.ndarray | None = None) -> TrackResult:
+        """Track one frame and grow the map with it.
+
+        Args:
+            rgb: (H, W, 3) uint8, RGB order, registered to depth.
+            depth: (H, W) float32 (or float64) metres, 0 = invalid.
+            K: (3, 3) intrinsics at (H, W); ``dist``: optional OpenCV distortion ``(k1, k2, p1, p2[, k3])``.
+            timestamp: seconds (default: the frame's position / 30).
+
+        Raises:
+            ValueError: the frame breaks a rule (shape, dtype, depth in millimetres, a singular ``K``); the
+                message names it. A frame that cannot be tracked is a status (``lost``), not an error.
+        """
+        index = len(self.pipeline.results) + self.pipeline.skipped_frames
+        frame = self._frame(index, rgb, depth, K, dist, index / 30.0 if timestamp is None else float(timestamp))
+        t0 = time.perf_counter()
+        outcome = self.pipeline.process(FrameRead(index, frame))
+        self._seconds += time.perf_counter() - t0
+        if outcome.result is not None:
+            self._last_pose = outcome.result.T_WC
+        return TrackResult(np.array(self._last_pose, dtype=np.float64), str(outcome.status),
+                           outcome.new_keyframe is not None, index)
+
+    def poses(self) -> list[tuple[float, np.ndarray]]:
+        """(timestamp, (4, 4) T_WC) of every tracked frame (the rows of ``trajectory.txt``), at the poses the
+        backend has now: its pending work is finished first."""
+        self._settle()
+        marks = self.pipeline.frame_marks()
+        return [(r.timestamp, T) for r, T, mark in zip(self.pipeline.results, self.pipeline.poses(), marks) if not mark]
+
+    # -- the map -----------------------------------------------------------------------------------
+
+    def point_cloud(self):
+        """The raw union of the map (``pointcloud.ply``'s points) as an ``open3d.geometry.PointCloud``, colours
+        in [0, 1]."""
+        import open3d as o3d
+
+        from .mapping.voxel_cloud import voxel_union
+
+        m = self.cfg.map
+        snapshot = self._snapshot()
+        if m.voxel_size > 0:
+            points, colours = voxel_union(snapshot, m.conf_threshold, m.depth_max, m.voxel_size)
+        else:
+            points, colours = snapshot.world_points(m.conf_threshold, m.depth_max)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+        cloud.colors = o3d.utility.Vector3dVector(colours.astype(np.float64) / 255.0)
+        return cloud
+
+    def mesh(self):
+        """The TSDF mesh of the map (``mesh.ply``'s, cleaned up the same way) as an
+        ``open3d.geometry.TriangleMesh``, colours in [0, 1]."""
+        from .device import open3d_device, open3d_threads
+        from .mapping.tsdf import canonical_order, clean_mesh, extract_mesh, integrate_tsdf
+
+        t = self.cfg.tsdf
+        with open3d_threads(self.cfg.runtime.threads):
+            vbg = integrate_tsdf(self._snapshot(), voxel_size=t.voxel_size, trunc_voxels=t.trunc_voxels,
+                                 depth_max=t.depth_max, conf_threshold=t.conf_threshold, block_count=t.block_count,
+                                 device=open3d_device(self.device))
+            mesh = extract_mesh(vbg, weight_threshold=t.weight_threshold)
+            if t.clean or t.decimate_to_faces:
+                mesh = canonical_order(clean_mesh(mesh, decimate_to_faces=t.decimate_to_faces))
+        return mesh.cpu().to_legacy()
+
+    def save(self, run_dir: str | Path, overwrite: bool = False) -> Path:
+        """Write the files ``pow3rmap run`` writes into ``run_dir`` (refused when it holds a run, unless
+        ``overwrite``); returns the folder.
+
+        Raises:
+            OutputError: the folder holds a previous run, or the mesh could not be made (the other files are
+                written).
+        """
+        from .outputs import check_output_dir
+        from .runner import RunEnding, run_summary, write_outputs
+
+        out = Path(run_dir)
+        check_output_dir(out, overwrite)
+        self._settle()
+        source = _Source(self._resampler.out_shape if self._resampler is not None else (0, 0))
+        summary = run_summary(self.cfg, "pow3rmap.Mapper", source, self.device, self.pipeline,
+                              RunEnding(wall_s=self._seconds))
+        error = write_outputs(out, self.cfg, self.pipeline, summary)
+        if error is not None:
+            raise error
+        return out
+
+    def close(self) -> None:
+        """Finish the backend's work, delete the spill file and give Open3D its threads back; the mapper takes no
+        more frames."""
+        try:
+            self.pipeline.finish()
+            self.pipeline.close()
+        finally:
+            self._runtime.close()
+
+    def __enter__(self) -> "Mapper":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- helpers -----------------------------------------------------------------------------------
+
+    def _settle(self) -> None:
+        if self.pipeline.backend is not None:
+            self.pipeline.backend.wait()
+
+    def _snapshot(self):
+        from .mapping.store import MapSnapshot
+
+        if not self.pipeline.map:
+            raise ValueError("the map is empty: track frames first")
+        self._settle()
+        return MapSnapshot.from_keyframes(self.pipeline.map, self.cfg.to_yaml())
+
+    def _frame(self, index: int, rgb, depth, K, dist, timestamp: float) -> Frame:
+        """The frame at network resolution, after the checks of `track`."""
+        from .io.preprocess import Calibration, Resampler
+
+        rgb, depth, K = _checked(rgb, depth, K)
+        H, W = depth.shape
+        camera = (W, H, K.tobytes(), None if dist is None else np.asarray(dist, dtype=np.float64).tobytes())
+        if camera != self._camera:
+            calibration = Calibration(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 1000.0,
+                                      None if dist is None else tuple(float(d) for d in np.ravel(dist)), W, H)
+            self._resampler = Resampler(W, H, calibration, self.cfg.data.long_side, self.cfg.data.multiple)
+            self._camera = camera
+        r = self._resampler
+        return Frame(index, timestamp, r.rgb(rgb), r.depth(depth), r.K_out.copy(), None, f"frame {index}")
+
+
+@dataclass(frozen=True)
+class _Source:
+    """What `run_summary` reads of a source."""
+
+    out_shape: tuple[int, int]
+    format: str = "api"
+
+
+def _config(config, model: str, overrides: dict) -> Config:
+    import yaml
+
+    sets = [f"model.name={model}"] + [f"{k.replace('__', '.', 1)}={yaml.safe_dump(v, default_flow_style=True).strip()}"
+                                      .replace("\n...", "") for k, v in overrides.items()]
+    if isinstance(config, Config):
+        config = config.to_dict()
+    if isinstance(config, dict):
+        sets = [f"{section}.{key}={yaml.safe_dump(v, default_flow_style=True).strip()}".replace("\n...", "")
+                for section, values in config.items() for key, v in values.items()] + sets
+        config = None
+    return load_config(config, sets)
+
+
+def _checked(rgb, depth, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frame's arrays, or a ValueError naming the rule they break."""
+    rgb, depth, K = np.asarray(rgb), np.asarray(depth), np.asarray(K, dtype=np.float64)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be an (H, W, 3) uint8 image, got {rgb.shape} {rgb.dtype}")
+    if depth.ndim != 2 or depth.dtype not in (np.float32, np.float64):
+        raise ValueError(f"depth must be an (H, W) float32 map in metres, got {depth.shape} {depth.dtype} "
+                         "(integer sensor depth: divide by its depth scale, e.g. 1000 for millimetres)")
+    if depth.shape != rgb.shape[:2]:
+        raise ValueError(f"depth {depth.shape} and rgb {rgb.shape[:2]} must have the same size (registered)")
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if valid.size and float(np.median(valid)) > MAX_MEDIAN_DEPTH_M:
+        raise ValueError(f"depth must be in metres: its median is {float(np.median(valid)):.0f} "
+                         f"(> {MAX_MEDIAN_DEPTH_M:g} m; millimetres given as metres?)")
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise ValueError(f"K must be a finite 3x3 intrinsic matrix, got shape {K.shape}")
+    if K[0, 0] == 0 or K[1, 1] == 0 or abs(np.linalg.det(K)) < 1e-12 or not np.allclose(K[2], [0, 0, 1]):
+        raise ValueError("K must be a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy != 0 "
+                         "(it is singular)")
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    return np.ascontiguousarray(rgb), depth, K
