@@ -78,6 +78,7 @@ class Mapper:
         self._resampler = None
         self._camera: tuple | None = None
         self._seconds = 0.0
+        self._given = 0  # frames handed to `track`, processed or passed over
         self._last_pose = np.eye(4)
 
     # -- frames ------------------------------------------------------------------------------------
@@ -96,7 +97,7 @@ class Mapper:
             ValueError: the frame breaks a rule (shape, dtype, depth in millimetres, a singular ``K``); the
                 message names it. A frame that cannot be tracked is a status (``lost``), not an error.
         """
-        index = len(self.pipeline.results) + self.pipeline.skipped_frames
+        index, self._given = self._given, self._given + 1
         frame = self._frame(index, rgb, depth, K, dist, index / 30.0 if timestamp is None else float(timestamp))
         t0 = time.perf_counter()
         outcome = self.pipeline.process(FrameRead(index, frame))
