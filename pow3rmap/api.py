@@ -121,14 +121,10 @@ class Mapper:
         in [0, 1]."""
         import open3d as o3d
 
-        from .mapping.voxel_cloud import voxel_union
+        from .mapping.export import map_cloud
 
         m = self.cfg.map
-        snapshot = self._snapshot()
-        if m.voxel_size > 0:
-            points, colours = voxel_union(snapshot, m.conf_threshold, m.depth_max, m.voxel_size)
-        else:
-            points, colours = snapshot.world_points(m.conf_threshold, m.depth_max)
+        points, colours = map_cloud(self._snapshot(), m.conf_threshold, m.voxel_size, m.depth_max)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
         cloud.colors = o3d.utility.Vector3dVector(colours.astype(np.float64) / 255.0)
         return cloud
@@ -136,17 +132,12 @@ class Mapper:
     def mesh(self):
         """The TSDF mesh of the map (``mesh.ply``'s, cleaned up the same way) as an
         ``open3d.geometry.TriangleMesh``, colours in [0, 1]."""
-        from .device import open3d_device, open3d_threads
-        from .mapping.tsdf import canonical_order, clean_mesh, extract_mesh, integrate_tsdf
+        from .device import open3d_threads
+        from .mapping.export import cleaned_mesh, tsdf_mesh
 
         t = self.cfg.tsdf
         with open3d_threads(self.cfg.runtime.threads):
-            vbg = integrate_tsdf(self._snapshot(), voxel_size=t.voxel_size, trunc_voxels=t.trunc_voxels,
-                                 depth_max=t.depth_max, conf_threshold=t.conf_threshold, block_count=t.block_count,
-                                 device=open3d_device(self.device))
-            mesh = extract_mesh(vbg, weight_threshold=t.weight_threshold)
-            if t.clean or t.decimate_to_faces:
-                mesh = canonical_order(clean_mesh(mesh, decimate_to_faces=t.decimate_to_faces))
+            mesh = cleaned_mesh(tsdf_mesh(self._snapshot(), t, t.conf_threshold, self.device), t)
         return mesh.cpu().to_legacy()
 
     def save(self, run_dir: str | Path, overwrite: bool = False) -> Path:

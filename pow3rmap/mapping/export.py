@@ -12,15 +12,42 @@ from ..config import Config, load_config
 from ..outputs import OutputError, existing_parent
 
 
-def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
-    """Fused coloured cloud of a map snapshot to a PLY file; returns the number of points written."""
-    from ..io.ply import write_point_cloud
+def map_cloud(snapshot, conf_threshold: float, voxel_size: float, depth_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """The raw union of a map snapshot: (M, 3) float32 points and (M, 3) uint8 colours, averaged per ``voxel_size``
+    voxel (every point when it is 0)."""
     from .voxel_cloud import voxel_union
 
     if voxel_size > 0:
-        points, colours = voxel_union(snapshot, conf_threshold, depth_max, voxel_size)
-    else:
-        points, colours = snapshot.world_points(conf_threshold, depth_max)
+        return voxel_union(snapshot, conf_threshold, depth_max, voxel_size)
+    return snapshot.world_points(conf_threshold, depth_max)
+
+
+def tsdf_mesh(snapshot, cfg, conf_threshold: float, device):
+    """The TSDF fusion of a map snapshot (``cfg``: the ``tsdf`` section) and its marching-cubes mesh, before
+    clean-up: an Open3D tensor TriangleMesh on the grid's device, empty when the TSDF holds no surface."""
+    from ..device import open3d_device
+    from .tsdf import extract_mesh, integrate_tsdf
+
+    vbg = integrate_tsdf(snapshot, voxel_size=cfg.voxel_size, trunc_voxels=cfg.trunc_voxels,
+                         depth_max=cfg.depth_max, conf_threshold=conf_threshold, block_count=cfg.block_count,
+                         device=open3d_device(device))
+    return extract_mesh(vbg, weight_threshold=cfg.weight_threshold)
+
+
+def cleaned_mesh(mesh, cfg):
+    """``mesh`` cleaned up (and decimated) as the ``tsdf`` section ``cfg`` says, in canonical order."""
+    from .tsdf import canonical_order, clean_mesh
+
+    if cfg.clean or cfg.decimate_to_faces:
+        return canonical_order(clean_mesh(mesh, decimate_to_faces=cfg.decimate_to_faces))
+    return mesh
+
+
+def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
+    """Fused coloured cloud of a map snapshot to a PLY file; returns the number of points written."""
+    from ..io.ply import write_point_cloud
+
+    points, colours = map_cloud(snapshot, conf_threshold, voxel_size, depth_max)
     if len(points) == 0:
         raise OutputError(f"no map point has confidence above {conf_threshold}; lower the threshold", path)
     return write_point_cloud(path, points, colours)
@@ -31,22 +58,17 @@ def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surfac
 
     ``surface``, if given, also gets the final mesh's vertices and colours as a point cloud (points on the
     fused surface, in the mesh's canonical order)."""
-    from ..device import open3d_device
     from ..io.ply import write_point_cloud
-    from .tsdf import MESH_SUFFIXES, canonical_order, clean_mesh, extract_mesh, integrate_tsdf, write_mesh
+    from .tsdf import MESH_SUFFIXES, write_mesh
 
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise OutputError("a mesh is written as .ply, .obj, .glb or .gltf", path)
-    vbg = integrate_tsdf(snapshot, voxel_size=cfg.voxel_size, trunc_voxels=cfg.trunc_voxels,
-                         depth_max=cfg.depth_max, conf_threshold=conf_threshold, block_count=cfg.block_count,
-                         device=open3d_device(device))
-    mesh = extract_mesh(vbg, weight_threshold=cfg.weight_threshold)
+    mesh = tsdf_mesh(snapshot, cfg, conf_threshold, device)
     faces = int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
     if faces == 0:
         raise OutputError("the TSDF holds no surface (lower tsdf.weight_threshold or the confidence threshold)",
                           path)
-    if cfg.clean or cfg.decimate_to_faces:
-        mesh = canonical_order(clean_mesh(mesh, decimate_to_faces=cfg.decimate_to_faces))
+    mesh = cleaned_mesh(mesh, cfg)
     write_mesh(path, mesh)
     points = 0
     if surface is not None:
