@@ -216,17 +216,23 @@ class _Source:
 
 
 def _config(config, model: str, overrides: dict) -> Config:
-    import yaml
-
-    sets = [f"model.name={model}"] + [f"{k.replace('__', '.', 1)}={yaml.safe_dump(v, default_flow_style=True).strip()}"
-                                      .replace("\n...", "") for k, v in overrides.items()]
+    """The `Config` of ``config`` (path, dict or Config) with ``model`` and ``overrides`` applied last, all as
+    ``section.key=value`` settings (what ``--set`` takes)."""
+    settings = {"model.name": model, **{k.replace("__", ".", 1): v for k, v in overrides.items()}}
     if isinstance(config, Config):
         config = config.to_dict()
     if isinstance(config, dict):
-        sets = [f"{section}.{key}={yaml.safe_dump(v, default_flow_style=True).strip()}".replace("\n...", "")
-                for section, values in config.items() for key, v in values.items()] + sets
+        settings = {**{f"{section}.{key}": v for section, values in config.items() for key, v in values.items()},
+                    **settings}
         config = None
-    return load_config(config, sets)
+    return load_config(config, [f"{key}={_yaml_scalar(v)}" for key, v in settings.items()])
+
+
+def _yaml_scalar(value) -> str:
+    """``value`` as one line of YAML (what `load_config` parses an override's value with)."""
+    import yaml
+
+    return yaml.safe_dump(value, default_flow_style=True).strip().replace("\n...", "")
 
 
 def _checked(rgb, depth, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
