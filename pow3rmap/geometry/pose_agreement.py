@@ -18,8 +18,14 @@ def sample_points(depth: np.ndarray, K: np.ndarray, stride: int) -> np.ndarray:
 
     Args: depth (H, W) metres, 0 or non-finite = none; K (3, 3) at (H, W).
     """
-    d = torch.from_numpy(np.asarray(depth, dtype=np.float64))
-    X = backproject_depth(d, torch.from_numpy(np.asarray(K, dtype=np.float64)))[::stride, ::stride].reshape(-1, 3)
+    # Only the kept pixels are back-projected (the whole image was: 1.7 ms at 512×384 for the 1/256 kept at stride
+    # 16), with `backproject_depth`'s arithmetic, so the points are the same to the bit.
+    H, W = np.shape(depth)
+    d = torch.from_numpy(np.ascontiguousarray(np.asarray(depth, dtype=np.float64)[::stride, ::stride]))
+    K = torch.from_numpy(np.asarray(K, dtype=np.float64))
+    rows, columns = (torch.arange(0, n, stride, dtype=torch.float64) for n in (H, W))
+    v, u = torch.meshgrid(rows, columns, indexing="ij")
+    X = torch.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], dim=-1).reshape(-1, 3)
     z = X[:, 2]
     return X[torch.isfinite(z) & (z > 0)].numpy()
 
