@@ -131,19 +131,30 @@ def long_session(pipeline: Pipeline, frames, every: int) -> tuple[list[dict], ob
 
 
 def block_ate(pipeline: Pipeline, gt: np.ndarray, rows: list[dict]) -> float:
-    """Adds each row's ``ate_cm`` (its frames, final poses, one SE(3) alignment of all frames); returns the
-    all-frame ATE (cm)."""
-    from pow3rmap.geometry.umeyama import umeyama
+    """Adds each row's ``ate_cm`` (its frames with a ground-truth pose, final poses, one SE(3) alignment of all of
+    them, as ``eval traj`` computes it; nan for a row without one); returns the all-frame ATE (cm, nan without
+    ground truth)."""
+    from pow3rmap.eval.trajectory import ape
+    from pow3rmap.geometry.lie import rigid_matrices
+    from pow3rmap.io.trajectory import Trajectory
 
-    P = np.stack(pipeline.poses())[:, :3, 3]
-    G = gt[:len(P), :3, 3]
-    R, t, _ = umeyama(P, G, with_scale=False)
-    err = np.linalg.norm(P @ R.T + t - G, axis=1)
+    stamps = np.array([r.timestamp for r in pipeline.results])
+    with_gt = np.flatnonzero(np.isfinite(gt[:len(stamps)].reshape(len(stamps), -1)).all(axis=1))
+    if len(with_gt) < 3:
+        for row in rows:
+            row["ate_cm"] = float("nan")
+        return float("nan")
+    all_poses = pipeline.poses()
+    poses = rigid_matrices([all_poses[i] for i in with_gt])
+    result = ape(Trajectory.from_matrices(stamps[with_gt], gt[with_gt]),
+                 Trajectory.from_matrices(stamps[with_gt], poses), align="se3")
+    err = result.errors  # one per frame of with_gt, in its order (the stamps are the same and increase)
     start = 0
     for row in rows:
-        row["ate_cm"] = 100 * float(np.sqrt(np.mean(err[start:row["frames"]] ** 2)))
+        block = err[(with_gt >= start) & (with_gt < row["frames"])]
+        row["ate_cm"] = 100 * float(np.sqrt(np.mean(block ** 2))) if block.size else float("nan")
         start = row["frames"]
-    return 100 * float(np.sqrt(np.mean(err ** 2)))
+    return 100 * result.rmse
 
 
 def plot(path: str, rows: list[dict], title: str) -> None:

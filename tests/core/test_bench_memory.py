@@ -65,3 +65,20 @@ def test_network_weights_are_counted_in_the_dtype_a_run_stores_them_in():
     heads = (768 + 1) * (4 + 8) * 16 * 16  # two linear heads, 768 -> (4 and 8 channels) × 16² pixels, with biases
     assert (dtype, dtype_cuda) == (torch.float32, torch.bfloat16) and n == 555_733_504
     assert fp32 == 4 * n and bf16 == 2 * (n - heads) + 4 * heads  # 2.07 GiB -> 1.04 GiB
+
+
+def test_the_long_session_ate_uses_the_frames_with_ground_truth():
+    # The bundled sample's ground truth covers its first 5 frames only (the rest are NaN): played forward and back
+    # they are positions 0-4 and 75-79, one set in each 40-frame row. Clean depth tracks them to 0.1 mm (measured);
+    # 5 mm is far from what a misaligned or NaN-poisoned ATE would read.
+    from pow3rmap.io.datasets.pingpong import PingPong
+    from pow3rmap.tools.bench_memory import block_ate
+
+    frames = PingPong(open_sequence(BUNDLED_SAMPLE), 1)
+    pipeline = Pipeline(load_config(None, ["model.name=sensor"]), torch.device("cpu"))
+    for read in frames.reads():
+        pipeline.process(read)
+    pipeline.finish()
+    rows = [{"frames": 40}, {"frames": 80}]
+    ate = block_ate(pipeline, frames.gt_poses, rows)
+    assert 0 <= ate < 0.5 and all(0 <= row["ate_cm"] < 0.5 for row in rows)
