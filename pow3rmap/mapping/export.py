@@ -62,7 +62,7 @@ def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surfac
     from .tsdf import MESH_SUFFIXES, write_mesh
 
     if path.suffix.lower() not in MESH_SUFFIXES:
-        raise OutputError("a mesh is written as .ply, .obj, .glb or .gltf", path)
+        raise OutputError(f"a mesh is written as {', '.join(MESH_SUFFIXES[:-1])} or {MESH_SUFFIXES[-1]}", path)
     mesh = tsdf_mesh(snapshot, cfg, conf_threshold, device)
     faces = int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
     if faces == 0:
