@@ -50,7 +50,8 @@ class Mapper:
     """SLAM and dense mapping of frames handed in one at a time (the module docstring).
 
     Args:
-        config: a YAML path, a dict ``{section: {key: value}}``, or a `Config`; None: the defaults.
+        config: a YAML path or a preset name (``datasets/tum``), a dict ``{section: {key: value}}``, or a
+            `Config`; None: the defaults.
         model: ``sensor``, ``pow3r`` or ``oracle`` (``model.name``).
         device: ``auto``, ``cpu`` or ``cuda``.
         **overrides: ``section__key=value`` (or ``**{"section.key": value}``), applied last.

@@ -136,7 +136,7 @@ def _add_run(sub, common: argparse.ArgumentParser) -> None:
                      help="wait for the device at every stage boundary, so that summary.json's stage_ms times each "
                      f"stage's own GPU work ({KEY_OF['profile']}; costs the host/device overlap; CPU times are exact "
                      "anyway)")
-    _add_layout_args(run, calib_help="calibration file: fx fy cx cy depth_scale [distortion]")
+    _add_layout_args(run, calib_help="calibration file: fx fy cx cy depth_scale [distortion]; or a preset, calib/NAME")
     run.add_argument("--no-mesh", action="store_true",
                      help=f"skip mesh.ply and surface.ply (the TSDF fusion of the map; {KEY_OF['no_mesh']})")
     _add_resume_args(run)
@@ -228,7 +228,8 @@ def _add_eval_panel(ev_sub, common: argparse.ArgumentParser) -> None:
         description="Run every sequence of PANEL.yaml (skipping finished ones unless --force), evaluate "
         "keyframe and all-frame ATE, completion, Chamfer, FPS, and write results.csv, results.json and results.md.",
     )
-    panel.add_argument("panel", metavar="PANEL.yaml", help="panel file (format in pow3rmap/eval/panel/spec.py)")
+    panel.add_argument("panel", metavar="PANEL.yaml",
+                       help="panel file (format in pow3rmap/eval/panel/spec.py), or a shipped panel: panels/NAME")
     panel.add_argument("--out", required=True, metavar="DIR", help="results and runs go here")
     panel.add_argument("--jobs", type=int, metavar="N",
                        help="sequences run at once (local pool; default 1, or one per --gpus id)")
@@ -317,10 +318,14 @@ def _add_fit_codebook(sub, common: argparse.ArgumentParser) -> None:
 def _add_config(sub, common: argparse.ArgumentParser) -> None:
     cfg = sub.add_parser(
         "config", parents=[common], help="print the resolved configuration", description="Print the resolved "
-        "configuration (defaults < --config < --set) as YAML, or every key with its meaning (--list)."
+        "configuration (defaults < --config < --set) as YAML, every key with its meaning (--list), or the shipped "
+        "presets (--presets)."
     )
     _add_config_args(cfg)
-    cfg.add_argument("--list", action="store_true", help="list every key with its default and meaning")
+    shown = cfg.add_mutually_exclusive_group()
+    shown.add_argument("--list", action="store_true", help="list every key with its default and meaning")
+    shown.add_argument("--presets", action="store_true", help="list the shipped presets' names (for --config, "
+                       "--calib and eval panel)")
     cfg.set_defaults(handler=_cmd_config)
 
 
@@ -339,7 +344,8 @@ def _verbosity_parser(defaults: bool) -> argparse.ArgumentParser:
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="YAML", help="configuration file (may chain `base:` files)")
+    p.add_argument("--config", metavar="YAML", help="configuration file (may chain `base:` files), or a "
+                   "shipped preset's name such as ablation/L4 (`pow3rmap config --presets`)")
     p.add_argument(
         "--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override one key (repeatable)"
     )
@@ -373,7 +379,11 @@ def _resolve_config(args: argparse.Namespace):
 
 def _cmd_config(args: argparse.Namespace) -> int:
     from .config import describe
+    from .config.presets import preset_names
 
+    if args.presets:
+        print("\n".join(preset_names()))
+        return 0
     print(describe() if args.list else _resolve_config(args).to_yaml(), end="\n")
     return 0
 

@@ -175,6 +175,39 @@ def wait_for_file(path: Path, proc, deadline_s: float = 300.0) -> None:
         time.sleep(0.05)
 
 
+def mesh_defects(path: Path, min_component_fraction: float = 0.05) -> dict[str, int]:
+    """What the mesh clean-up (`pow3rmap.mapping.tsdf.clean_mesh`) removes, counted in a PLY mesh file as read
+    by plyfile (a reader other than Open3D, which wrote it): ``duplicate_vertices`` (equal positions),
+    ``unreferenced_vertices``, ``degenerate_faces`` (a repeated index), ``small_components`` (pieces whose
+    bounding-box diagonal is under ``min_component_fraction`` of the mesh's), and ``colours_out_of_range``
+    (float colour channels outside [0, 1]; integer channels cannot be). All zero for a cleaned mesh."""
+    import numpy as np
+    import plyfile
+    import scipy.sparse
+    from scipy.sparse.csgraph import connected_components
+
+    ply = plyfile.PlyData.read(str(path))
+    vertex = ply["vertex"]
+    V = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1).astype(np.float64)
+    F = np.stack(ply["face"]["vertex_indices"]).astype(np.int64).reshape(-1, 3)
+    referenced = np.zeros(len(V), dtype=bool)
+    referenced[F.ravel()] = True
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(V), len(V)))
+    _, label = connected_components(graph, directed=False)
+    whole = np.linalg.norm(V.max(axis=0) - V.min(axis=0)) if len(V) else 0.0
+    small = 0
+    for component in np.unique(label[referenced]):
+        P = V[label == component]
+        small += int(np.linalg.norm(P.max(axis=0) - P.min(axis=0)) < min_component_fraction * whole)
+    colours = [vertex[c] for c in ("red", "green", "blue") if c in vertex.data.dtype.names]
+    out_of_range = sum(int(((c < 0) | (c > 1)).sum()) for c in colours if c.dtype.kind == "f")
+    return {"duplicate_vertices": len(V) - len(np.unique(V, axis=0)),
+            "unreferenced_vertices": int((~referenced).sum()),
+            "degenerate_faces": int(((F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])).sum()),
+            "small_components": small, "colours_out_of_range": out_of_range}
+
+
 # --------------------------------------------------------------------------------------------------
 # Reference formulas of the camera model (docs/design.md §Geometry formulas) that only tests use: the
 # kernels (geometry.measurement_rows, tracking.matching) are checked against them.

@@ -23,6 +23,7 @@ from ..errors import ConfigError
 from .frontend import (FeaturePoseConfig, GeometryPoseConfig, HybridConfig, IcpConfig, KeyframeConfig, MatchingConfig,
                        SitesConfig, TrackingConfig)
 from .mapping import BackendConfig, MapConfig, RelocConfig, RetrievalConfig, TsdfConfig
+from .presets import resolve_file
 from .run import DataConfig, ModelConfig, OracleConfig, ResumeConfig, RuntimeConfig, SourceConfig, ViewerConfig
 from .schema import coerce
 
@@ -79,7 +80,8 @@ def load_config(
     """Build a `Config`.
 
     Args:
-        path: optional YAML file (may chain ``base:`` files).
+        path: optional YAML file (may chain ``base:`` files), or the name of a shipped preset
+            (``ablation/L4``; `pow3rmap.config.presets`) where no such file exists.
         overrides: ``section.key=value`` strings; values are parsed as YAML scalars/lists.
         flags: ``{"section.key": value}`` from dedicated CLI options; applied last, ``None`` values skipped.
 
@@ -88,7 +90,7 @@ def load_config(
     """
     tree: dict[str, Any] = {}
     if path is not None:
-        tree = _load_yaml_chain(Path(path), seen=())
+        tree = _load_yaml_chain(_config_file(path), seen=())
         _build(tree, str(path))  # validate this layer so errors name the file
     set_tree: dict[str, Any] = {}
     for item in overrides:
@@ -108,6 +110,14 @@ def load_config(
             section, _, name = key.partition(".")
             _set_nested(flag_tree.setdefault(section, {}), name, value)
     return _build(_deep_merge(_deep_merge(tree, set_tree), flag_tree), "command line")
+
+
+def _config_file(path: str | Path) -> Path:
+    resolved = resolve_file(path)
+    if not resolved.exists():
+        raise ConfigError("no such file, nor a shipped preset of that name (`pow3rmap config --presets` lists "
+                          "them)", resolved)
+    return resolved
 
 
 def _set_nested(tree: dict[str, Any], dotted: str, value: Any) -> None:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import yaml
 
+from pow3rmap.config.presets import resolve_file
 from pow3rmap.errors import CalibrationError, ConfigError, DepthError, ImageReadError
 
 logger = logging.getLogger(__name__)
@@ -136,7 +137,7 @@ def load_calibration_yaml(path: str | Path) -> Calibration:
         CalibrationError: unreadable file, not a mapping, unknown/missing key or bad value; the
             message names the file, the key and the valid keys.
     """
-    path = Path(path)
+    path = resolve_file(path)  # a file, or a shipped preset's name (calib/replica)
     valid = (
         f"valid keys: {', '.join(_REQUIRED_YAML_KEYS)} (required), "
         f"{', '.join(_OPTIONAL_YAML_KEYS)} (optional)"

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 import yaml
 
+from ..config.presets import resolve_file
 from ..errors import CalibrationError
 
 _REQUIRED = ("fx", "fy", "cx", "cy", "translation")
@@ -49,7 +50,7 @@ def load_colour_calibration(path: str | Path) -> ColourCalibration:
     Raises:
         CalibrationError: unreadable file, unknown or missing key, or a bad value; names the file.
     """
-    path = Path(path)
+    path = resolve_file(path)  # a file, or a shipped preset's name
     valid = f"valid keys: {', '.join(_REQUIRED)} (required), {', '.join(_OPTIONAL)} (optional)"
     try:
         content = yaml.safe_load(path.read_text(encoding="utf-8"))

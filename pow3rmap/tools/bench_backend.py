@@ -45,8 +45,6 @@ import numpy as np
 import scipy.sparse.linalg as spla
 import torch
 
-REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
-
 from pow3rmap.backend.solver import DeviceSystem, Problem, assemble, solve_graph, sparse_cholesky_solve
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.config import BackendConfig

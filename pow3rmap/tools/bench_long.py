@@ -5,7 +5,7 @@ The frames are read and preprocessed once, before timing. Then, on the same fram
 
 - ``sensor``: the sensor front end with the configured backend schedule (default: local solves, a global
   solve only for a loop edge the current poses do not explain);
-- ``sensor, full solve``: the same with the paper's backend (``configs/backend_paper.yaml``: a global solve
+- ``sensor, full solve``: the same with the paper's backend (preset ``backend_paper``: a global solve
   over every edge after every keyframe, an edge for every verified loop candidate, every correspondence of
   the pixel grid), for the accuracy and cost the schedule is compared with;
 - ``oracle``: the two-view front end on exact pointmaps (when the sequence has ground truth for every frame
@@ -42,7 +42,7 @@ from pow3rmap.geometry.lie import rigid_matrices
 
 from .bench_sensor import add_sequence_arguments, load_frames, run_open3d_slam, sequence_flags, timed_run
 
-# The paper's backend (configs/backend_paper.yaml): a global solve over every edge after every keyframe, an edge
+# The paper's backend (preset backend_paper): a global solve over every edge after every keyframe, an edge
 # for every verified candidate, every correspondence of the stride grid.
 FULL_SOLVE = ["backend.scope=global", "backend.solve=every_keyframe", "backend.redundant_hops=0",
               "backend.max_correspondences=0"]

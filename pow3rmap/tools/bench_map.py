@@ -34,8 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]  # the checkout (configs/, ../shared)
+REPO = Path(__file__).resolve().parents[2]  # the checkout (../shared beside it)
 
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.eval.geometry import evaluate_geometry
 from pow3rmap.geometry.lie import open3d_extrinsic
 from pow3rmap.geometry.umeyama import rotation_angle_deg
@@ -58,7 +59,7 @@ def icl_with_poses(tmp: Path) -> Path:
         (seq / name).symlink_to(ICL / name)
     lines = (ICL / "trajectory_open3d_estimated_211.log").read_text().splitlines()
     (seq / "trajectory.log").write_text("\n".join(lines[:500]) + "\n")
-    (seq / "calibration.yaml").write_text((REPO / "configs" / "calib" / "augmented_icl_nuim.yaml").read_text())
+    (seq / "calibration.yaml").write_text((PRESET_DIR / "calib" / "augmented_icl_nuim.yaml").read_text())
     return seq
 
 

@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 from pow3rmap.config import load_config
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.device import resolve_device
 
 from .bench_long import ate, cm, kf_ate, run, warm_up_solver
@@ -63,7 +64,7 @@ def stress_cases(kitchen: str, icl: str | None) -> list:
     cases = [stress.grey_case(seq, s) for s in (1, 8, 16)]
     cases += [stress.fastest_case(seq, s) for s in (2, 4)] + [stress.gap_case(seq, gap=8)]
     if icl:
-        calib = Path(__file__).resolve().parents[2] / "configs" / "calib" / "augmented_icl_nuim.yaml"
+        calib = PRESET_DIR / "calib" / "augmented_icl_nuim.yaml"
         cases.append(stress.icl_case(icl, calib))
     return cases
 

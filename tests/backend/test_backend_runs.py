@@ -17,6 +17,7 @@ from pow3rmap.backend.solver import solve_graph
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.cli import main
 from pow3rmap.config import BackendConfig, load_config
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.eval.trajectory import ape
 from pow3rmap.frames import Frame
 from pow3rmap.geometry.lie import Sim3
@@ -27,7 +28,7 @@ from pow3rmap.models import make_predictor
 from pow3rmap.tracking.frontends import make_frontend
 from pow3rmap.types import Pointmap
 from pow3rmap.pipeline import LOST, RELOCALISED, Pipeline
-from pow3rmap.testing import REPO, SHARED_DATA, keyframe_data
+from pow3rmap.testing import SHARED_DATA, keyframe_data
 
 KT0 = SHARED_DATA / "icl_nuim_lr_kt0_5frames"
 TUM = SHARED_DATA / "tum_fr1_rpy_first30"
@@ -82,7 +83,7 @@ def test_the_anchored_copy_never_leaves_the_backend():
 
 
 def _kt0_frames():
-    seq = open_sequence(KT0, calib=str(REPO / "configs" / "calib" / "icl_nuim.yaml"))
+    seq = open_sequence(KT0, calib=str(PRESET_DIR / "calib" / "icl_nuim.yaml"))
     poses = [list(map(float, line.split())) for line in (KT0 / "pose.txt").read_text().splitlines() if line.strip()]
     out = []
     for k, p in enumerate(poses):
@@ -152,7 +153,7 @@ needs_icl = pytest.mark.skipif(not ICL.is_dir(), reason="../shared/data/icl_nuim
 def _run_kidnapped(sets=()):
     """Frames 0-39, then the camera is back at frame 3 (frames 40-99 and 0-2 dropped) and goes on to 14;
     tracking is forced lost at the jump and the two frames after it."""
-    seq = open_sequence(ICL, calib=str(REPO / "configs" / "calib" / "augmented_icl_nuim.yaml"))
+    seq = open_sequence(ICL, calib=str(PRESET_DIR / "calib" / "augmented_icl_nuim.yaml"))
     keep = list(range(0, 40)) + list(range(3, 15))
     pipeline = _failing_pipeline(load_config(None, ["model.name=sensor", *sets]), {39, 40, 41})  # step 39 = frame 3 again
     results = [pipeline.step(seq[i]) for i in keep]

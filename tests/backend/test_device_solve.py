@@ -19,6 +19,7 @@ from pow3rmap.backend.graph import DirectedEdge
 from pow3rmap.backend.solver import SINGULAR, DeviceSystem, HostSystem, Problem, solve_graph, solves_on_device
 from pow3rmap.backend.synthetic import make_graph, perturb
 from pow3rmap.config import BackendConfig, load_config
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.geometry.lie import Sim3
 from pow3rmap.testing import DEVICES, SHARED_DATA
 
@@ -160,9 +161,8 @@ def test_device_path_agrees_with_the_host_path_on_a_real_run():
 
     from pow3rmap.io.datasets import open_sequence
     from pow3rmap.pipeline import Pipeline
-    from pow3rmap.testing import REPO
 
-    seq = open_sequence(KT0, calib=str(REPO / "configs" / "calib" / "icl_nuim.yaml"))
+    seq = open_sequence(KT0, calib=str(PRESET_DIR / "calib" / "icl_nuim.yaml"))
     poses = [list(map(float, line.split())) for line in (KT0 / "pose.txt").read_text().splitlines() if line.strip()]
     frames = []
     for k, p in enumerate(poses):

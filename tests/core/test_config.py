@@ -6,9 +6,8 @@ import pytest
 import yaml
 
 from pow3rmap.config import Config, load_config
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.errors import ConfigError
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def test_defaults_are_frozen_and_documented():
@@ -19,8 +18,8 @@ def test_defaults_are_frozen_and_documented():
 
 
 def test_shipped_default_yaml_matches_code_defaults():
-    # configs/default.yaml is documentation users copy from; it must not drift from the code.
-    assert load_config(REPO / "configs" / "default.yaml") == Config()
+    # The default preset is documentation users copy from; it must not drift from the code.
+    assert load_config(PRESET_DIR / "default.yaml") == Config()
 
 
 def test_base_chain_and_precedence(tmp_path):

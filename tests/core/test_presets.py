@@ -1,4 +1,4 @@
-"""The presets in configs/: every file loads, the ablation rows switch what the paper's Table IV says."""
+"""The presets in pow3rmap/presets/: every file loads, the ablation rows switch what the paper's Table IV says."""
 
 import json
 from pathlib import Path
@@ -7,9 +7,9 @@ import pytest
 
 from pow3rmap.cli import main
 from pow3rmap.config import load_config
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_FIXTURES
+from pow3rmap.config.presets import PRESET_DIR
+from pow3rmap.testing import BUNDLED_SAMPLE, SHARED_FIXTURES
 
-CONFIGS = REPO / "configs"
 TINY = SHARED_FIXTURES / "pow3r_reference" / "tiny_inject0_cls.pth"
 
 # Table IV: (priors, scale, anchor, map-only keyframes, hybrid) per row.
@@ -27,16 +27,16 @@ ROWS = {
 
 
 # Calibration and panel files are not configurations: calib files are read by the calibration tests, panels in
-# tests/eval. Every other YAML under configs/ is a preset.
-PRESETS = sorted(p for p in CONFIGS.rglob("*.yaml") if p.parent.name not in ("calib", "panels"))
+# tests/eval. Every other YAML under pow3rmap/presets/ is a config preset.
+PRESETS = sorted(p for p in PRESET_DIR.rglob("*.yaml") if p.parent.name not in ("calib", "panels"))
 
 
 def test_the_presets_are_found():
-    names = {str(p.relative_to(CONFIGS)) for p in PRESETS}
+    names = {str(p.relative_to(PRESET_DIR)) for p in PRESETS}
     assert {"default.yaml", "ablation/L5.yaml"} <= names and len(PRESETS) >= len(ROWS) + 1
 
 
-@pytest.mark.parametrize("path", PRESETS, ids=lambda p: str(p.relative_to(CONFIGS)))
+@pytest.mark.parametrize("path", PRESETS, ids=lambda p: str(p.relative_to(PRESET_DIR)))
 def test_every_preset_loads_and_sets_what_it_names(path):
     import yaml
 
@@ -62,21 +62,21 @@ def _assert_sets(loaded, written: dict, where: str, folder: Path) -> None:
 
 @pytest.mark.parametrize("row", sorted(ROWS))
 def test_ablation_rows_switch_what_the_table_says(row):
-    cfg = load_config(CONFIGS / "ablation" / f"{row}.yaml")
+    cfg = load_config(PRESET_DIR / "ablation" / f"{row}.yaml")
     got = (cfg.model.priors, cfg.sites.scale, cfg.sites.anchor, cfg.keyframes.map_only, cfg.hybrid.enabled)
     assert cfg.model.name == "pow3r" and got == ROWS[row]
 
 
 def test_the_default_row_is_the_shipped_default():
-    L5, default = load_config(CONFIGS / "ablation" / "L5.yaml"), load_config()
+    L5, default = load_config(PRESET_DIR / "ablation" / "L5.yaml"), load_config()
     assert L5.sites == default.sites and L5.model.priors == default.model.priors
 
 
 def test_dataset_presets_resolve_their_calibration_beside_the_file():
-    cfg = load_config(CONFIGS / "datasets" / "7scenes.yaml")
-    assert cfg.data.calib == str((CONFIGS / "calib" / "7scenes.yaml").resolve())
-    assert load_config(CONFIGS / "datasets" / "eth3d.yaml").data.stride == 1
-    assert load_config(CONFIGS / "datasets" / "tum.yaml").data.stride == 2
+    cfg = load_config(PRESET_DIR / "datasets" / "7scenes.yaml")
+    assert cfg.data.calib == str((PRESET_DIR / "calib" / "7scenes.yaml").resolve())
+    assert load_config(PRESET_DIR / "datasets" / "eth3d.yaml").data.stride == 1
+    assert load_config(PRESET_DIR / "datasets" / "tum.yaml").data.stride == 2
 
 
 @pytest.mark.skipif(not TINY.is_file(), reason="../shared/fixtures/pow3r_reference is not present")
@@ -85,6 +85,38 @@ def test_an_ablation_preset_just_runs(tmp_path, row):
     # With a checkpoint (here the tiny random-weight fixture: meaningless pointmaps, real wiring). Their TSDF can
     # hold no surface, which `run` reports as an error (exit 2), so the mesh is skipped.
     out = tmp_path / "out"
-    assert main(["-q", "run", str(BUNDLED_SAMPLE), "--config", str(CONFIGS / "ablation" / f"{row}.yaml"),
+    assert main(["-q", "run", str(BUNDLED_SAMPLE), "--config", str(PRESET_DIR / "ablation" / f"{row}.yaml"),
                  "--checkpoint", str(TINY), "--out", str(out), "--max-frames", "3", "--no-mesh"]) == 0
     assert json.loads((out / "summary.json").read_text())["frames"] == 3
+
+
+def test_a_preset_is_found_by_name_from_any_folder(tmp_path, monkeypatch):
+    # An installed wheel has no checkout to point a path into: the name finds the shipped file, in the spellings
+    # the docs use (with or without .yaml, and the old checkout folder configs/).
+    monkeypatch.chdir(tmp_path)
+    shipped = load_config(PRESET_DIR / "ablation" / "L4.yaml")
+    for name in ("ablation/L4", "ablation/L4.yaml", "configs/ablation/L4.yaml"):
+        assert load_config(name) == shipped, name
+    # base: chains and relative calibration paths still resolve beside the shipped file
+    assert load_config("datasets/7scenes").data.calib == str((PRESET_DIR / "calib" / "7scenes.yaml").resolve())
+
+
+def test_a_file_in_the_working_folder_wins_over_the_preset_of_that_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("default.yaml").write_text("data: {stride: 3}\n")
+    assert load_config("default.yaml").data.stride == 3 and load_config("default").data.stride == 1
+
+
+@pytest.mark.parametrize("name", ["ablation/L9", "../presets/default", "/no/such/file.yaml"])
+def test_a_name_that_is_neither_a_file_nor_a_preset_is_one_clear_error(tmp_path, monkeypatch, capsys, name):
+    monkeypatch.chdir(tmp_path)
+    assert main(["config", "--config", name]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "nor a shipped preset" in err and "--presets" in err, err
+
+
+def test_config_presets_lists_every_shipped_file(capsys):
+    assert main(["config", "--presets"]) == 0
+    names = capsys.readouterr().out.split()
+    assert len(names) == len(list(PRESET_DIR.rglob("*.yaml")))
+    assert {"default", "ablation/L5", "calib/replica", "datasets/tum", "panels/bundled"} <= set(names)

@@ -10,16 +10,18 @@ import sys
 import pytest
 
 from pow3rmap.cli import main
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.eval.panel import PanelError, auc, load_panel, run_panel
 from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_DATA, held_run_env, wait_for_file
 
-BUNDLED_PANEL = REPO / "configs" / "panels" / "bundled.yaml"
+BUNDLED_PANEL = PRESET_DIR / "panels" / "bundled.yaml"
 TUM_RPY = SHARED_DATA / "tum_fr1_rpy_first30"
 
 
-def test_the_bundled_panel_runs_and_tabulates(tmp_path):
+def test_the_bundled_panel_runs_and_tabulates(tmp_path, monkeypatch):
     out = tmp_path / "panel"
-    assert main(["-q", "eval", "panel", str(BUNDLED_PANEL), "--out", str(out)]) == 0
+    monkeypatch.chdir(tmp_path)  # named as a shipped panel, from a folder with no checkout in it
+    assert main(["-q", "eval", "panel", "panels/bundled", "--out", str(out)]) == 0
     rows = json.loads((out / "results.json").read_text())["sequences"]
     assert [r["name"] for r in rows] == ["icl_sample", "icl_sample_stride2"]
     assert all(r["status"] == "ok" for r in rows)
@@ -80,7 +82,7 @@ def test_auc_is_the_area_under_success_vs_threshold():
 @pytest.mark.parametrize("name", ["tum_fr1", "7scenes", "replica", "eth3d_slam_training"])
 def test_the_paper_panels_are_well_formed(name):
     # The datasets are not here: the only problems a panel may report are its missing sequence folders.
-    path = REPO / "configs" / "panels" / f"{name}.yaml"
+    path = PRESET_DIR / "panels" / f"{name}.yaml"
     try:
         load_panel(path)
     except PanelError as exc:
@@ -177,7 +179,7 @@ def test_an_interrupted_run_is_run_again(tmp_path):
 def test_the_paper_named_eth3d_sequences_can_be_selected():
     # The paper's 16-sequence subset is not published; it names these three. --only selects from the 61.
     with pytest.raises(PanelError) as info:
-        load_panel(REPO / "configs" / "panels" / "eth3d_slam_training.yaml", only=["planar_3", "sofa_2", "repetitive"])
+        load_panel(PRESET_DIR / "panels" / "eth3d_slam_training.yaml", only=["planar_3", "sofa_2", "repetitive"])
     problems = str(info.value).split(": ", 1)[1].split("; ")
     assert len(problems) == 3 and all("does not exist" in p for p in problems)  # only the 3 selected are checked
 

@@ -12,12 +12,13 @@ import time
 
 import pytest
 
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.eval.panel import run_panel
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO
+from pow3rmap.testing import BUNDLED_SAMPLE
 
 ray = pytest.importorskip("ray", reason="Ray is the optional extra 'ray' (pip install 'pow3rmap[ray]')")
 
-BUNDLED_PANEL = REPO / "configs" / "panels" / "bundled.yaml"
+BUNDLED_PANEL = PRESET_DIR / "panels" / "bundled.yaml"
 # Everything but timing and where it ran must agree between the two executors.
 TIMING = {"wall_s", "fps"}
 

@@ -1,11 +1,12 @@
-"""The calibration presets shipped in configs/calib load and describe the published cameras."""
+"""The calibration presets shipped in pow3rmap/presets/calib load and describe the published cameras."""
 
 import pytest
 
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.io.preprocess import load_calibration_yaml
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO
+from pow3rmap.testing import BUNDLED_SAMPLE
 
-PRESETS = sorted((REPO / "configs" / "calib").glob("*.yaml"))
+PRESETS = sorted((PRESET_DIR / "calib").glob("*.yaml"))
 
 
 @pytest.mark.parametrize("path", PRESETS, ids=[p.stem for p in PRESETS])
@@ -15,5 +16,10 @@ def test_preset_loads(path):
 
 
 def test_augmented_icl_preset_equals_the_bundled_samples_calibration():
-    preset = load_calibration_yaml(REPO / "configs" / "calib" / "augmented_icl_nuim.yaml")
+    preset = load_calibration_yaml(PRESET_DIR / "calib" / "augmented_icl_nuim.yaml")
     assert preset == load_calibration_yaml(BUNDLED_SAMPLE / "calibration.yaml")
+
+
+def test_a_calibration_preset_is_found_by_name(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # no checkout here: --calib calib/NAME reads the shipped file
+    assert load_calibration_yaml("calib/augmented_icl_nuim") == load_calibration_yaml(BUNDLED_SAMPLE / "calibration.yaml")

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from pow3rmap.cli import main
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.mapping.store import MAP_ONLY, MapSnapshot
-from pow3rmap.testing import BUNDLED_SAMPLE, REPO, SHARED_DATA
+from pow3rmap.testing import BUNDLED_SAMPLE, SHARED_DATA
 
 TUM = SHARED_DATA / "tum_fr1_rpy_first30"
 
@@ -57,7 +58,7 @@ def _clean_reference(seq_dir, log_name: str, every: int) -> np.ndarray:
     from pow3rmap.io.datasets import open_sequence
     from pow3rmap.io.trajectory import read_open3d_log_matrices
 
-    calib = None if (seq_dir / "calibration.yaml").is_file() else REPO / "configs" / "calib" / "augmented_icl_nuim.yaml"
+    calib = None if (seq_dir / "calibration.yaml").is_file() else PRESET_DIR / "calib" / "augmented_icl_nuim.yaml"
     seq = open_sequence(seq_dir, format="icl", calib=calib)
     _, poses = read_open3d_log_matrices(seq_dir / log_name)
     T0_inv = np.linalg.inv(poses[0])
@@ -74,7 +75,7 @@ def _completion(run_dir, reference) -> float:
 def _sensor_run(out, seq, *sets):
     args = ["-q", "run", str(seq), "--out", str(out)]
     if seq == ICL100:
-        args += ["--calib", str(REPO / "configs" / "calib" / "augmented_icl_nuim.yaml")]
+        args += ["--calib", str(PRESET_DIR / "calib" / "augmented_icl_nuim.yaml")]
     for s in sets:
         args += ["--set", s]
     assert main(args) == 0

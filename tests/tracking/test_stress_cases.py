@@ -14,12 +14,13 @@ import pytest
 import torch
 
 from pow3rmap.config import load_config
+from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.device import deterministic_open3d
 from pow3rmap.eval import stress
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
 from pow3rmap.geometry.lie import rigid_matrices
-from pow3rmap.testing import REPO, SHARED_DATA
+from pow3rmap.testing import SHARED_DATA
 
 KITCHEN = SHARED_DATA / "7scenes_redkitchen_first500"
 ICL = SHARED_DATA / "icl_nuim_livingroom1_clean_first100"
@@ -104,7 +105,7 @@ def test_clean_icl_frames_track_to_a_few_millimetres():
     # Noise-free depth, 2.4 cm per frame. Scored against Open3D's reconstruction of the same frames (within
     # 1-2 mm of the ground truth where it exists): measured 4.0 mm ATE, worst 8 mm. 6 mm / 12 mm leave room for
     # the reference's own error.
-    pipeline, score = _run(stress.icl_case(ICL, REPO / "configs" / "calib" / "augmented_icl_nuim.yaml"))
+    pipeline, score = _run(stress.icl_case(ICL, PRESET_DIR / "calib" / "augmented_icl_nuim.yaml"))
     assert pipeline.lost_frames == 0
     assert score.ate_se3 < 0.006 and score.worst < 0.012
 

@@ -37,6 +37,7 @@ from typing import Any, Iterable
 import yaml
 
 from ...config import coerce_fields, doc, load_config
+from ...config.presets import resolve_file
 from ...errors import ConfigError, Pow3rmapError
 
 ALIGNMENTS = ("sim3", "se3", "none")
@@ -98,7 +99,7 @@ def load_panel(path: str | Path, root: str | Path | None = None, only: Iterable[
     `root` overrides the file's ``root`` (sequence paths are relative to it); `only` keeps the named
     sequences, in the file's order (an unknown name is a problem too).
     """
-    path = Path(path)
+    path = resolve_file(path)  # a file, or a shipped panel's name (panels/bundled)
     tree = _read_panel(path)
     problems, defaults, entries = _top_level_problems(tree)
     if root is not None:

@@ -2,7 +2,7 @@
 
 Colour and depth are paired by natural-sorted position, not by name: Redwood names them with different
 time stamps. ``trajectory.log`` is Open3D's format (per pose a header ``i i i+1`` naming the frame, then the
-4 rows of T_WC). No calibration file of its own (``configs/calib/icl_nuim.yaml``,
+4 rows of T_WC). No calibration file of its own (the preset ``calib/icl_nuim``,
 ``augmented_icl_nuim.yaml``) and no stamps.
 """
 

@@ -1,7 +1,7 @@
 """Replica as rendered by NICE-SLAM (``replica``): ``results/frameXXXXXX.jpg`` + ``results/depthXXXXXX.png``,
 GT ``traj.txt`` with one row-major 4×4 camera-to-world matrix per line (line ``i`` = frame ``i``).
 
-No calibration file of its own (``configs/calib/replica.yaml`` has the published camera) and no stamps.
+No calibration file of its own (the preset ``calib/replica`` has the published camera) and no stamps.
 """
 
 from __future__ import annotations

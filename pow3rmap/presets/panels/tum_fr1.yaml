@@ -1,8 +1,8 @@
-# The paper's TUM RGB-D fr1 panel (9 sequences), every 2nd frame (configs/datasets/tum.yaml).
+# The paper's TUM RGB-D fr1 panel (9 sequences), every 2nd frame (datasets/tum.yaml).
 # Expected layout: <root>/rgbd_dataset_freiburg1_<name>/ as downloaded (rgb.txt, depth.txt, groundtruth.txt).
 # root is relative to this file (datasets/ beside the repository); or pass --root DIR.
 name: tum_fr1
-root: ../../../datasets/tum
+root: ../../../../datasets/tum
 defaults:
   model: pow3r
   dataset: TUM RGB-D fr1

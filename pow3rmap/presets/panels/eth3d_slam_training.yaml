@@ -1,11 +1,11 @@
-# ETH3D-SLAM: the 61 training sequences, every frame (configs/datasets/eth3d.yaml: fast motion, as MASt3R-SLAM;
+# ETH3D-SLAM: the 61 training sequences, every frame (datasets/eth3d.yaml: fast motion, as MASt3R-SLAM;
 # non-strict relocalisation). The paper evaluates a 16-sequence subset of these that it does not list (it
 # names planar_3, sofa_2 and repetitive among them); select one with --only a,b,c (AUC max = 0.5 x count).
 # The paper's codebook used eight ETH3D training sequences, excluded from its evaluation.
 # Expected layout: <root>/<sequence>/{rgb/,depth/,rgb.txt,depth.txt,calibration.txt,groundtruth.txt} as
 # downloaded from eth3d.net/slam_datasets. root is relative to this file; or --root DIR.
 name: eth3d_slam_training
-root: ../../../datasets/eth3d/training
+root: ../../../../datasets/eth3d/training
 defaults:
   model: pow3r
   dataset: ETH3D-SLAM

@@ -1,9 +1,9 @@
-# The paper's Replica panel (8 NICE-SLAM renders), every 2nd frame (configs/datasets/replica.yaml); Chamfer
+# The paper's Replica panel (8 NICE-SLAM renders), every 2nd frame (datasets/replica.yaml); Chamfer
 # against the paper's reference (GT depth of every 20th frame at its GT pose, culled at 8 m).
 # Expected layout: <root>/<scene>/results/{frameXXXXXX.jpg,depthXXXXXX.png} and <root>/<scene>/traj.txt
 # (NICE-SLAM's download). root is relative to this file; or --root DIR.
 name: replica
-root: ../../../datasets/replica
+root: ../../../../datasets/replica
 defaults:
   model: pow3r
   dataset: Replica
