@@ -318,7 +318,7 @@ def test_tool_as_a_process_exits_2_without_traceback(tmp_path):
     (tmp_path / "tgt.txt").write_text("# header\n1.0 x\n")
     out = tmp_path / "phi.txt"
     proc = subprocess.run([sys.executable, "-m", "pow3rmap.tools.fit_confidence_map", str(tmp_path / "src.txt"),
-                           str(tmp_path / "tgt.txt"), "--out", str(out)], capture_output=True, text=True, timeout=120,
+                           str(tmp_path / "tgt.txt"), "--out", str(out)], capture_output=True, text=True, timeout=300,
                           cwd=REPO)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [

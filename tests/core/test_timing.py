@@ -27,11 +27,14 @@ def test_stage_timer_syncs_at_both_boundaries_only_when_given_a_sync():
     assert dict(timer.counts) == {"a": 1, "b": 1}
 
     plain = StageTimer()
+    outer = time.perf_counter()
     with plain("a"):
         time.sleep(0.02)
+    outer_ms = 1000.0 * (time.perf_counter() - outer)
     assert plain.sync is None and plain.counts["a"] == 1
-    # perf_counter is monotonic: a 20 ms sleep is at least 20 ms (and well under a second even on a loaded host).
-    assert 20.0 <= plain.means_ms()["a"] < 1000.0
+    # Milliseconds, of the stage only: a 20 ms sleep is at least 20 ms, and no more than the span around it
+    # (bounds that hold however busy the machine is: no time limit of its own).
+    assert 20.0 <= plain.means_ms()["a"] <= outer_ms
 
 
 @pytest.fixture(scope="module")

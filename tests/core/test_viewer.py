@@ -16,7 +16,7 @@ rr = pytest.importorskip("rerun", reason="the viewer extra (rerun-sdk) is not in
 
 
 def _rrd(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rerun", "rrd", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "rerun", "rrd", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_a_run_records_cameras_keyframes_and_the_final_map(tmp_path):

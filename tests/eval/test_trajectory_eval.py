@@ -148,7 +148,7 @@ def test_ape_matches_evo_ape_executable(tmp_path, align):
     # A private HOME: evo keeps user settings in ~/.evo, which must not change the result.
     env = os.environ | {"HOME": str(tmp_path), "MPLBACKEND": "Agg"}
     cmd = [exe, "tum", str(ref_path), str(est_path), *ALIGN_FLAGS[align], "--save_results", str(out), "--no_warnings"]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     with zipfile.ZipFile(out) as z:
         stats = json.loads(z.read("stats.json"))

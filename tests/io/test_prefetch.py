@@ -43,10 +43,8 @@ def test_a_failing_reader_raises_in_the_consumer_after_the_items_before_it():
 
 
 def test_realtime_drops_the_oldest_counts_them_and_never_more_than_the_bound_in_a_row():
-    def camera():  # 200 frames at ~1 kHz
-        for i in range(200):
-            time.sleep(0.001)
-            yield i
+    def camera():  # 200 frames, as fast as the reader thread runs: faster than the tracker on any machine
+        yield from range(200)
 
     got = []
     with Prefetcher(camera(), depth=2, policy="realtime", max_consecutive_drops=5) as p:

@@ -334,33 +334,37 @@ def test_close_wakes_a_read_that_waits_for_frames(recording):
     # A paused player stands for a camera that sends nothing: the reader waits for the next pair.
     stream = open_input(recording)
     got, failures = [], []
+    two_read, pausing = threading.Event(), threading.Event()
 
     def read_all():
         try:
             for read in stream.reads():
                 got.append(read.position)
+                if len(got) == 2:  # the pause comes now, whatever the machine's load: not after the last frame
+                    two_read.set()
+                    pausing.wait()
         except BaseException as exc:  # noqa: BLE001 - reported by the test below
             failures.append(exc)
 
     reader = threading.Thread(target=read_all, daemon=True)
     reader.start()
     try:
-        deadline = time.monotonic() + 10
-        while len(got) < 2 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        assert two_read.wait(timeout=120), "the first two frames were never read"
         # Paused from here, not from the reader: librealsense's pause waits for the frames in flight, which wait
-        # for room in the stream's queue, which the reader makes. Those (a few) still arrive: wait until no more
-        # come, so that the reader waits for a pair that will not come.
+        # for room in the stream's queue, which the reader makes (so it reads on as the pause begins). Those (a
+        # few) still arrive: wait until no more come, so that the reader waits for a pair that will not come.
+        pausing.set()
         stream.device.as_playback().pause()
-        seen = -1
+        seen, deadline = -1, time.monotonic() + 120  # a hang guard
         while seen != len(got) and time.monotonic() < deadline:
             seen = len(got)
             time.sleep(0.3)
         assert reader.is_alive() and 2 <= len(got) < FRAMES
-        t0 = time.monotonic()
         stream.close()
-        reader.join(timeout=2)
-        assert time.monotonic() - t0 < 1.0 and not reader.is_alive()
+        # A paused player never ends a read by itself (only a live camera has a silence limit): a reader that
+        # returns was woken by close. The join's limit is reached only by a hang.
+        reader.join(timeout=120)
+        assert not reader.is_alive()
         assert failures == [] and got == list(range(len(got)))
     finally:
         stream.close()  # again: nothing to do when the test got this far
@@ -370,11 +374,16 @@ def test_close_wakes_a_read_that_waits_for_frames(recording):
 @requires_rs
 @requires_tum
 def test_a_recording_ends_by_itself(recording):
+    # The end is seen, not waited out: a player has no silence limit, so a missed end would wait for ever. The
+    # reads run on a thread whose join's limit only such a hang reaches.
     stream = open_input(recording)
+    reads: list = []
+    reader = threading.Thread(target=lambda: reads.extend(stream.reads()), daemon=True)
     try:
-        t0 = time.monotonic()
-        assert len(list(stream.reads())) == FRAMES
-        assert time.monotonic() - t0 < 10  # the end is seen, not waited out
+        reader.start()
+        reader.join(timeout=300)
+        assert not reader.is_alive(), "the recording's end was not seen"
+        assert len(reads) == FRAMES
     finally:
         stream.close()
 

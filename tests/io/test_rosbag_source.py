@@ -405,7 +405,7 @@ def test_a_bad_recording_is_one_line_exit_2_and_nothing_written(case, tmp_path, 
 def test_a_bad_recording_exits_2_from_the_command(tmp_path):
     bag = _truncated(tmp_path / "cut.bag")
     proc = subprocess.run([sys.executable, "-m", "pow3rmap", "run", str(bag), "--no-mesh", "--out",
-                           str(tmp_path / "out")], cwd=REPO, capture_output=True, text=True, timeout=120)
+                           str(tmp_path / "out")], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "cut.bag" in lines[0] and "truncated or corrupt" in lines[0], proc.stderr

@@ -95,7 +95,7 @@ def test_missing_sequence_in_a_subprocess(tmp_path):
     out = tmp_path / "cb.npz"
     proc = subprocess.run([sys.executable, "-m", "pow3rmap", "fit-codebook", str(BUNDLED_SAMPLE),
                            str(tmp_path / "missing"), "--out", str(out)], capture_output=True, text=True, cwd=REPO,
-                          timeout=120)
+                          timeout=300)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "missing" in lines[0] and "does not exist" in lines[0], proc.stderr

@@ -53,7 +53,7 @@ class Browser:
              f"--window-size={SIZE[0]},{SIZE[1]}", "--remote-debugging-port=0", f"--user-data-dir={profile}",
              "--no-first-run", "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         port_file = profile / "DevToolsActivePort"  # Chromium writes its debugging port there
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 300  # a hang guard: Chromium starts in seconds, slower on a busy machine
         while not (port_file.is_file() and port_file.read_text().count("\n") >= 1):
             assert time.monotonic() < deadline and self.proc.poll() is None, "chromium did not start"
             time.sleep(0.1)
@@ -121,12 +121,26 @@ def changed_share(a: np.ndarray, b: np.ndarray) -> float:
     return float((np.abs(a.astype(np.int16) - b.astype(np.int16)).max(axis=2) > 30).mean())
 
 
-def settle(browser: Browser, seconds: float) -> np.ndarray:
-    """A screenshot once the page has had ``seconds`` to load and draw (WebGL in software is slow to start)."""
-    time.sleep(seconds)
-    browser.dismiss_notices()
-    time.sleep(0.5)  # the notice slides away
-    return browser.screenshot()
+def gizmo_drawn(shot: np.ndarray) -> bool:
+    """Whether the WebGL canvas has drawn: its axes gizmo, saturated colour in the page's bottom-left corner
+    (an undrawn canvas is blank there, and the page's own panels are grey)."""
+    corner = shot[-80:, :80].astype(np.int16)
+    return int(((corner.max(axis=2) - corner.min(axis=2)) > 100).sum()) > 50
+
+
+def drawn_page(browser: Browser, deadline_s: float = 300) -> np.ndarray:
+    """A screenshot of the page once it has drawn (a page state, not a time: WebGL in software is slow to start,
+    and slower on a busy machine): the status line has come over the websocket, the canvas has drawn its gizmo,
+    and two screenshots agree, so no notice is still sliding away. ``deadline_s`` is reached only by a hang."""
+    deadline, previous = time.monotonic() + deadline_s, None
+    while True:
+        browser.dismiss_notices()
+        shot = browser.screenshot()
+        if browser.status() and gizmo_drawn(shot) and previous is not None and changed_share(shot, previous) == 0:
+            return shot
+        assert time.monotonic() < deadline, f"the page never drew (status {browser.status()!r})"
+        previous = shot
+        time.sleep(0.3)
 
 
 def save(image: np.ndarray, name: str, tmp_path: Path) -> Path:
@@ -162,7 +176,7 @@ def start_run(out: Path, *flags: str, env: dict[str, str] | None = None) -> tupl
     return proc, lines
 
 
-def wait_for_url(proc: subprocess.Popen, lines: list[str], timeout: float = 120) -> str:
+def wait_for_url(proc: subprocess.Popen, lines: list[str], timeout: float = 300) -> str:
     """The page's address from the CLI's ``live viewer at URL`` line."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -224,7 +238,7 @@ def test_the_page_shows_the_map_while_the_run_goes_on(kind, tmp_path, browser):
 
     with LiveViewer(port=0) as empty:  # the same page with nothing fed: the reference
         browser.open(empty.url)
-        reference = settle(browser, 5.0)
+        reference = drawn_page(browser)
     source, resumed_keyframes = prepared_source(kind, tmp_path)
     out = tmp_path / "out"
     # The run holds after HELD_AT frames, inside its frame loop, until the page has drawn the map (or a deadline
