@@ -198,7 +198,8 @@ def _add_export(sub, common: argparse.ArgumentParser) -> None:
         "map.npz, without re-running SLAM. Defaults come from the run's own config.yaml.",
     )
     exp.add_argument("run_dir", metavar="RUN_DIR", help="output folder of `pow3rmap run`")
-    exp.add_argument("--pcd", metavar="PATH", help="point cloud to write (default: RUN_DIR/pointcloud.ply)")
+    exp.add_argument("--pcd", metavar="PATH", help="point cloud to write, .ply or .pcd (default: "
+                     "RUN_DIR/pointcloud.ply)")
     exp.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C")
     exp.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling in metres (0 = none)")
     exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh (.ply/.obj/.glb/.gltf); "

@@ -1,4 +1,5 @@
-"""Point cloud files through Open3D's tensor I/O (binary PLY: x y z float32, red green blue uint8)."""
+"""Point cloud files through Open3D's tensor I/O: binary PLY (x y z float32, red green blue uint8), or PCD for PCL
+and ROS tools (x y z float32, rgb packed into one uint32, 0x00RRGGBB, as PCL's PointXYZRGB), chosen by the suffix."""
 
 from __future__ import annotations
 
@@ -8,9 +9,14 @@ import numpy as np
 
 from .atomic import atomic_path
 
+POINT_CLOUD_SUFFIXES = (".ply", ".pcd")
+
 
 def write_point_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray | None) -> int:
     """Write a (coloured) cloud atomically, in the given order; returns the number of points written.
+
+    A ``.pcd`` path gets a binary PCD file, any other a binary PLY (callers check the suffix a user gave against
+    `POINT_CLOUD_SUFFIXES`).
 
     Args:
         points: (N, 3) float32 metres. colours: (N, 3) uint8, or None for an uncoloured cloud.
@@ -25,7 +31,8 @@ def write_point_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray 
         # Stored as uchar 0-255: the tensor writer keeps the attribute's dtype, and float colours (0-1) read as
         # black through the legacy open3d.io reader, which divides float colours by 255 again.
         pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(colours, dtype=np.uint8))
-    with atomic_path(path, suffix=".ply") as tmp:
+    suffix = ".pcd" if Path(path).suffix.lower() == ".pcd" else ".ply"  # Open3D picks the format by the suffix
+    with atomic_path(path, suffix=suffix) as tmp:
         if not o3d.t.io.write_point_cloud(tmp, pcd, write_ascii=False, compressed=False):
             raise OSError(f"{path}: Open3D could not write the point cloud")
     return int(pcd.point.positions.shape[0])

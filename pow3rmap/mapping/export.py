@@ -43,10 +43,18 @@ def cleaned_mesh(mesh, cfg):
     return mesh
 
 
-def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
-    """Fused coloured cloud of a map snapshot to a PLY file; returns the number of points written."""
-    from ..io.ply import write_point_cloud
+def check_suffix(path: Path, suffixes: tuple[str, ...], what: str) -> None:
+    """An `OutputError` unless ``path`` ends in one of ``suffixes`` (the formats the ``what`` is written in)."""
+    if path.suffix.lower() not in suffixes:
+        raise OutputError(f"a {what} is written as {', '.join(suffixes[:-1])} or {suffixes[-1]}", path)
 
+
+def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
+    """Fused coloured cloud of a map snapshot to a PLY or PCD file (by ``path``'s suffix); returns the number of
+    points written."""
+    from ..io.ply import POINT_CLOUD_SUFFIXES, write_point_cloud
+
+    check_suffix(path, POINT_CLOUD_SUFFIXES, "point cloud")
     points, colours = map_cloud(snapshot, conf_threshold, voxel_size, depth_max)
     if len(points) == 0:
         raise OutputError(f"no map point has confidence above {conf_threshold}; lower the threshold", path)
@@ -61,8 +69,7 @@ def export_mesh(snapshot, path: Path, cfg, conf_threshold: float, device, surfac
     from ..io.ply import write_point_cloud
     from .tsdf import MESH_SUFFIXES, write_mesh
 
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise OutputError(f"a mesh is written as {', '.join(MESH_SUFFIXES[:-1])} or {MESH_SUFFIXES[-1]}", path)
+    check_suffix(path, MESH_SUFFIXES, "mesh")
     mesh = tsdf_mesh(snapshot, cfg, conf_threshold, device)
     faces = int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
     if faces == 0:
@@ -95,8 +102,13 @@ def export_run(run_dir: str, pcd: str | None, conf_threshold: float | None, voxe
                mesh: str | None = None) -> list[Export]:
     """``pow3rmap export``: rebuild the point cloud (and optionally a TSDF mesh) of a finished run."""
     from ..device import resolve_device
+    from ..io.ply import POINT_CLOUD_SUFFIXES
     from .store import MapSnapshot
+    from .tsdf import MESH_SUFFIXES
 
+    for path, suffixes, what in ((mesh, MESH_SUFFIXES, "mesh"), (pcd, POINT_CLOUD_SUFFIXES, "point cloud")):
+        if path is not None:  # both before either is written: a bad second name must not leave the first behind
+            check_suffix(Path(path), suffixes, what)
     run = Path(run_dir)
     if not run.is_dir():
         raise OutputError("not a run folder", run)

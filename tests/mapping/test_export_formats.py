@@ -1,5 +1,6 @@
-"""`pow3rmap export --mesh PATH.glb|.gltf`: the mesh in glTF, read back by another library (pygltflib) and compared
-with the run's mesh.ply read by plyfile."""
+"""The formats the next tool opens, each read back by a library other than Open3D (which writes them) and compared
+with the run's own PLY files read by plyfile: `pow3rmap export --mesh PATH.glb|.gltf` (pygltflib) and
+`--pcd PATH.pcd` for PCL and ROS tools (pypcd4)."""
 
 from pathlib import Path
 
@@ -55,3 +56,29 @@ def test_a_gltf_mesh_is_the_runs_mesh(run_dir, tmp_path, suffix):
     assert len(F) > 1000 and np.array_equal(F, F_ply) and np.array_equal(V, V_ply)
     assert np.abs(rgba[:, :3] * 255.0 - rgb_ply).max() <= 0.5 + 1e-3 and np.all(rgba[:, 3] == 1.0)
     assert rgba.min() >= 0.0 and rgba.max() <= 1.0
+
+
+def test_a_pcd_cloud_is_the_runs_cloud(run_dir, tmp_path):
+    from plyfile import PlyData
+    from pypcd4 import PointCloud
+
+    target = tmp_path / "cloud.pcd"
+    assert main(["-q", "export", str(run_dir), "--pcd", str(target)]) == 0
+    pcd = PointCloud.from_path(target)
+    assert pcd.fields == ("x", "y", "z", "rgb")
+    xyz, packed = pcd.numpy(("x", "y", "z")), pcd.numpy(("rgb",)).astype(np.uint32).ravel()
+    rgb = np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1)  # PCL's 0x00RRGGBB
+    vertex = PlyData.read(str(run_dir / "pointcloud.ply"))["vertex"]
+    # The same map and settings give the same points in the same order: positions exactly (float32 both),
+    # colours exactly (8 bits both).
+    assert len(xyz) > 1000
+    assert np.array_equal(xyz, np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1))
+    assert np.array_equal(rgb, np.stack([vertex["red"], vertex["green"], vertex["blue"]], axis=1))
+
+
+def test_an_unknown_cloud_format_is_refused_before_anything_is_written(run_dir, tmp_path, capsys):
+    mesh, cloud = tmp_path / "mesh.ply", tmp_path / "cloud.xyz"
+    assert main(["-q", "export", str(run_dir), "--mesh", str(mesh), "--pcd", str(cloud)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cloud.xyz" in err and "point cloud is written as .ply or .pcd" in err
+    assert not mesh.exists() and not cloud.exists()  # the valid mesh name is not written either
