@@ -96,15 +96,13 @@ class MapSnapshot:
         n = len(kfs) + len(extra)
         shape = tuple(kfs[0].pointmap.C.shape)
 
-        def depth(i: int) -> np.ndarray:
-            return (kfs[i].pointmap.X[..., 2] if i < len(kfs) else extra[i - len(kfs)].image.depth()).float().cpu().numpy()
+        def column(of_keyframe, of_entry) -> Callable[[int], np.ndarray]:
+            """Entry i's array: ``of_keyframe`` of its keyframe, or ``of_entry`` of its map-only entry."""
+            return lambda i: (of_keyframe(kfs[i]) if i < len(kfs) else of_entry(extra[i - len(kfs)])).cpu().numpy()
 
-        def conf(i: int) -> np.ndarray:
-            return (kfs[i].pointmap.C if i < len(kfs) else extra[i - len(kfs)].image.conf).float().cpu().numpy()
-
-        def rgb(i: int) -> np.ndarray:
-            return (kfs[i].pointmap.rgb if i < len(kfs) else extra[i - len(kfs)].image.rgb).cpu().numpy()
-
+        depth = column(lambda k: k.pointmap.X[..., 2].float(), lambda m: m.image.depth())
+        conf = column(lambda k: k.pointmap.C.float(), lambda m: m.image.conf.float())
+        rgb = column(lambda k: k.pointmap.rgb, lambda m: m.image.rgb)
         eye = np.eye(4)
         return cls(
             T_WC=np.stack([k.T_WC for k in kfs] + [m.T_WC(keyframes) for m in extra]).astype(np.float64),
