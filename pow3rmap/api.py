@@ -247,8 +247,9 @@ def _checked(rgb, depth, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if depth.shape != rgb.shape[:2]:
         raise ValueError(f"depth {depth.shape} and rgb {rgb.shape[:2]} must have the same size (registered)")
     valid = depth[np.isfinite(depth) & (depth > 0)]
-    if valid.size and float(np.median(valid)) > MAX_MEDIAN_DEPTH_M:
-        raise ValueError(f"depth must be in metres: its median is {float(np.median(valid)):.0f} "
+    median = float(np.median(valid)) if valid.size else 0.0
+    if median > MAX_MEDIAN_DEPTH_M:
+        raise ValueError(f"depth must be in metres: its median is {median:.0f} "
                          f"(> {MAX_MEDIAN_DEPTH_M:g} m; millimetres given as metres?)")
     if K.shape != (3, 3) or not np.isfinite(K).all():
         raise ValueError(f"K must be a finite 3x3 intrinsic matrix, got shape {K.shape}")
