@@ -202,8 +202,8 @@ def _add_export(sub, common: argparse.ArgumentParser) -> None:
                      "RUN_DIR/pointcloud.ply)")
     exp.add_argument("--conf-threshold", type=float, metavar="C", help="keep points with confidence above C")
     exp.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling in metres (0 = none)")
-    exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh (.ply/.obj/.glb/.gltf); "
-                     "settings in the tsdf config section")
+    exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh "
+                     "(.ply/.obj/.glb/.gltf); settings in the tsdf config section")
     exp.set_defaults(handler=_cmd_export)
 
 

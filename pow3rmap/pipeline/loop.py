@@ -349,8 +349,8 @@ class Pipeline(LostFrames, Revisits, MapEntries):
         accepted relocalisation); returns its index, which the caller hands to the backend."""
         with self.timer("map"):
             pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
-            k = self._current = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(), pointmap, frame,
-                                      self.frontend.keyframe_features()))
+            k = self._current = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(),
+                                                      pointmap, frame, self.frontend.keyframe_features()))
             self._points.add(pointmap)
         self._T_kf_prev = np.eye(4)
         return k

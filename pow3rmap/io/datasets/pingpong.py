@@ -2,8 +2,9 @@
 
 A user who maps a flat walks the same rooms for minutes; `PingPong` makes that case from any sequence without
 copying a frame: ``round_trips`` times forward, then backward, so position p of ``2 × round_trips × len(seq)``
-reads frame i of ``seq`` (forward on even passes, backward on odd ones), renumbered so the run sees one sequence whose indices and time stamps only increase (frame
-``index`` = p, ``timestamp`` = p × the sequence's median frame interval). Its ground truth is the sequence's,
+reads frame i of ``seq`` (forward on even passes, backward on odd ones), renumbered so the run sees one sequence
+whose indices and time stamps only increase (frame ``index`` = p, ``timestamp`` = p × the sequence's median frame
+interval). Its ground truth is the sequence's,
 repeated the same way, so the ATE of a long session is measured against it.
 """
 
