@@ -61,6 +61,37 @@ class IcpConfig(Section, key="icp"):
 
 
 @dataclass(frozen=True)
+class DepthNoiseConfig(Section, key="depth_noise"):
+    """The depth sensor's axial noise σ(z) = c0 + c1·z + c2·z² (metres), which weighs every depth reading by its
+    information 1/σ² wherever depth is weighed: the sensor front end's ICP and overlap, and the map's fusion
+    (`pow3rmap.geometry.depth_noise` cites where each model comes from; docs/sensor_tracking.md §Depth noise)."""
+
+    model: Literal["kinect_v1", "time_of_flight", "stereo", "uniform", "custom"] = doc(
+        "kinect_v1 = structured light (Kinect v1, Asus Xtion, PrimeSense; Nguyen et al. 2012), time_of_flight = "
+        "Kinect v2 / Azure Kinect class (Fankhauser et al. 2015), stereo = active stereo (RealSense D400 class), "
+        "uniform = every reading alike (no weighting), custom = depth_noise.coefficients.",
+        default="kinect_v1")
+    coefficients: tuple[float, ...] = doc(
+        "c0, c1, c2 of σ(z) (metres, z in metres) for model custom; σ must stay positive up to icp.depth_max.",
+        default=(0.0015, 0.0, 0.002))
+    reference_depth: float = doc(
+        "Depth whose reading has weight 1 (metres): a threshold in metres (icp.huber) holds there and scales with "
+        "σ(z)/σ(reference_depth) elsewhere.", gt=0, default=1.0)
+
+    def validate(self) -> None:
+        c = self.coefficients
+        if len(c) != 3:
+            raise ConfigError(f"depth_noise.coefficients must be three numbers c0, c1, c2, got {list(c)}")
+        if self.model == "custom":
+            # The quadratic's smallest value on (0, 20] m: at an end, or at its vertex when that lies inside.
+            zs = [1e-3, 20.0] + ([-c[1] / (2 * c[2])] if c[2] > 0 and 0 < -c[1] / (2 * c[2]) < 20.0 else [])
+            low = min(c[0] + c[1] * z + c[2] * z * z for z in zs)
+            if not low > 0:
+                raise ConfigError(f"depth_noise.coefficients must give a positive σ(z) = c0 + c1 z + c2 z² for "
+                                  f"0 < z <= 20 m, got {list(c)} (minimum {low:.3g} m)")
+
+
+@dataclass(frozen=True)
 class FeaturePoseConfig(Section, key="feature_pose"):
     """Sensor front end: a second, feature-based pose for a frame (SIFT matches to the keyframe, lifted by the
     frame's depth, PnP RANSAC), which checks ICP and restarts it when ICP converged to the wrong place."""

@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 import yaml
 
 from ..errors import ConfigError
-from .frontend import (FeaturePoseConfig, GeometryPoseConfig, HybridConfig, IcpConfig, KeyframeConfig, MatchingConfig,
+from .frontend import (DepthNoiseConfig, FeaturePoseConfig, GeometryPoseConfig, HybridConfig, IcpConfig, KeyframeConfig, MatchingConfig,
                        SitesConfig, TrackingConfig)
 from .mapping import BackendConfig, MapConfig, RelocConfig, RetrievalConfig, TsdfConfig
 from .presets import resolve_file
@@ -35,6 +35,7 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
+    depth_noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     feature_pose: FeaturePoseConfig = field(default_factory=FeaturePoseConfig)
     geometry_pose: GeometryPoseConfig = field(default_factory=GeometryPoseConfig)
     sites: SitesConfig = field(default_factory=SitesConfig)

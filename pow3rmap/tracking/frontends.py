@@ -17,6 +17,7 @@ import torch
 from ..config import (Config, FeaturePoseConfig, GeometryPoseConfig, IcpConfig, KeyframeConfig, MatchingConfig,
                       SitesConfig, TrackingConfig)
 from ..device import open3d_device
+from ..geometry.depth_noise import DepthNoise
 from ..geometry.umeyama import umeyama
 from ..errors import TrajectoryError
 from ..frames import Frame
@@ -54,12 +55,13 @@ class IcpFrontEnd:
     reuses_keyframes = True  # a keyframe's target is its sensor depth, as good at a revisit as when it was made
 
     def __init__(self, icp: IcpConfig, feature_pose: FeaturePoseConfig, keyframe_rule: KeyframeConfig,
-                 device: torch.device, predictor: Predictor, geometry: GeometryPoseConfig | None = None):
+                 device: torch.device, predictor: Predictor, geometry: GeometryPoseConfig | None = None,
+                 noise: DepthNoise | None = None):
         self.icp_cfg, self.feature_pose = icp, feature_pose
         self.keyframe_rule = keyframe_rule  # the keyframe and map-only criteria (config section ``keyframes``)
         self.geometry = geometry if geometry is not None else GeometryPoseConfig()
         self.predictor = predictor
-        self.icp = ProjectiveIcp(icp, open3d_device(device))
+        self.icp = ProjectiveIcp(icp, open3d_device(device), noise)
         self.tracker = SensorTracker(self.icp, feature_pose, keyframe_rule.min_overlap, self.geometry)
         self._keyframe: SensorFrame | None = None
         self._recent: deque[Keyframe] = deque(maxlen=icp.model_keyframes)  # the local model's keyframes
@@ -357,4 +359,5 @@ def make_frontend(cfg: Config, device: torch.device, predictor: Predictor) -> Fr
     runs two-view passes, else ICP."""
     if is_pair_predictor(predictor):
         return PointmapFrontEnd(cfg.sites, cfg.keyframes, cfg.tracking, cfg.matching, predictor)
-    return IcpFrontEnd(cfg.icp, cfg.feature_pose, cfg.keyframes, device, predictor, cfg.geometry_pose)
+    return IcpFrontEnd(cfg.icp, cfg.feature_pose, cfg.keyframes, device, predictor, cfg.geometry_pose,
+                       DepthNoise.from_config(cfg.depth_noise))

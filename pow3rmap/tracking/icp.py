@@ -7,7 +7,11 @@ pyramid once per keyframe instead of once per frame, and (b) see the cost of eve
 rising cost on the finest level can be reported as a tracking failure.
 
 Association is projective (each source pixel is transformed and projected into the target), with a
-Huber loss on the point-to-plane distance and a gate on the depth difference. Open3D's kernel has no
+Huber loss on the point-to-plane distance and a gate on the depth difference. Each residual is weighed by the
+target reading's information (`pow3rmap.geometry.depth_noise`): the kernel reads the target's normals only in
+the residual (p − q)·n and its Jacobian [p × n, n], so normals scaled by w = σ(z_ref)/σ(z) make every
+Gauss-Newton step the 1/σ²-weighted one, with the Huber threshold on the residual in units of σ, for no extra
+work per iteration. Open3D's kernel has no
 normal-angle gate; the paper's 30° normal test is therefore not applied here (listed in the README).
 """
 
@@ -19,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import IcpConfig
+from ..geometry.depth_noise import DepthNoise
 
 
 @dataclass(frozen=True)
@@ -55,15 +60,17 @@ class DepthPyramid:
     """
 
     def __init__(self, depth: np.ndarray, K: np.ndarray, levels: int, depth_max: float, o3d_device,
-                 normal_filter: int = 5, normal_sigma: float = 0.05):
+                 normal_filter: int = 5, normal_sigma: float = 0.05, noise: DepthNoise | None = None):
         """Args: depth (H, W) float32 metres (0 invalid); K (3, 3) at (H, W); normal_filter: bilateral
-        kernel (pixels, 0 = none) applied to the depth used for normals; normal_sigma: its range sigma (m)."""
+        kernel (pixels, 0 = none) applied to the depth used for normals; normal_sigma: its range sigma (m);
+        noise: the sensor's depth noise, which weighs this pyramid's readings as an ICP target (None: alike)."""
         import open3d as o3d
 
         if depth.ndim != 2 or K.shape != (3, 3):
             raise ValueError(f"expected depth (H, W) and K (3, 3), got {depth.shape} and {K.shape}")
         self._depth_max, self._normal_filter, self._normal_sigma = depth_max, normal_filter, normal_sigma
         self._device = o3d_device
+        self._noise = None if noise is None or noise.uniform else noise
         self._depths: list[np.ndarray] = []
         self.intrinsics, self.valid_counts = [], []
         d, k = depth, K.astype(np.float64).copy()
@@ -76,6 +83,7 @@ class DepthPyramid:
             k[:2] /= 2.0
         self._vertices: list = [None] * levels
         self._normals: list = [None] * levels
+        self._weighted: list = [None] * levels
 
     @property
     def levels(self) -> int:
@@ -89,6 +97,7 @@ class DepthPyramid:
     def nbytes(self) -> int:
         """Bytes held now: every level's depth, and the vertex and normal images built so far."""
         built = [img.as_tensor() for img in self._vertices + self._normals if img is not None]
+        built += [t for t in self._weighted if t is not None and self._noise is not None]
         return sum(d.nbytes for d in self._depths) + sum(t.num_elements() * t.dtype.byte_size() for t in built)
 
     def vertex(self, level: int):
@@ -115,6 +124,21 @@ class DepthPyramid:
                     math.nan)
         return self._normals[level]
 
+    def weighted_normal(self, level: int):
+        """The (H_l, W_l, 3) Open3D tensor of `normal` × σ(z_ref)/σ(z) at each pixel's depth: the target normals
+        that make the point-to-plane kernel weigh residuals by their information (the normals themselves when the
+        noise model is uniform)."""
+        if self._noise is None:
+            return self.normal(level).as_tensor()
+        if self._weighted[level] is None:
+            import open3d as o3d
+
+            z = o3d.core.Tensor(self._depths[level], device=self._device)
+            w = self._noise.weight(z)  # σ(z) > 0 everywhere (DepthNoiseConfig), 0-depth pixels have NaN normals
+            rows, columns = self.shape(level)
+            self._weighted[level] = self.normal(level).as_tensor() * w.reshape((rows, columns, 1))
+        return self._weighted[level]
+
     def _image(self, depth: np.ndarray):
         import open3d as o3d
 
@@ -124,13 +148,16 @@ class DepthPyramid:
 class ProjectiveIcp:
     """Coarse-to-fine point-to-plane ICP with the settings of `IcpConfig`."""
 
-    def __init__(self, cfg: IcpConfig, o3d_device):
+    def __init__(self, cfg: IcpConfig, o3d_device, noise: DepthNoise | None = None):
+        """``noise``: the depth sensor's noise model, which weighs the residuals (None: every reading alike)."""
         self.cfg = cfg
         self.device = o3d_device
+        self.noise = noise
 
     def pyramid(self, depth: np.ndarray, K: np.ndarray) -> DepthPyramid:
         c = self.cfg
-        return DepthPyramid(depth, K, len(c.iterations), c.depth_max, self.device, c.normal_filter, c.normal_sigma)
+        return DepthPyramid(depth, K, len(c.iterations), c.depth_max, self.device, c.normal_filter, c.normal_sigma,
+                            self.noise)
 
     def align(self, source: DepthPyramid, target: DepthPyramid, init_T_target_source: np.ndarray,
               coarse_factor: int = 1, stride: int | None = None) -> IcpResult:
@@ -208,7 +235,7 @@ class ProjectiveIcp:
         try:
             return o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane(
                 source.vertex(self._source_level(source, level, stride)).as_tensor(), target.vertex(level).as_tensor(),
-                target.normal(level).as_tensor(), target.intrinsics[level], T, self.cfg.gate, self.cfg.huber)
+                target.weighted_normal(level), target.intrinsics[level], T, self.cfg.gate, self.cfg.huber)
         except RuntimeError as exc:
             # Open3D reports a degenerate system (a single plane, too few associations) only as a
             # RuntimeError whose text says so; that is a tracking failure, anything else a bug.
