@@ -122,10 +122,11 @@ class Mapper:
         in [0, 1]."""
         import open3d as o3d
 
-        from .mapping.export import map_cloud
+        from .mapping.export import fusion_noise, map_cloud
 
         m = self.cfg.map
-        points, colours = map_cloud(self._snapshot(), m.conf_threshold, m.voxel_size, m.depth_max)
+        points, colours = map_cloud(self._snapshot(), m.conf_threshold, m.voxel_size, m.depth_max,
+                                    fusion_noise(self.cfg))
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
         cloud.colors = o3d.utility.Vector3dVector(colours.astype(np.float64) / 255.0)
         return cloud

@@ -30,7 +30,7 @@ import numpy as np
 from .version import __version__
 from .config import Config
 from .errors import DatasetError
-from .mapping.export import export_mesh, export_point_cloud
+from .mapping.export import export_mesh, export_point_cloud, fusion_noise
 from .outputs import MESH_FILES, OUTPUT_FILES, OutputError, check_output_dir
 from .run_hooks import RunObservers, progress_bar, resume_map, short_count
 
@@ -257,7 +257,7 @@ def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> Output
         snapshot.save(staging / "map.npz")
         t1 = time.perf_counter()
         summary["map_points"] = export_point_cloud(snapshot, staging / "pointcloud.ply", cfg.map.conf_threshold,
-                                                   cfg.map.voxel_size, cfg.map.depth_max)
+                                                   cfg.map.voxel_size, cfg.map.depth_max, fusion_noise(cfg))
         seconds.update(store=t1 - t0, cloud=time.perf_counter() - t1)
         names = list(OUTPUT_FILES)
         if cfg.tsdf.mesh_at_end:

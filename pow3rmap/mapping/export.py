@@ -9,16 +9,24 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Config, load_config
+from ..geometry.depth_noise import DepthNoise
 from ..outputs import OutputError, existing_parent
 
 
-def map_cloud(snapshot, conf_threshold: float, voxel_size: float, depth_max: float) -> tuple[np.ndarray, np.ndarray]:
+def fusion_noise(cfg) -> DepthNoise | None:
+    """The noise model the map's depth is fused by (``cfg``: a `Config`): the sensor's for the sensor front end,
+    whose entries are sensor depth; None (every reading alike) for predicted pointmaps."""
+    return DepthNoise.from_config(cfg.depth_noise) if cfg.model.name == "sensor" else None
+
+
+def map_cloud(snapshot, conf_threshold: float, voxel_size: float, depth_max: float,
+              noise: DepthNoise | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The raw union of a map snapshot: (M, 3) float32 points and (M, 3) uint8 colours, averaged per ``voxel_size``
-    voxel (every point when it is 0)."""
+    voxel (every point when it is 0), each reading weighed by ``noise`` (`voxel_cloud.voxel_union`)."""
     from .voxel_cloud import voxel_union
 
     if voxel_size > 0:
-        return voxel_union(snapshot, conf_threshold, depth_max, voxel_size)
+        return voxel_union(snapshot, conf_threshold, depth_max, voxel_size, noise)
     return snapshot.world_points(conf_threshold, depth_max)
 
 
@@ -49,13 +57,14 @@ def check_suffix(path: Path, suffixes: tuple[str, ...], what: str) -> None:
         raise OutputError(f"a {what} is written as {', '.join(suffixes[:-1])} or {suffixes[-1]}", path)
 
 
-def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float) -> int:
-    """Fused coloured cloud of a map snapshot to a PLY or PCD file (by ``path``'s suffix); returns the number of
-    points written."""
+def export_point_cloud(snapshot, path: Path, conf_threshold: float, voxel_size: float, depth_max: float,
+                       noise: DepthNoise | None = None) -> int:
+    """Fused coloured cloud of a map snapshot to a PLY or PCD file (by ``path``'s suffix), readings weighed by
+    ``noise``; returns the number of points written."""
     from ..io.ply import POINT_CLOUD_SUFFIXES, write_point_cloud
 
     check_suffix(path, POINT_CLOUD_SUFFIXES, "point cloud")
-    points, colours = map_cloud(snapshot, conf_threshold, voxel_size, depth_max)
+    points, colours = map_cloud(snapshot, conf_threshold, voxel_size, depth_max, noise)
     if len(points) == 0:
         raise OutputError(f"no map point has confidence above {conf_threshold}; lower the threshold", path)
     return write_point_cloud(path, points, colours)
@@ -128,6 +137,6 @@ def export_run(run_dir: str, pcd: str | None, conf_threshold: float | None, voxe
     existing_parent(target.parent)
     n = export_point_cloud(snapshot, target,
                            cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
-                           cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max)
+                           cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max, fusion_noise(cfg))
     written.append(Export("point cloud", n, len(snapshot), target))
     return written

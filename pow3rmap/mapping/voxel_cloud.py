@@ -6,6 +6,11 @@ the number of pixels (a 500-frame kitchen map holds 17 M confident pixels and ~1
 taken in float64 over points sorted by voxel, by differences of cumulative sums, so the result does not
 depend on thread count or device; voxels come out sorted by (ix, iy, iz), so the same map gives the
 same cloud, byte for byte.
+
+Sensor depth is averaged by its information: a reading at depth z weighs σ(z_ref)²/σ(z)²
+(`pow3rmap.geometry.depth_noise`), so a voxel seen from 1 m and from 3 m takes its position, and colour, mostly
+from the near view, whose depth is 7.5 times less noisy. Predicted pointmaps (two-view front ends) have no
+such model and count alike.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import torch
 from torch import Tensor
 
 from ..geometry.camera import backproject_depth
+from ..geometry.depth_noise import DepthNoise
 
 __all__ = ["voxel_union", "voxel_reduce"]
 
@@ -52,12 +58,14 @@ def voxel_reduce(keys: Tensor, sums: Tensor, counts: Tensor) -> tuple[Tensor, Te
     return k[starts], cs[ends + 1] - cs[starts], cc[ends + 1] - cc[starts]
 
 
-def voxel_union(snapshot, conf_threshold: float, depth_max: float, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+def voxel_union(snapshot, conf_threshold: float, depth_max: float, voxel_size: float,
+                noise: DepthNoise | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Every entry's pixels with confidence above ``conf_threshold`` and 0 < z ≤ ``depth_max``, at its final
     pose, averaged per ``voxel_size`` cube (position and colour).
 
     Args:
         snapshot: a `MapSnapshot` (shapes in `pow3rmap.mapping.store`).
+        noise: the depth sensor's noise model: each pixel weighs its information (None: every pixel alike).
 
     Returns:
         points (M, 3) float32 metres, sorted by voxel; colours (M, 3) uint8 (rounded means). Empty arrays
@@ -75,11 +83,13 @@ def voxel_union(snapshot, conf_threshold: float, depth_max: float, voxel_size: f
         P = X @ T64[:3, :3].T + T64[:3, 3]
         ijk = torch.floor(P / voxel_size).long()
         colour = torch.from_numpy(rgb)[keep].double()
-        merged.add(*voxel_reduce(_pack(ijk), torch.cat([P, colour], dim=1), torch.ones(len(P), dtype=torch.int64)))
+        w = X.new_ones(len(P)) if noise is None or noise.uniform else noise.information(X[:, 2])
+        merged.add(*voxel_reduce(_pack(ijk), torch.cat([P * w[:, None], colour * w[:, None], w[:, None]], dim=1),
+                                 torch.ones(len(P), dtype=torch.int64)))
     _, s, n = merged.result()
     if n.numel() == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-    mean = s / n[:, None].double()
+    mean = s[:, :6] / s[:, 6:]  # the weighted mean; with every weight 1, sum / count as before
     points = mean[:, :3].float().numpy()
     colours = torch.clamp(torch.round(mean[:, 3:]), 0, 255).to(torch.uint8).numpy()
     return points, colours
@@ -94,7 +104,7 @@ class _Partials:
 
     def __init__(self) -> None:
         self.keys = torch.zeros(0, dtype=torch.int64)
-        self.sums = torch.zeros(0, 6, dtype=torch.float64)
+        self.sums = torch.zeros(0, 7, dtype=torch.float64)  # weighted position, colour, and the weight
         self.counts = torch.zeros(0, dtype=torch.int64)
         self._pending: list[tuple[Tensor, Tensor, Tensor]] = []
         self._rows = 0
@@ -106,7 +116,7 @@ class _Partials:
             self._fold()
 
     def result(self) -> tuple[Tensor, Tensor, Tensor]:
-        """Unique keys (M,) ascending, their sums (M, 6) and counts (M,)."""
+        """Unique keys (M,) ascending, their sums (M, 7) and counts (M,)."""
         self._fold()
         return self.keys, self.sums, self.counts
 
