@@ -28,8 +28,12 @@ class IcpConfig(Section, key="icp"):
         "A pyramid level stops before its iterations are done when one step moves the pose by less than this "
         "(metres of translation and radians of rotation); 0 = every iteration.", ge=0, default=3e-4,
     )
-    huber: float = doc("Huber threshold on the point-to-plane distance (metres).", gt=0, default=0.05)
-    gate: float = doc("Associations whose depth differs by more than this are rejected (metres).", gt=0, default=0.07)
+    huber: float = doc(
+        "Huber threshold on the point-to-plane distance (metres at depth_noise.reference_depth; the sensor front end "
+        "scales it by σ(z)/σ(reference) elsewhere, docs/sensor_tracking.md §Depth noise).", gt=0, default=0.05)
+    gate: float = doc(
+        "Associations whose point-to-plane distance exceeds this are rejected (metres, scaled as icp.huber).", gt=0,
+        default=0.07)
     depth_max: float = doc("Sensor depth beyond this is ignored by ICP (metres).", gt=0, default=6.0)
     normal_filter: int = doc(
         "Bilateral kernel applied to the depth that normals are computed from (pixels); 0 = raw depth.", ge=0, default=5

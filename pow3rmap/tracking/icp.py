@@ -7,11 +7,12 @@ pyramid once per keyframe instead of once per frame, and (b) see the cost of eve
 rising cost on the finest level can be reported as a tracking failure.
 
 Association is projective (each source pixel is transformed and projected into the target), with a
-Huber loss on the point-to-plane distance and a gate on the depth difference. Each residual is weighed by the
+Huber loss on the point-to-plane distance and a gate on it. Each residual is weighed by the
 target reading's information (`pow3rmap.geometry.depth_noise`): the kernel reads the target's normals only in
 the residual (p − q)·n and its Jacobian [p × n, n], so normals scaled by w = σ(z_ref)/σ(z) make every
-Gauss-Newton step the 1/σ²-weighted one, with the Huber threshold on the residual in units of σ, for no extra
-work per iteration. Open3D's kernel has no
+Gauss-Newton step the 1/σ²-weighted one, for no extra work per iteration. The kernel's Huber threshold and its
+association gate act on the scaled residual too, so both are in units of σ: a far reading is not refused for
+being as noisy as the sensor makes it. Open3D's kernel has no
 normal-angle gate; the paper's 30° normal test is therefore not applied here (listed in the README).
 """
 
