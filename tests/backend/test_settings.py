@@ -74,11 +74,10 @@ def test_the_backend_exposes_what_auto_became():
     from pow3rmap.pipeline import Pipeline
 
     pipeline = Pipeline(load_config(None, ["model.name=sensor"]), CPU)
-    backend = pipeline.backend
-    fe = backend.frontend
-    expected = resolve_settings(backend.cfg, solve_policy=fe.solve_policy, metric_depth=fe.metric_depth,
-                                pixel_stride=fe.pixel_stride, correspondences=fe.correspondences,
-                                concurrent=fe.concurrent_backend, device=CPU)
-    assert backend.resolved == expected.as_dict()
-    json.dumps(backend.resolved)
+    # Every setting left 'auto' by the defaults, as the sensor front end on a CPU resolves it (docs/backend.md): the
+    # deferred worker (measured faster on a CPU), a solve on loops only (consecutive edges hold ICP's estimates),
+    # the scale held (metric depth), every 4th pixel and 1024 correspondences per direction, solved on the host.
+    assert pipeline.backend.resolved == {"mode": "deferred", "solve": "on_loop", "scale": "fixed", "pixel_stride": 4,
+                                         "max_correspondences": 1024, "solve_on": "host"}
+    assert json.loads(json.dumps(pipeline.backend.resolved)) == pipeline.backend.resolved  # summary.json holds it
     pipeline.finish()

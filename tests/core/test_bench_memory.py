@@ -8,7 +8,7 @@ from pow3rmap.config import load_config
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
 from pow3rmap.testing import BUNDLED_SAMPLE
-from pow3rmap.tools.bench_memory import ENTRY_BUDGET, entry_budget
+from pow3rmap.tools.bench_memory import entry_budget
 from pow3rmap.tools.memory_ledger import Ledger, account, per_entry
 
 
@@ -54,7 +54,7 @@ def test_map_entries_hold_no_more_than_their_budget():
     # float32 pointmap).
     assert entry["keyframe"] <= entry_budget("keyframe", pixels)
     assert entry["map-only"] <= entry_budget("map-only", pixels)
-    assert ENTRY_BUDGET["map-only"][0] * pixels <= 1.32 * 2**20
+    assert entry["map-only"] <= 1.32 * 2**20  # what a 512×384 map-only entry holds, not the budget's own constant
 
 
 def test_network_weights_are_counted_in_the_dtype_a_run_stores_them_in():

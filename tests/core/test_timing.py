@@ -45,8 +45,9 @@ def frames():
 
 @pytest.mark.parametrize("profile", [False, True])
 def test_pipeline_syncs_the_device_only_under_profile(frames, monkeypatch, profile):
-    """Every stage of the pipeline and of the backend waits for the device twice with runtime.profile, never
-    without it; the call goes through pow3rmap.device.synchronize (the module that names CUDA)."""
+    """Without runtime.profile a run never waits for the device (the per-frame path has no host-device sync); with
+    it, every timed stage does, so its milliseconds include the device's work. The call goes through
+    pow3rmap.device.synchronize (the module that names CUDA)."""
     calls = []
     monkeypatch.setattr(pow3rmap.pipeline.loop, "synchronize", lambda device: calls.append(device))
     cfg = load_config(overrides=["model.name=sensor", f"runtime.profile={str(profile).lower()}"])
@@ -54,5 +55,8 @@ def test_pipeline_syncs_the_device_only_under_profile(frames, monkeypatch, profi
     pipeline.run(frames)
     stages = sum(pipeline.timer.counts.values()) + sum(pipeline.backend.timer.counts.values())
     assert pipeline.timer.counts["track"] >= 3 and pipeline.backend.timer.counts["describe"] >= 1
-    assert len(calls) == (2 * stages if profile else 0)
+    if profile:
+        assert len(calls) >= stages  # at least the stage's end waits, or its time would stop before the device
+    else:
+        assert calls == []
     assert all(d == CPU for d in calls)

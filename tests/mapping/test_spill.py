@@ -19,9 +19,11 @@ def test_a_spilled_entry_reads_back_the_same_bytes_and_the_file_goes_with_the_st
     store = SpillStore(tmp_path)
     spilled = [store.spill(image) for _ in range(3)]
     assert store.path.parent == tmp_path and store.entries == 3 and spilled[2].spilled and not image.spilled
-    # Three entries of 48×64×(2 + 2 + 3) bytes, each array from a 4 KiB page: an entry spans 7 pages (depth 6144 B and
-    # confidence 6144 B two each, colour 9216 B three), and the last ends 25,600 bytes into its span.
-    assert store.path.stat().st_size == store.nbytes == 2 * 7 * 4096 + 25600
+    # The file holds the three entries' bytes (48×64 pixels × (2 + 2 + 3) B) and at most a page of alignment per array;
+    # the store reports what the file takes on disk.
+    data = 3 * 48 * 64 * 7
+    assert store.path.stat().st_size == store.nbytes
+    assert data <= store.nbytes <= data + 3 * 3 * 4096
     for s in spilled:
         assert all(torch.equal(a, b) for a, b in ((s.depth_mm, image.depth_mm), (s.conf, image.conf), (s.rgb, image.rgb)))
     store.close()

@@ -366,11 +366,14 @@ def test_the_scene_follows_the_run_and_ends_at_the_final_poses():
     n = PATH_CHUNK + 20  # two path chunks
     with LiveViewer(port=0, conf_threshold=0.5, points_per_keyframe=500) as viewer:
         outcomes = list(_outcomes(n, keyframe_every=100))
-        costs = []
+        handed = 0
         for outcome in outcomes:
-            t0 = time.perf_counter()
             viewer.on_step(outcome)
-            costs.append(time.perf_counter() - t0)
+            if outcome.frame is not None:
+                # References only, no copy (a step costs the tracker nothing): the viewer holds the run's own arrays.
+                camera = viewer._camera
+                assert camera[0] is outcome.result.T_WC and camera[2] is outcome.frame.rgb
+                handed += 1
         keyframes = [o.new_keyframe for o in outcomes if o.new_keyframe is not None]
         # The backend corrects a keyframe by assigning it a new (Sim(3)) pose: its node follows at finish.
         corrected = np.diag([2.0, 2.0, 2.0, 1.0])
@@ -389,8 +392,7 @@ def test_the_scene_follows_the_run_and_ends_at_the_final_poses():
         assert 500 <= len(node.points.points) <= 1000  # a regular subsample of the confident half (1536 points)
         assert np.allclose(np.asarray(node.points.points, np.float32)[:, 2], 2.0, atol=1e-2)  # float16 on the wire
         assert len(scene.path_nodes) == 2 and np.allclose(np.stack(scene.centres), 0.0)  # the final trajectory
-    # References only: far below a frame's tracking time (tens of ms) even on a loaded machine.
-    assert np.median(costs) < 1e-3
+    assert handed > 0
 
 
 def _sim3(s: float, angle: float, t) -> np.ndarray:
