@@ -20,10 +20,15 @@ and ATE (keyframes Sim3, all frames SE3, final poses). Markdown table on stdout,
 ``--stress`` runs the stress cases of `pow3rmap.eval.stress` instead (the kitchen in flat grey at strides 1, 8
 and 16, its 40 frames of fastest rotation at strides 2 and 4, an 8-frame gap inside them, and ``--icl`` clean
 ICL-NUIM frames scored against Open3D's reconstruction of them), each beside Open3D's dense SLAM: lost frames,
-frames more than 5 cm off, loop edges, relocalisations, SE3 ATE of the posed frames, FPS.
+frames more than 5 cm off, loop edges, relocalisations, keyframes, SE3 ATE of the posed frames, FPS. With
+``--stress`` the kitchen also gives its far-depth case (depth nearer than 2 m removed, on the longest window that
+keeps enough beyond it) and its drift pair (every frame and every 4th: the ATE ratio of the two); ``--fr1``
+adds TUM fr1/rpy's first 120 frames at strides 1 and 4 (the ATE of its far-depth frames in a column of its own),
+``--cabinet`` TUM fr3/cabinet's 58 keyframes. A case whose path is not given is left out.
 
     python -m pow3rmap.tools.bench_tracking ../shared/data/7scenes_redkitchen_first500 --stress \
-        --icl ../shared/data/icl_nuim_livingroom1_clean_first100
+        --icl ../shared/data/icl_nuim_livingroom1_clean_first100 \
+        --fr1 ../shared/data/tum_fr1_rpy_first120 --cabinet ../shared/data/tum_fr3_cabinet_58kf
 """
 
 from __future__ import annotations
@@ -55,17 +60,24 @@ def row(stride: int, name: str, r: dict, gt, o3d_fps: float) -> dict:
     }
 
 
-def stress_cases(kitchen: str, icl: str | None) -> list:
-    """The stress cases of `pow3rmap.eval.stress` built from the kitchen (and ICL-NUIM, when given)."""
+def stress_cases(kitchen: str, icl: str | None, fr1: str | None = None, cabinet: str | None = None) -> list:
+    """The stress cases of `pow3rmap.eval.stress` built from the kitchen (and ICL-NUIM, TUM fr1/rpy's first 120
+    frames and TUM fr3/cabinet's 58 keyframes, each when given)."""
     from pow3rmap.eval import stress
     from pow3rmap.io.datasets import open_sequence
 
     seq = open_sequence(kitchen)
     cases = [stress.grey_case(seq, s) for s in (1, 8, 16)]
     cases += [stress.fastest_case(seq, s) for s in (2, 4)] + [stress.gap_case(seq, gap=8)]
+    cases.append(stress.far_depth_case(seq))
+    cases += stress.stride_cases(stress.clip_case(seq, "kitchen", "as recorded"))
     if icl:
         calib = PRESET_DIR / "calib" / "augmented_icl_nuim.yaml"
         cases.append(stress.icl_case(icl, calib))
+    if fr1:
+        cases += stress.stride_cases(stress.far_frames_case(open_sequence(fr1), "fr1/rpy 120"))
+    if cabinet:
+        cases.append(stress.clip_case(open_sequence(cabinet), "cabinet 58 kf", "1.5 Hz, no texture, a loop"))
     return cases
 
 
@@ -81,26 +93,53 @@ def run_stress(cases, sets: list[str], device, with_open3d: bool) -> list[dict]:
             r = run(case.frames, load_config(overrides=sets), device)
         posed = [i for i, mark in enumerate(r["marks"]) if not mark]  # what trajectory.txt writes as posed
         sc = stress.score(case, case.stamps[posed], [r["poses"][i] for i in posed])
-        rows.append({"case": case.name, "what": case.what, "run": "pow3rmap", "frames": sc.frames,
-                     "lost": r["lost"], "off": sc.off, "loop_edges": r["summary"].get("loop_edges", 0),
-                     "relocalisations": r["relocalisations"], "ate_se3": sc.ate_se3, "worst": sc.worst,
-                     "fps": len(r["times"]) / sum(r["times"]), "tracking": r["tracking"]})
+        rows.append(score_row(case, "pow3rmap", sc, r["times"]) | {
+            "lost": r["lost"], "loop_edges": r["summary"].get("loop_edges", 0), "keyframes": r["keyframes"],
+            "relocalisations": r["relocalisations"], "tracking": r["tracking"]})
         if with_open3d:
             T, times = run_open3d_slam(case.frames, device)
             so = stress.score(case, case.stamps, list(rigid_matrices(list(T))))
-            rows.append({"case": case.name, "run": "Open3D dense SLAM", "frames": so.frames, "off": so.off,
-                         "ate_se3": so.ate_se3, "worst": so.worst, "fps": len(times) / sum(times)})
+            rows.append(score_row(case, "Open3D dense SLAM", so, times))
+    return with_stride_ratios(rows)
+
+
+def score_row(case, run_name: str, sc, times: list[float]) -> dict:
+    """The numbers every system's row of a case has (`pow3rmap.eval.stress.CaseScore`; metres, FPS)."""
+    return {"case": case.name, "what": case.what, "run": run_name, "frames": sc.frames, "off": sc.off,
+            "ate_se3": sc.ate_se3, "worst": sc.worst, "focus_ate": sc.focus_ate, "focus_posed": sc.focus_posed,
+            "group": case.group, "stride": case.stride, "fps": len(times) / sum(times)}
+
+
+def with_stride_ratios(rows: list[dict]) -> list[dict]:
+    """Each row of a stride pair (`pow3rmap.eval.stress.stride_cases`) but its coarsest gets ``stride_ratio``:
+    its SE3 ATE over the same system's at the pair's coarsest stride (``coarse_stride``); the issue's goal is
+    stride 1 no worse than 1.2x stride 4."""
+    coarse: dict[tuple[str, str], dict] = {}
+    for r in rows:
+        key = (r["group"], r["run"])
+        if r["group"] and (key not in coarse or r["stride"] > coarse[key]["stride"]):
+            coarse[key] = r
+    for r in rows:
+        c = coarse.get((r["group"], r["run"]))
+        if c is not None and c is not r:
+            ratio = r["ate_se3"] / c["ate_se3"] if c["ate_se3"] > 0 else float("nan")  # NaN: no coarse ATE
+            r["stride_ratio"], r["coarse_stride"] = ratio, c["stride"]
     return rows
 
 
 def print_stress(rows: list[dict]) -> None:
-    print("| case | run | frames | lost | > 5 cm off | loop edges | relocalised | SE3 ATE (cm) | worst (cm) | FPS |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    """Markdown table of `run_stress`'s rows: ``far frames`` is the ATE of a case's focus frames (their count),
+    ``÷ coarse stride`` a stride pair's ATE ratio (the coarse stride named), ``–`` where a row has none."""
+    print("| case | run | frames | lost | > 5 cm off | loop edges | relocalised | keyframes | SE3 ATE (cm) | "
+          "worst (cm) | far frames ATE (cm) | ATE ÷ coarse stride's | FPS |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ours = r["run"] == "pow3rmap"
-        print(f"| {r['case']} | {r['run']} | {r['frames']} | {r['lost'] if ours else '–'} | {r['off']} | "
-              f"{r['loop_edges'] if ours else '–'} | {r['relocalisations'] if ours else '–'} | "
-              f"{cm(r['ate_se3'])} | {cm(r['worst'])} | {r['fps']:.1f} |")
+        mine = [r.get(k, "–") if ours else "–" for k in ("lost", "loop_edges", "relocalisations", "keyframes")]
+        far = "–" if r.get("focus_ate") is None else f"{cm(r['focus_ate'])} ({r['focus_posed']})"
+        ratio = f"{r['stride_ratio']:.2f} (stride {r['coarse_stride']})" if "stride_ratio" in r else "–"
+        print(f"| {r['case']} | {r['run']} | {r['frames']} | {mine[0]} | {r['off']} | {mine[1]} | {mine[2]} | "
+              f"{mine[3]} | {cm(r['ate_se3'])} | {cm(r['worst'])} | {far} | {ratio} | {r['fps']:.1f} |")
 
 
 def main(argv=None) -> int:
@@ -116,12 +155,15 @@ def main(argv=None) -> int:
     p.add_argument("--json", help="write every number to this file")
     p.add_argument("--stress", action="store_true", help="run the stress cases built from SEQ (the kitchen)")
     p.add_argument("--icl", help="with --stress: the clean ICL-NUIM frames as one more case")
+    p.add_argument("--fr1", help="with --stress: TUM fr1/rpy's first 120 frames (far depth, drift pair)")
+    p.add_argument("--cabinet", help="with --stress: TUM fr3/cabinet's 58 keyframes (no texture, 1.5 Hz, a loop)")
     args = p.parse_args(argv)
 
     device = resolve_device(args.device)
     if args.stress:
         warm_up_solver(device)
-        rows = run_stress(stress_cases(args.seq, args.icl), args.set, device, not args.no_open3d)
+        cases = stress_cases(args.seq, args.icl, args.fr1, args.cabinet)
+        rows = run_stress(cases, args.set, device, not args.no_open3d)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(f"{args.seq}, device {device}; peak RSS {peak:.0f} MiB")
         print_stress(rows)
