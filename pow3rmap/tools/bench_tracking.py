@@ -97,7 +97,15 @@ def run_stress(cases, sets: list[str], device, with_open3d: bool) -> list[dict]:
             "lost": r["lost"], "loop_edges": r["summary"].get("loop_edges", 0), "keyframes": r["keyframes"],
             "relocalisations": r["relocalisations"], "tracking": r["tracking"]})
         if with_open3d:
-            T, times = run_open3d_slam(case.frames, device)
+            try:
+                T, times = run_open3d_slam(case.frames, device)
+            except RuntimeError as error:
+                # Its frame-to-model ICP stops the whole run on a singular system; not every time on the same
+                # frames (once in two runs of fr1/rpy at stride 4), so it is a row, not the end of the bench.
+                nan = float("nan")
+                failed = stress.CaseScore(len(case.frames), 0, nan, 0, nan, nan if case.focus else None)
+                rows.append(score_row(case, "Open3D dense SLAM", failed, [nan]) | {"failed": str(error).strip()})
+                continue
             so = stress.score(case, case.stamps, list(rigid_matrices(list(T))))
             rows.append(score_row(case, "Open3D dense SLAM", so, times))
     return with_stride_ratios(rows)
@@ -129,7 +137,8 @@ def with_stride_ratios(rows: list[dict]) -> list[dict]:
 
 def print_stress(rows: list[dict]) -> None:
     """Markdown table of `run_stress`'s rows: ``far frames`` is the ATE of a case's focus frames (their count),
-    ``÷ coarse stride`` a stride pair's ATE ratio (the coarse stride named), ``–`` where a row has none."""
+    ``÷ coarse stride`` a stride pair's ATE ratio (the coarse stride named), ``–`` where a row has none; a run
+    that failed says why in place of its numbers."""
     print("| case | run | frames | lost | > 5 cm off | loop edges | relocalised | keyframes | SE3 ATE (cm) | "
           "worst (cm) | far frames ATE (cm) | ATE ÷ coarse stride's | FPS |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -138,6 +147,9 @@ def print_stress(rows: list[dict]) -> None:
         mine = [r.get(k, "–") if ours else "–" for k in ("lost", "loop_edges", "relocalisations", "keyframes")]
         far = "–" if r.get("focus_ate") is None else f"{cm(r['focus_ate'])} ({r['focus_posed']})"
         ratio = f"{r['stride_ratio']:.2f} (stride {r['coarse_stride']})" if "stride_ratio" in r else "–"
+        if "failed" in r:
+            print(f"| {r['case']} | {r['run']} | {r['frames']} | failed: {r['failed'].splitlines()[0][-80:]} |")
+            continue
         print(f"| {r['case']} | {r['run']} | {r['frames']} | {mine[0]} | {r['off']} | {mine[1]} | {mine[2]} | "
               f"{mine[3]} | {cm(r['ate_se3'])} | {cm(r['worst'])} | {far} | {ratio} | {r['fps']:.1f} |")
 

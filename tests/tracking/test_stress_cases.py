@@ -293,3 +293,24 @@ def test_bench_tracking_prints_a_stress_case_beside_open3d(capsys):
     table = capsys.readouterr().out
     assert "| sample grey, stride 1 | pow3rmap | 6 | 0 |" in table and "Open3D dense SLAM" in table
     assert f"| {fine[0]['stride_ratio']:.2f} (stride 2) |" in table
+
+
+def test_an_open3d_failure_is_a_row_of_the_stress_table(monkeypatch, capsys):
+    # Open3D's dense SLAM raises on a singular ICP system (once in two runs of fr1/rpy at stride 4): the bench
+    # records it and goes on with the next case.
+    from pow3rmap.testing import BUNDLED_SAMPLE
+    from pow3rmap.io.trajectory import read_open3d_log_matrices
+    from pow3rmap.tools import bench_tracking
+
+    def singular(frames, device):
+        raise RuntimeError("[Open3D Error] Singular 6x6 linear system detected, tracking failed.\n")
+
+    monkeypatch.setattr(bench_tracking, "run_open3d_slam", singular)
+    seq = open_sequence(BUNDLED_SAMPLE)
+    _, poses = read_open3d_log_matrices(BUNDLED_SAMPLE / "reference_open3d_estimate.log")
+    frames = [dataclasses.replace(seq[i], pose_gt=poses[i]) for i in range(3)]
+    rows = bench_tracking.run_stress([stress.StressCase("sample", frames, "")] * 2, [], CPU, True)
+    assert [r["run"] for r in rows] == ["pow3rmap", "Open3D dense SLAM"] * 2
+    assert "Singular" in rows[1]["failed"] and np.isnan(rows[1]["ate_se3"])
+    bench_tracking.print_stress(rows)
+    assert "| sample | Open3D dense SLAM | 3 | failed: [Open3D Error] Singular" in capsys.readouterr().out
