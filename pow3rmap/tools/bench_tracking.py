@@ -101,7 +101,7 @@ def run_stress(cases, sets: list[str], device, with_open3d: bool) -> list[dict]:
                 T, times = run_open3d_slam(case.frames, device)
             except RuntimeError as error:
                 # Its frame-to-model ICP stops the whole run on a singular system; not every time on the same
-                # frames (once in two runs of fr1/rpy at stride 4), so it is a row, not the end of the bench.
+                # frames (once in three runs of fr1/rpy at stride 4), so it is a row, not the end of the bench.
                 nan = float("nan")
                 failed = stress.CaseScore(len(case.frames), 0, nan, 0, nan, nan if case.focus else None)
                 rows.append(score_row(case, "Open3D dense SLAM", failed, [nan]) | {"failed": str(error).strip()})

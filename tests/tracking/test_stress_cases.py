@@ -39,12 +39,14 @@ CPU = torch.device("cpu")
 # cabinet ≤ 5 cm with a loop edge and nothing lost; stride 1 within 1.2x stride 4): when it does, re-measure with
 # bench_tracking --stress and update them here, with the measurement.
 # fr1/rpy 120 at stride 1, measured: 6.08 cm SE3 ATE, worst 14.5 cm, 10.7 cm over its 26 far frames, 1 frame lost
-# (in the fast roll); Open3D's dense SLAM 4.8 / 10.9 / 8.3 cm. Margin ~1 cm (~15 %), 1 more lost frame.
+# (in the fast roll); Open3D's dense SLAM 4.7 / 10.9 / 8.3 cm. Margin ~1 cm (~15 %), 1 more lost frame.
 FR1_MAX_LOST, FR1_ATE_M, FR1_WORST_M, FR1_FAR_ATE_M = 2, 0.07, 0.16, 0.12
-# fr1/rpy 120 at stride 4 measured 5.37 cm (20 vs 17 keyframes): a ratio of 1.13. The bound is 1.3: 15 % above,
-# the same margin as the ATE's, and loose enough that the bound fails on a real change, not on run-to-run noise.
+# fr1/rpy 120 at stride 4 measured 5.37 cm (17 keyframes against stride 1's 20): a ratio of 1.13, inside the
+# issue's 1.2 by 6 %. The bound is 1.3, 15 % above the measurement, the margin the ATE bounds have.
 FR1_MAX_STRIDE_RATIO = 1.3
-# cabinet, measured: 21.45 cm SE3 ATE, worst 54 cm, 3 frames lost, 0 relocalised, 6 loop edges (Open3D: 8.4 cm).
+# cabinet, measured in two runs (its geometric path varies run to run): 21.45 / 21.65 cm SE3 ATE, worst 54 / 56 cm,
+# 3 frames lost, none relocalised, 6 / 7 loop edges (Open3D's dense SLAM: 8.4 / 7.2 cm). Margins: 3.4 cm (15 %) on
+# the ATE, half the loop edges; none on the lost frames, which the goal is to bring to 0.
 CABINET_MAX_LOST, CABINET_ATE_M, CABINET_MIN_LOOP_EDGES = 3, 0.25, 3
 # Kitchen far depth (frames 166-279, depth beyond 2 m only), measured: 1.14 cm SE3 ATE, worst 2.5 cm, nothing lost
 # (Open3D: 0.89 / 2.5 cm). A 3.8 s window, so below the whole clip's ~3 cm floor; margin ~0.8 cm / 1.5 cm.
@@ -296,7 +298,7 @@ def test_bench_tracking_prints_a_stress_case_beside_open3d(capsys):
 
 
 def test_an_open3d_failure_is_a_row_of_the_stress_table(monkeypatch, capsys):
-    # Open3D's dense SLAM raises on a singular ICP system (once in two runs of fr1/rpy at stride 4): the bench
+    # Open3D's dense SLAM raises on a singular ICP system (once in three runs of fr1/rpy at stride 4): the bench
     # records it and goes on with the next case.
     from pow3rmap.testing import BUNDLED_SAMPLE
     from pow3rmap.io.trajectory import read_open3d_log_matrices
