@@ -16,7 +16,7 @@ class IcpConfig(Section, key="icp"):
 
     iterations: tuple[int, ...] = doc(
         "Gauss-Newton iterations per pyramid level, coarse to fine; its length is the number of levels.",
-        default=(10, 6, 4),
+        ge=1, default=(10, 6, 4),
     )
     source_stride: int = doc(
         "Frame tracking aligns every this-many-th source pixel on every level but the coarsest, against every "
@@ -53,7 +53,7 @@ class IcpConfig(Section, key="icp"):
     model_keyframes: int = doc("Keyframes rendered into the local model (icp.target local_model).", ge=1, default=3)
 
     def validate(self) -> None:
-        if not self.iterations or min(self.iterations) < 1:
+        if not self.iterations:  # (each is >= 1: the field's rule)
             raise ConfigError(f"icp.iterations must be a non-empty list of positive integers, got {self.iterations}")
         if self.normal_filter > 0 and not self.normal_sigma > 0:
             raise ConfigError(f"icp.normal_filter must be >= 0 (pixels) and icp.normal_sigma > 0 (metres) when it is "
@@ -73,15 +73,13 @@ class DepthNoiseConfig(Section, key="depth_noise"):
         default="kinect_v1")
     coefficients: tuple[float, ...] = doc(
         "c0, c1, c2 of σ(z) (metres, z in metres) for model custom; σ must stay positive up to icp.depth_max.",
-        default=(0.0015, 0.0, 0.002))
+        length=3, default=(0.0015, 0.0, 0.002))
     reference_depth: float = doc(
         "Depth whose reading has weight 1 (metres): a threshold in metres (icp.huber) holds there and scales with "
         "σ(z)/σ(reference_depth) elsewhere.", gt=0, default=1.0)
 
     def validate(self) -> None:
-        c = self.coefficients
-        if len(c) != 3:
-            raise ConfigError(f"depth_noise.coefficients must be three numbers c0, c1, c2, got {list(c)}")
+        c = self.coefficients  # three of them: the field's rule
         if self.model == "custom":
             # The quadratic's smallest value on (0, 20] m: at an end, or at its vertex when that lies inside.
             zs = [1e-3, 20.0] + ([-c[1] / (2 * c[2])] if c[2] > 0 and 0 < -c[1] / (2 * c[2]) < 20.0 else [])

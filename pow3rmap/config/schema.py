@@ -21,62 +21,87 @@ from ..errors import ConfigError
 @dataclass(frozen=True)
 class Rule:
     """The values a field admits: bounds (``ge`` >=, ``gt`` >, ``le`` <=, ``lt`` <) and/or a set of choices.
-    None, where the field's type allows it, is always admitted."""
+    None, where the field's type allows it, is always admitted. A list field's bounds and choices hold for each
+    of its elements (a list has no order to compare with a number), and ``length``, when given, is how many
+    elements it must hold."""
 
     ge: float | None = None
     gt: float | None = None
     le: float | None = None
     lt: float | None = None
     choices: tuple[Any, ...] | None = None
+    length: int | None = None
 
     def admits(self, value: Any) -> bool:
+        """Whether one value (a list field: one element) is within the bounds and choices."""
         # Written as "not below" rather than "above" so that NaN fails every bound.
         if self.choices is not None and value not in self.choices:
             return False
         return ((self.ge is None or value >= self.ge) and (self.gt is None or value > self.gt)
                 and (self.le is None or value <= self.le) and (self.lt is None or value < self.lt))
 
+    def holds_for(self, value: Any) -> bool:
+        """Whether a field's value keeps the rule: the value itself, or a list's length and every element."""
+        if isinstance(value, tuple):
+            return (self.length is None or len(value) == self.length) and all(map(self.admits, value))
+        return self.admits(value)
+
     def text(self, nullable: bool = False) -> str:
         """The rule as the end of 'KEY must be ...': '>= 1', 'in [0, 1]', 'one of a, b'."""
+        return f"must be {self.values()}{' or null' if nullable else ''}"
+
+    def values(self) -> str:
+        """The admitted values in words: '>= 1', 'in [0, 1]', 'one of a, b' ('' when only a length is given)."""
         if self.choices is not None:
-            rule = f"one of {', '.join(map(str, self.choices))}"
-        else:
-            low = (f"[{self.ge:g}", f">= {self.ge:g}") if self.ge is not None else (
-                (f"({self.gt:g}", f"> {self.gt:g}") if self.gt is not None else None)
-            high = (f"{self.le:g}]", f"<= {self.le:g}") if self.le is not None else (
-                (f"{self.lt:g})", f"< {self.lt:g}") if self.lt is not None else None)
-            if low and high:
-                rule = f"in {low[0]}, {high[0]}"
-            else:
-                rule = (low or high)[1]  # type: ignore[index]
-        return f"must be {rule}{' or null' if nullable else ''}"
+            return f"one of {', '.join(map(str, self.choices))}"
+        low = (f"[{self.ge:g}", f">= {self.ge:g}") if self.ge is not None else (
+            (f"({self.gt:g}", f"> {self.gt:g}") if self.gt is not None else None)
+        high = (f"{self.le:g}]", f"<= {self.le:g}") if self.le is not None else (
+            (f"{self.lt:g})", f"< {self.lt:g}") if self.lt is not None else None)
+        if low and high:
+            return f"in {low[0]}, {high[0]}"
+        return (low or high or ("", ""))[1]
+
+    def summary(self, is_list: bool = False) -> str:
+        """The rule for a listing (`pow3rmap config --list`): '> 0', 'each >= 1', '3 values'."""
+        parts = [f"{self.length} values"] if self.length is not None else []
+        if self.values():
+            parts.append(f"each {self.values()}" if is_list else self.values())
+        return ", ".join(parts)
 
 
 def doc(text: str, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
-        lt: float | None = None, choices: tuple[Any, ...] | None = None, **kwargs: Any) -> Any:
-    """A dataclass field with a documented meaning (and unit) and, optionally, the values it admits."""
+        lt: float | None = None, choices: tuple[Any, ...] | None = None, length: int | None = None,
+        **kwargs: Any) -> Any:
+    """A dataclass field with a documented meaning (and unit) and, optionally, the values it admits (for a list
+    field: the values each element admits, and ``length``, how many it holds)."""
     metadata: dict[str, Any] = {"doc": text}
-    if any(v is not None for v in (ge, gt, le, lt, choices)):
-        metadata["rule"] = Rule(ge, gt, le, lt, None if choices is None else tuple(choices))
+    if any(v is not None for v in (ge, gt, le, lt, choices, length)):
+        metadata["rule"] = Rule(ge, gt, le, lt, None if choices is None else tuple(choices), length)
     return field(metadata=metadata, **kwargs)
 
 
-def broken_rule(rule: Rule | None, value: Any, annotation: Any) -> str | None:
-    """'must be >= 1, got 0' when ``value`` breaks ``rule`` (None always passes), else None; ``annotation``, the
-    field's type, says whether the message adds 'or null'."""
-    if rule is None or value is None or rule.admits(value):
-        return None
-    return f"{rule.text(type(None) in typing.get_args(annotation))}, got {value!r}"
+def broken_rules(name: str, rule: Rule | None, value: Any, annotation: Any) -> list[tuple[str, str]]:
+    """[(key, 'must be >= 1, got 0')] for what of ``value`` breaks ``rule`` (None always passes): the field
+    ``name`` itself, or for a list its length and then each element out of bounds, keyed ``name[i]``.
+    ``annotation``, the field's type, says whether the message adds 'or null'."""
+    if rule is None or value is None or rule.holds_for(value):
+        return []
+    if isinstance(value, tuple):
+        if rule.length is not None and len(value) != rule.length:
+            return [(name, f"must be {rule.length} values, got {list(value)}")]
+        return [(f"{name}[{i}]", f"{rule.text()}, got {v!r}") for i, v in enumerate(value) if not rule.admits(v)]
+    return [(name, f"{rule.text(type(None) in typing.get_args(annotation))}, got {value!r}")]
 
 
 def rule_problems(obj: Any) -> list[tuple[str, str]]:
-    """(field name, 'must be >= 1, got 0') for every field of the dataclass ``obj`` that breaks its rule."""
+    """(key, 'must be >= 1, got 0') for every field of the dataclass ``obj`` that breaks its rule (a list field's
+    elements keyed ``name[i]``)."""
     problems = []
     for f in dataclasses.fields(obj):
         rule, value = f.metadata.get("rule"), getattr(obj, f.name)
-        if rule is not None and value is not None and not rule.admits(value):  # the annotation only when broken
-            problem = broken_rule(rule, value, typing.get_type_hints(type(obj))[f.name])
-            problems.append((f.name, problem))
+        if rule is not None and value is not None and not rule.holds_for(value):  # the annotation only when broken
+            problems += broken_rules(f.name, rule, value, typing.get_type_hints(type(obj))[f.name])
     return problems
 
 
@@ -161,9 +186,9 @@ def coerce_fields(cls: type, values: dict[str, Any]) -> tuple[dict[str, Any], li
         except ConfigError as exc:
             problems.append((key, exc.rule))
             continue
-        problem = broken_rule(rules[key], value, hints[key])
-        if problem is not None:
-            problems.append((key, problem))
+        broken = broken_rules(key, rules[key], value, hints[key])
+        if broken:
+            problems += broken
             continue
         good[key] = value
     return good, problems

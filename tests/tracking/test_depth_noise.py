@@ -47,7 +47,7 @@ def test_custom_coefficients_are_checked_before_a_run():
     assert DepthNoise.from_config(ok.depth_noise).sigma(2.0) == pytest.approx(0.006)
     with pytest.raises(ConfigError, match="positive"):  # σ(z) = 0.001 - 0.01 z + 0.001 z² < 0 at 1-9 m
         load_config(overrides=["depth_noise.model=custom", "depth_noise.coefficients=[0.001,-0.01,0.001]"])
-    with pytest.raises(ConfigError, match="three numbers"):
+    with pytest.raises(ConfigError, match="coefficients must be 3 values"):
         load_config(overrides=["depth_noise.coefficients=[0.001,0.002]"])
 
 
