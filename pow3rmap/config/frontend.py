@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 from ..errors import ConfigError
-from .schema import Section, doc
+from .schema import Section, doc, redefault
+from .solver import SolverSettings
 
 
 @dataclass(frozen=True)
@@ -219,30 +220,32 @@ class MatchingConfig(Section, key="matching"):
 
 
 @dataclass(frozen=True)
-class TrackingConfig(Section, key="tracking"):
+class TrackingConfig(SolverSettings, key="tracking"):
     """Frame-to-keyframe tracking: the starting pose, and the Sim(3) solve from matched pointmaps
-    (paper Sec. III-D, Eq. 3-4)."""
+    (paper Sec. III-D, Eq. 3-4); the solver's settings are the backend's kind (`SolverSettings`)."""
 
     init: Literal["previous", "constant_velocity"] = doc(
         "Starting pose of each frame (both front ends): the previous frame's pose relative to the keyframe, "
         "or that pose moved on by the last inter-frame motion.",
         default="constant_velocity",
     )
-    sigma_pixel: float = doc("Standard deviation of the reprojection residual (pixels).", default=1.0)
-    sigma_log_depth: float = doc(
-        "σ of the log-depth residual of frame-to-keyframe tracking (dimensionless; 10 weighs depth lightly "
-        "against the pixel rows). Not the global solve's: that is backend.sigma_log_depth.", default=10.0)
-    huber: float = doc("Huber threshold on whitened residuals (standard deviations).", default=1.345)
-    max_iter: int = doc("Gauss-Newton iterations at most.", default=50)
-    rel_cost_tol: float = doc("Stop when the cost changes by less than this fraction.", default=1e-3)
-    step_tol: float = doc("Stop when the update's norm is below this (tangent units).", default=1e-3)
+    sigma_pixel: float = redefault(SolverSettings, "sigma_pixel", 1.0)
+    sigma_log_depth: float = redefault(
+        SolverSettings, "sigma_log_depth", 10.0, "Frame-to-keyframe tracking's: 10 weighs depth lightly against the "
+        "pixel rows. Not the global solve's: that is backend.sigma_log_depth.")
+    huber: float = redefault(SolverSettings, "huber", 1.345)
+    max_iter: int = redefault(SolverSettings, "max_iter", 50)
+    rel_cost_tol: float = doc("Stop when the cost changes by less than this fraction (0 = never on the cost).", ge=0,
+                              default=1e-3)
+    step_tol: float = redefault(SolverSettings, "step_tol", 1e-3)
     check_every: int = doc(
         "Convergence is tested every this many iterations on CUDA, where each test is a device-to-host "
         "sync; on the CPU every iteration is tested.",
-        default=5,
+        ge=1, default=5,
     )
-    min_match_fraction: float = doc("Lost when fewer than this fraction of pixels survive matching.", default=0.05)
-    min_depth: float = doc("Points closer than this to a camera are not used (metres).", default=1e-3)
+    min_match_fraction: float = doc("Lost when fewer than this fraction of pixels survive matching (0..1).", ge=0,
+                                    le=1, default=0.05)
+    min_depth: float = redefault(SolverSettings, "min_depth", 1e-3)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 from ..errors import ConfigError
-from .schema import Section, doc
+from .schema import Section, doc, redefault
+from .solver import SolverSettings
 
 
 @dataclass(frozen=True)
@@ -51,8 +52,9 @@ class TsdfConfig(Section, key="tsdf"):
 
 
 @dataclass(frozen=True)
-class BackendConfig(Section, key="backend"):
-    """The global Sim(3) optimisation over keyframes (paper Sec. III-E, Eq. 5-7)."""
+class BackendConfig(SolverSettings, key="backend"):
+    """The global Sim(3) optimisation over keyframes (paper Sec. III-E, Eq. 5-7); the solver's settings are
+    tracking's kind (`SolverSettings`)."""
 
     enabled: bool = doc("Run the backend after every new keyframe (false = front end only).", default=True)
     mode: Literal["auto", "single", "deferred", "thread"] = doc(
@@ -101,14 +103,13 @@ class BackendConfig(Section, key="backend"):
     max_correspondences: int | None = doc(
         "Correspondences kept per edge direction, spread evenly over the matched pixels (after pixel_stride); "
         "0 = all of them (the paper); null = 1024 for the sensor front end and 8192 for the two-view front ends, "
-        "whose per-pixel network noise wants more averaging (7 DoF per edge either way).", default=None)
-    sigma_pixel: float = doc("Reprojection residual std. dev. (pixels).", gt=0, default=1.0)
-    sigma_log_depth: float = doc(
-        "σ_z^g of the log-depth residual of the global solve (dimensionless). Tracking has its own, "
-        "tracking.sigma_log_depth (10).", gt=0, default=0.1)
-    huber: float = doc("Huber threshold on whitened residuals.", gt=0, default=1.345)
-    max_iter: int = doc("Gauss-Newton iterations per solve (per new keyframe).", ge=0, default=10)
-    step_tol: float = doc("Stop when the update's norm over all poses is below this (tangent units).", default=1e-6)
+        "whose per-pixel network noise wants more averaging (7 DoF per edge either way).", ge=0, default=None)
+    sigma_pixel: float = redefault(SolverSettings, "sigma_pixel", 1.0)
+    sigma_log_depth: float = redefault(SolverSettings, "sigma_log_depth", 0.1, "σ_z^g of the global solve. "
+                                       "Tracking has its own, tracking.sigma_log_depth (10).")
+    huber: float = redefault(SolverSettings, "huber", 1.345)
+    max_iter: int = redefault(SolverSettings, "max_iter", 10, "Per solve (per new keyframe).")
+    step_tol: float = redefault(SolverSettings, "step_tol", 1e-6, "The norm is over all poses.")
     cost_tol: float = doc(
         "Stop when a Gauss-Newton step lowers the robust cost by less than this fraction of it (a step that raises "
         "it is undone).", ge=0, default=1e-3)
@@ -128,7 +129,7 @@ class BackendConfig(Section, key="backend"):
         "7 DoF).",
         ge=1, default=None,
     )
-    min_depth: float = doc("Points closer than this are not used (metres).", default=1e-6)
+    min_depth: float = redefault(SolverSettings, "min_depth", 1e-6)
     edge_chunk: int = doc("Most directed edges linearised together (bounds the solve's working memory).",
                            ge=1, default=64)
     chunk_correspondences: int | None = doc(

@@ -81,6 +81,15 @@ def doc(text: str, *, ge: float | None = None, gt: float | None = None, le: floa
     return field(metadata=metadata, **kwargs)
 
 
+def redefault(section: type, name: str, default: Any, note: str = "") -> Any:
+    """``section``'s field ``name`` (its type stays the annotation's) with another default, and ``note`` added to its
+    documentation: a section that inherits a field shared with another section (`pow3rmap.config.solver`) keeps
+    the field's one rule and meaning and states only its own default."""
+    shared = section.__dataclass_fields__[name]  # type: ignore[attr-defined]
+    metadata = {**shared.metadata, "doc": f"{shared.metadata['doc']} {note}".strip()}
+    return field(metadata=metadata, default=default)
+
+
 def broken_rules(name: str, rule: Rule | None, value: Any, annotation: Any) -> list[tuple[str, str]]:
     """[(key, 'must be >= 1, got 0')] for what of ``value`` breaks ``rule`` (None always passes): the field
     ``name`` itself, or for a list its length and then each element out of bounds, keyed ``name[i]``.

@@ -1,12 +1,14 @@
 """Configuration: defaults < YAML (base chain) < --set < flags; unknown keys name the valid ones."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
 import yaml
 
-from pow3rmap.config import Config, load_config
+from pow3rmap.config import BackendConfig, Config, TrackingConfig, load_config
 from pow3rmap.config.presets import PRESET_DIR
+from pow3rmap.config.solver import SolverSettings
 from pow3rmap.errors import ConfigError
 
 
@@ -136,3 +138,18 @@ def test_compile_defaults_off():
     assert load_config(overrides=["model.compile=true"]).model.compile is True
     with pytest.raises(ConfigError, match="model.compile"):
         load_config(overrides=["model.compile=maybe"])
+
+
+def test_the_solver_settings_are_one_kind_checked_one_way():
+    # Tracking's Sim(3) solve and the backend's global solve share their settings' meaning and range; the keys
+    # stay flat and each section keeps its own defaults.
+    cfg = load_config(overrides=["tracking.max_iter=7", "backend.max_iter=3"])
+    assert (cfg.tracking.max_iter, cfg.backend.max_iter) == (7, 3)
+    assert (TrackingConfig().sigma_log_depth, BackendConfig().sigma_log_depth) == (10.0, 0.1)
+    for f in dataclasses.fields(SolverSettings):
+        messages = []
+        for section in ("tracking", "backend"):
+            with pytest.raises(ConfigError) as info:
+                load_config(overrides=[f"{section}.{f.name}=-1"])
+            messages.append(str(info.value).replace(section, "SECTION"))
+        assert messages[0] == messages[1] and f"SECTION.{f.name} must be" in messages[0]
