@@ -35,16 +35,20 @@ class IcpConfig(Section, key="icp"):
     normal_filter: int = doc(
         "Bilateral kernel applied to the depth that normals are computed from (pixels); 0 = raw depth.", ge=0, default=5
     )
-    normal_sigma: float = doc("Range sigma of that bilateral filter (metres).", default=0.05)
+    normal_sigma: float = doc("Range sigma of that bilateral filter (metres; > 0 when the filter is on).", ge=0,
+                              default=0.05)
     max_cost_rise: float = doc(
-        "Lost when the finest-level RMSE rises by more than this fraction over its iterations.", default=0.05
+        "Lost when the finest-level RMSE rises by more than this fraction over its iterations (0 = any rise).",
+        ge=0, default=0.05
     )
     cost_floor: float = doc(
         "A cost rise counts only when the finest-level RMSE ends above this (metres): on clean synthetic depth the "
         "RMSE is float32 rounding (~1e-7 m) and its jitter is no sign of divergence.",
-        default=1e-4,
+        ge=0, default=1e-4,
     )
-    min_inlier_fraction: float = doc("Lost when fewer valid pixels than this fraction are inliers.", default=0.30)
+    min_inlier_fraction: float = doc(
+        "Lost when fewer valid pixels than this fraction are inliers (above 1 refuses every result: a hybrid "
+        "frame then always falls back to its network pass).", ge=0, default=0.30)
     target: Literal["keyframe", "local_model"] = doc(
         "Sensor front end: what a frame is aligned with. keyframe = the current keyframe's depth (the paper's "
         "frame-to-keyframe structure); local_model = the depth of the last model_keyframes keyframes rendered at "
@@ -113,7 +117,7 @@ class FeaturePoseConfig(Section, key="feature_pose"):
         "A suspect frame whose feature pose has not enough support keeps its ICP pose only when ICP's inlier "
         "fraction is at least this (0..1); below it the frame is lost (docs/performance.md, configuration "
         "choices).",
-        default=0.5,
+        ge=0, le=1, default=0.5,
     )
     max_features: int = doc(
         "SIFT features per image for the feature pose (strongest first); retrieval indexes the strongest "
@@ -140,7 +144,7 @@ class GeometryPoseConfig(Section, key="geometry_pose"):
     min_fitness: float = doc("Smallest fraction of the frame's down-sampled points that the geometric pose "
                               "places within the inlier distance of the other frame's (0..1).", ge=0, le=1,
                               default=0.3)
-    ransac_iterations: int = doc("RANSAC iterations at most (it stops earlier at 0.999 confidence).",
+    ransac_iterations: int = doc("RANSAC iterations at most (it stops earlier at 0.999 confidence).", ge=1,
                                   default=5000)
     weak_ratio: float = doc(
         "A pose direction is unconstrained when its eigenvalue of the point-to-plane normal matrix (points "
@@ -149,8 +153,9 @@ class GeometryPoseConfig(Section, key="geometry_pose"):
     min_texture: int = doc(
         "A keyframe with fewer SIFT features than this has too little texture for retrieval: its loop "
         "candidates, and a lost frame's relocalisation candidates, come from the poses (nearby keyframes whose "
-        "view overlaps) and are verified geometrically.", default=100)
-    nearby: int = doc("Candidates taken from the poses for such a keyframe or lost frame.", default=3)
+        "view overlaps) and are verified geometrically (0 = never too little).", ge=0, default=100)
+    nearby: int = doc("Candidates taken from the poses for such a keyframe or lost frame (0 = none).", ge=0,
+                      default=3)
     nearby_min_overlap: float = doc(
         "Fraction of a keyframe's points (at the current poses) that must fall inside a candidate's view.",
         ge=0, le=1, default=0.3)
@@ -172,7 +177,7 @@ class HybridConfig(Section, key="hybrid"):
         default="torch",
     )
     normal_angle_deg: float = doc("Correspondences whose normals differ by more than this are rejected (degrees; "
-                                   "torch kernel only).", default=30.0)
+                                   "torch kernel only; 180 = no gate).", gt=0, le=180, default=30.0)
     icp: IcpConfig = doc(
         "The ICP of ICP frames, as the sensor front end's icp section (target and model_keyframes do not apply); "
         "max_cost_rise and min_inlier_fraction decide when a frame falls back to a network pass. Defaults are the "
@@ -195,7 +200,7 @@ class SitesConfig(Section, key="sites"):
     """Where sensor depth enters the estimator (paper Sec. III-B); each site is an ablation switch."""
 
     scale: bool = doc("Scale site: rescale every pass to the sensor depth (paper Eq. 1).", default=True)
-    scale_min_pixels: int = doc("Passes with fewer valid depth pixels than this stay unscaled.", default=50)
+    scale_min_pixels: int = doc("Passes with fewer valid depth pixels than this stay unscaled.", ge=0, default=50)
     anchor: bool = doc(
         "Anchor site: before each backend solve, keyframe depths are replaced along their rays by the sensor "
         "depth where it has data (paper Sec. III-E); needs the scale site.",
@@ -212,10 +217,12 @@ class SitesConfig(Section, key="sites"):
 class MatchingConfig(Section, key="matching"):
     """Projective matching of pointmaps in ray space (paper Sec. III-C; docs/tracking.md §Projective matching)."""
 
-    max_iter: int = doc("Levenberg-Marquardt iterations per pixel.", default=10)
-    lambda_init: float = doc("Initial LM damping (dimensionless).", default=1e-8)
-    converged: float = doc("A match is accepted when its squared ray error is below this (unit rays).", default=1e-6)
-    max_distance: float = doc("Matches whose 3D points are farther apart than this are rejected (metres).",
+    max_iter: int = doc("Levenberg-Marquardt iterations per pixel (0 = the starting pixel).", ge=0, default=10)
+    lambda_init: float = doc("Initial LM damping (dimensionless); each step multiplies it by 0.1 or 10, so at 0 "
+                             "it would stay 0 (undamped Gauss-Newton).", gt=0, default=1e-8)
+    converged: float = doc("A match is accepted when its squared ray error is below this (unit rays; at 0 none "
+                           "would be).", gt=0, default=1e-6)
+    max_distance: float = doc("Matches whose 3D points are farther apart than this are rejected (metres).", gt=0,
                                default=0.10)
 
 
@@ -255,26 +262,26 @@ class KeyframeConfig(Section, key="keyframes"):
     min_overlap: float = doc(
         "Sensor front end: a new keyframe when the ICP inlier fraction against the current keyframe "
         "drops below this (0..1).",
-        default=0.75,
+        ge=0.0, le=1.0, default=0.75,
     )
     omega_threshold: float = doc(
         "Two-view front ends: a new keyframe when ω_k (the smaller of the fraction of keyframe pixels matched "
-        "and the fraction of distinct frame pixels they hit) drops below this.",
-        default=0.333,
+        "and the fraction of distinct frame pixels they hit) drops below this (0..1).",
+        ge=0.0, le=1.0, default=0.333,
     )
     map_only: bool = doc(
         "Store map-only keyframes (geometry for the map, no estimator state; paper III-F), in every front end.",
         default=True,
     )
     map_only_omega: float = doc("Two-view front ends: a tracked frame with omega_threshold <= ω_k < this becomes "
-                                 "map-only.", default=0.45)
+                                 "map-only (0..1).", ge=0.0, le=1.0, default=0.45)
     map_only_overlap: float = doc(
         "Sensor front end: a tracked frame whose ICP overlap with its keyframe is min_overlap <= overlap < this "
-        "becomes map-only (it sees a part of the scene its keyframe does not).",
-        default=0.9,
+        "becomes map-only (it sees a part of the scene its keyframe does not; 0..1).",
+        ge=0.0, le=1.0, default=0.9,
     )
-    map_only_min_gap: int = doc("At least this many input frames between two map-only keyframes.", default=5)
-    map_only_max: int = doc("At most this many map-only keyframes per sequence.", default=200)
+    map_only_min_gap: int = doc("At least this many input frames between two map-only keyframes.", ge=0, default=5)
+    map_only_max: int = doc("At most this many map-only keyframes per sequence (0 = none).", ge=0, default=200)
     map_only_seen: float = doc(
         "A map-only candidate is redundant, and not kept, when more than this fraction of its points lies "
         "in the view of a map-only entry kept before (a revisit of a place already densified; 0..1, "
@@ -300,5 +307,5 @@ class KeyframeConfig(Section, key="keyframes"):
     reinit_after_lost: int = doc(
         "After this many consecutive lost frames, the next frame with valid depth starts a new keyframe "
         "at the predicted pose (frames).",
-        default=3,
+        ge=1, default=3,
     )

@@ -15,9 +15,12 @@ from .solver import SolverSettings
 class MapConfig(Section, key="map"):
     """The fused point cloud written at the end of a run."""
 
-    conf_threshold: float = doc("Points with confidence at or below this are left out.", default=0.5)
-    voxel_size: float = doc("Voxel down-sampling of the fused cloud (metres); 0 = keep every point.", default=0.01)
-    depth_max: float = doc("Keyframe points farther than this from their camera are left out (metres).", default=6.0)
+    conf_threshold: float = doc("Points with confidence at or below this are left out (0 keeps every point with "
+                                "data; a hole has confidence 0).", ge=0, default=0.5)
+    voxel_size: float = doc("Voxel down-sampling of the fused cloud (metres); 0 = keep every point.", ge=0,
+                            default=0.01)
+    depth_max: float = doc("Keyframe points farther than this from their camera are left out (metres).", gt=0,
+                           default=6.0)
     spill_after_mb: float | None = doc(
         "Map-only entries held in memory up to this many MiB (~1.3 MiB each at 512×384); later ones go to a "
         "memory-mapped file and are read from it (docs/map.md §Spilling to disk). null: never.",
@@ -31,22 +34,22 @@ class TsdfConfig(Section, key="tsdf"):
 
     mesh_at_end: bool = doc("`run` also writes mesh.ply (TSDF of the final map) and surface.ply (its vertices as a "
                              "cloud) into its output folder (`run --no-mesh` sets false).", default=True)
-    voxel_size: float = doc("Voxel edge (metres).", default=0.01)
-    trunc_voxels: float = doc("Truncation distance in voxels (chosen by measurement: docs/performance.md).",
+    voxel_size: float = doc("Voxel edge (metres).", gt=0, default=0.01)
+    trunc_voxels: float = doc("Truncation distance in voxels (chosen by measurement: docs/performance.md).", gt=0,
                                default=3.0)
-    depth_max: float = doc("Depth beyond this is not fused (metres).", default=4.0)
-    conf_threshold: float = doc("Pixels with confidence at or below this are not fused.", default=0.5)
+    depth_max: float = doc("Depth beyond this is not fused (metres).", gt=0, default=4.0)
+    conf_threshold: float = doc("Pixels with confidence at or below this are not fused.", ge=0, default=0.5)
     weight_threshold: float = doc(
         "Marching cubes keeps voxels whose weight exceeds this; each fused view adds 1, so 0.5 keeps surface "
         "seen once and 1.5 only surface seen twice.",
-        default=0.5,
+        ge=0, default=0.5,
     )
     block_count: int | None = doc("Voxel blocks of the TSDF (16³ voxels, ~80 KiB each). null: exactly the blocks "
                                    "the map's entries touch, counted first; an int allocates that many up front, "
-                                   "and the hash map grows beyond it when needed.", default=None)
+                                   "and the hash map grows beyond it when needed.", ge=1, default=None)
     clean: bool = doc("Clean the mesh with pymeshlab (duplicates, small components) when it is installed.",
                        default=True)
-    decimate_to_faces: int | None = doc("Quadric decimation to at most this many faces; null = none.",
+    decimate_to_faces: int | None = doc("Quadric decimation to at most this many faces; null = none.", ge=1,
                                          default=None)
 
 
@@ -113,14 +116,15 @@ class BackendConfig(SolverSettings, key="backend"):
     cost_tol: float = doc(
         "Stop when a Gauss-Newton step lowers the robust cost by less than this fraction of it (a step that raises "
         "it is undone).", ge=0, default=1e-3)
-    q_min: float = doc("Correspondences are kept when their calibrated confidence Q exceeds this (Eq. 7).",
-                        default=1.5)
+    q_min: float = doc("Correspondences are kept when their calibrated confidence Q exceeds this (Eq. 7; 0 keeps "
+                        "every one).", ge=0, default=1.5)
     confidence_map: str | None = doc(
         "File with the 1024-knot quantile map φ of Eq. 7 (pow3rmap/tools/fit_confidence_map.py); null = the shipped default.",
         default=None,
     )
     min_match_fraction: float = doc(
-        "A loop edge is added when the smaller of its two match fractions is at least this (ω_l).", default=0.25
+        "A loop edge is added when the smaller of its two match fractions is at least this (ω_l; 0..1).", ge=0,
+        le=1, default=0.25
     )
     pixel_stride: int | None = doc(
         "Keep the correspondences of every stride-th pixel row and column in the backend (1 = all pixels); "
@@ -177,7 +181,7 @@ class RetrievalConfig(Section, key="retrieval"):
         "Minimum ASMK similarity score of a candidate; null = 0.005 for tokens (the paper) and 0.002 for SIFT, "
         "whose scores run lower (docs/performance.md, configuration choices); candidates are verified "
         "geometrically (match fractions) either way.",
-        default=None,
+        ge=0, default=None,
     )
     max_features: int = doc("Local features kept per image (strongest first).", ge=1, default=300)
     min_gap: int = doc(
@@ -193,9 +197,10 @@ class RelocConfig(Section, key="reloc"):
     """Relocalisation when tracking is lost (paper Sec. III-E)."""
 
     enabled: bool = doc("Try to relocalise lost frames against the keyframe database.", default=True)
-    min_match_fraction: float = doc("Every (strict) candidate must clear this match fraction.", default=0.3)
+    min_match_fraction: float = doc("Every (strict) candidate must clear this match fraction (0..1).", ge=0, le=1,
+                                    default=0.3)
     strict: bool = doc("true = every retrieved candidate must pass; false = at least one (ETH3D).", default=True)
     recover_keyframes: int = doc(
         "A relocalised frame is also matched with this many of the keyframes made just before the loss, so the "
-        "backend corrects what they drifted (0 = only the retrieved ones).", default=3)
+        "backend corrects what they drifted (0 = only the retrieved ones).", ge=0, default=3)
 

@@ -25,7 +25,7 @@ class DataConfig(Section, key="data"):
     )
     stride: int = doc("Use every stride-th frame of the sequence (frames).", ge=1, default=1)
     max_frames: int | None = doc("Stop after this many processed frames; null = all.", ge=1, default=None)
-    long_side: int = doc("Network input: the image's long side is resized to this (pixels).", default=512)
+    long_side: int = doc("Network input: the image's long side is resized to this (pixels).", ge=1, default=512)
     multiple: int = doc("Network input: both sides are centre-cropped to a multiple of this (pixels).", ge=1, default=16)
     colour_calib: str | None = doc(
         "Colour camera calibration YAML (fx fy cx cy [distortion] translation [rotation]) for datasets whose colour "
@@ -95,15 +95,16 @@ class ModelConfig(Section, key="model"):
 class OracleConfig(Section, key="oracle"):
     """Perturbations of the oracle predictor (exact pointmaps from sensor depth and GT poses)."""
 
-    confidence: float = doc("Confidence of every pixel with sensor depth (Pow3R's scale: >= 1).", default=2.0)
-    global_scale: float = doc("Unknown global scale multiplying every prediction (1 = metric).", default=1.0)
-    scale_error: float = doc("Std. dev. of the per-pass log-scale error (0 = none).", default=0.0)
-    point_noise: float = doc("Std. dev. of Gaussian noise added to every point (metres).", default=0.0)
-    outlier_fraction: float = doc("Fraction of points displaced as outliers (0..1).", default=0.0)
-    outlier_distance: float = doc("Distance an outlier is displaced by, in a random direction (metres).",
+    confidence: float = doc("Confidence of every pixel with sensor depth (Pow3R's scale: >= 1).", ge=1, default=2.0)
+    global_scale: float = doc("Unknown global scale multiplying every prediction (1 = metric).", gt=0, default=1.0)
+    scale_error: float = doc("Std. dev. of the per-pass log-scale error (0 = none).", ge=0, default=0.0)
+    point_noise: float = doc("Std. dev. of Gaussian noise added to every point (metres).", ge=0, default=0.0)
+    outlier_fraction: float = doc("Fraction of points displaced as outliers (0..1).", ge=0, le=1, default=0.0)
+    outlier_distance: float = doc("Distance an outlier is displaced by, in a random direction (metres).", ge=0,
                                    default=0.5)
-    hole_fraction: float = doc("Fraction of pixels whose prediction has confidence 0 (0..1).", default=0.0)
-    seed: int = doc("Seed of the perturbations (runs are reproducible).", default=0)
+    hole_fraction: float = doc("Fraction of pixels whose prediction has confidence 0 (0..1).", ge=0, le=1,
+                               default=0.0)
+    seed: int = doc("Seed of the perturbations (runs are reproducible).", ge=0, default=0)
 
 
 
@@ -179,7 +180,7 @@ class RuntimeConfig(Section, key="runtime"):
     """Where and how the computation runs."""
 
     device: DeviceName = doc("Compute device; auto = CUDA when present, else CPU.", default="auto")
-    threads: int | None = doc("CPU threads for torch; null = torch's default.", default=None)
+    threads: int | None = doc("CPU threads for torch; null = torch's default.", ge=1, default=None)
     deterministic: bool = doc(
         "`run` gives byte-identical outputs run to run on the CPU (wall times aside): Open3D's kernels run on one "
         "thread, whose sums have one order (its cost: docs/performance.md); false = Open3D's threads. CUDA kernels "

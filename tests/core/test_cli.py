@@ -8,15 +8,16 @@ from pathlib import Path
 import pytest
 
 from pow3rmap.cli import main
+from pow3rmap.testing import held_run_env
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "pow3rmap" / "data" / "sample_icl_livingroom1"
 
 
-def _cli(*args, cwd=None):
+def _cli(*args, cwd=None, env=None):
     """Run the real console entry in a subprocess (exit codes and stderr as a user sees them)."""
     return subprocess.run([sys.executable, "-m", "pow3rmap", *args], capture_output=True, text=True,
-                          cwd=cwd or REPO, timeout=300)
+                          cwd=cwd or REPO, timeout=300, env=env)
 
 
 @pytest.mark.parametrize("argv", [[], ["run"], ["eval"], ["eval", "traj"], ["eval", "geometry"], ["eval", "reference"], ["export"], ["config"]])
@@ -71,6 +72,22 @@ def test_bad_run_options(tmp_path, capsys, monkeypatch, args, words):
     assert code == 2
     assert err.startswith("pow3rmap: error:") and words in err and "\n" not in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("setting", ["tsdf.voxel_size=0", "tracking.sigma_log_depth=0", "keyframes.min_overlap=1.5",
+                                     "icp.iterations=[10,0,4]", "backend.huber=0"])
+def test_a_setting_out_of_range_stops_the_run_before_its_first_frame(tmp_path, setting):
+    # tsdf.voxel_size=0 used to map the whole sequence, then end in a traceback with no output: the run was lost.
+    # The test hook marks the first processed frame (released at once, so a regression cannot hang the test).
+    out, frame_event, release = tmp_path / "out", tmp_path / "first_frame", tmp_path / "release"
+    release.touch()
+    proc = _cli("run", str(SAMPLE), "--out", str(out), "--set", setting,
+                env=held_run_env(frame_event, after=1, release=release))
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("pow3rmap: error: --set: " + setting.split("=")[0].split("[")[0]), lines[0]
+    assert "Traceback" not in proc.stderr
+    assert not frame_event.exists() and not out.exists()
 
 
 def test_previous_run_is_refused_without_overwrite(tmp_path, capsys):

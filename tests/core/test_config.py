@@ -1,12 +1,14 @@
 """Configuration: defaults < YAML (base chain) < --set < flags; unknown keys name the valid ones."""
 
 import dataclasses
+import re
+import typing
 from pathlib import Path
 
 import pytest
 import yaml
 
-from pow3rmap.config import BackendConfig, Config, TrackingConfig, load_config
+from pow3rmap.config import BackendConfig, Config, Section, TrackingConfig, doc, load_config
 from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.config.solver import SolverSettings
 from pow3rmap.errors import ConfigError
@@ -138,6 +140,75 @@ def test_compile_defaults_off():
     assert load_config(overrides=["model.compile=true"]).model.compile is True
     with pytest.raises(ConfigError, match="model.compile"):
         load_config(overrides=["model.compile=maybe"])
+
+
+def _is_numeric(tp) -> bool:
+    """int, float, a tuple of them, or one of those or null."""
+    args = [a for a in typing.get_args(tp) if a is not type(None) and a is not Ellipsis]
+    if tp in (int, float):
+        return True
+    if typing.get_origin(tp) is tuple:
+        return any(a in (int, float) for a in args)
+    return typing.get_origin(tp) in (typing.Union, type(int | None)) and any(map(_is_numeric, args))
+
+
+def numeric_fields_without_a_rule(cls: type, prefix: str) -> list[str]:
+    """'section.key' for every numeric field of the dataclass ``cls`` (nested sections included) that declares
+    no rule (``doc(..., ge=...)``)."""
+    hints, out = typing.get_type_hints(cls), []
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            out += numeric_fields_without_a_rule(hints[f.name], f"{prefix}{f.name}.")
+        elif _is_numeric(hints[f.name]) and "rule" not in f.metadata:
+            out.append(prefix + f.name)
+    return out
+
+
+def test_every_numeric_setting_has_a_rule():
+    # A number without a rule loads whatever its value (tsdf.voxel_size=0 used to map a whole sequence and then
+    # fail in the TSDF): each states its physical range, checked before the first frame.
+    assert numeric_fields_without_a_rule(Config, "") == []
+
+
+def test_the_rule_check_finds_a_number_without_a_rule():
+    @dataclasses.dataclass(frozen=True)
+    class Inner(Section, key="inner"):
+        ruled: float = doc("A distance.", gt=0, default=1.0)
+        free: tuple[int, ...] = doc("Counts.", default=(1,))
+
+    @dataclasses.dataclass(frozen=True)
+    class Outer:
+        limit: int | None = doc("A count.", default=None)
+        name: str = doc("Not a number.", default="")
+        inner: Inner = dataclasses.field(default_factory=Inner)
+
+    assert numeric_fields_without_a_rule(Outer, "") == ["limit", "inner.free"]
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("tsdf.voxel_size=0", "tsdf.voxel_size must be > 0, got 0"),
+    ("tracking.sigma_log_depth=0", "tracking.sigma_log_depth must be > 0, got 0"),
+    ("keyframes.min_overlap=1.5", "keyframes.min_overlap must be in [0, 1], got 1.5"),
+    ("matching.max_iter=-1", "matching.max_iter must be >= 0, got -1"),
+    ("oracle.hole_fraction=1.2", "oracle.hole_fraction must be in [0, 1], got 1.2"),
+    ("reloc.min_match_fraction=-0.1", "reloc.min_match_fraction must be in [0, 1], got -0.1"),
+    ("tsdf.block_count=0", "tsdf.block_count must be >= 1 or null, got 0"),
+    ("icp.iterations=[10, 0, 4]", "icp.iterations[1] must be >= 1, got 0"),
+    ("hybrid.icp.iterations=[6, 4, -3]", "icp.iterations[2] must be >= 1, got -3"),
+    ("depth_noise.coefficients=[0.001, 0.002]", "depth_noise.coefficients must be 3 values, got [0.001, 0.002]"),
+])
+def test_a_value_outside_its_range_is_refused_naming_the_key(setting, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_config(overrides=[setting])
+
+
+def test_values_the_code_handles_at_the_edge_of_a_range_load():
+    # The ends that mean something: 0 iterations (the starting pose), 0 = keep every point, an inlier floor above
+    # 1 (every hybrid ICP frame falls back to the network; a test uses it), a match fraction of exactly 1.
+    cfg = load_config(overrides=["tracking.max_iter=0", "matching.max_iter=0", "map.voxel_size=0",
+                                 "hybrid.icp.min_inlier_fraction=1.01", "backend.min_match_fraction=1",
+                                 "keyframes.map_only_max=0", "tracking.huber=1e12"])
+    assert (cfg.tracking.max_iter, cfg.map.voxel_size, cfg.hybrid.icp.min_inlier_fraction) == (0, 0.0, 1.01)
 
 
 def test_the_solver_settings_are_one_kind_checked_one_way():
