@@ -12,10 +12,11 @@ on top. Unknown sections or keys are an error that lists the valid ones.
 from __future__ import annotations
 
 import dataclasses
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 import yaml
 
@@ -25,7 +26,7 @@ from .frontend import (DepthNoiseConfig, FeaturePoseConfig, GeometryPoseConfig, 
 from .mapping import BackendConfig, MapConfig, RelocConfig, RetrievalConfig, TsdfConfig
 from .presets import resolve_file
 from .run import DataConfig, ModelConfig, OracleConfig, ResumeConfig, RuntimeConfig, SourceConfig, ViewerConfig
-from .schema import coerce
+from .schema import Rule, coerce
 
 
 @dataclass(frozen=True)
@@ -234,7 +235,8 @@ def _moved(cls: type, section: str, key: str) -> str:
 
 
 def describe() -> str:
-    """Every section and key with its default and documentation (for ``pow3rmap config --list``)."""
+    """Every section and key with its default, the values it admits and its documentation (for ``pow3rmap config
+    --list``): ``  huber: 0.05  # (> 0) Huber threshold ...``."""
     lines = []
     for sec in dataclasses.fields(Config):
         lines.append(f"{sec.name}:")
@@ -253,4 +255,21 @@ def _describe_fields(cls: type, prefix: str, lines: list[str], defaults: Any = N
             lines.append(f"  {prefix}{f.name}:  # {f.metadata.get('doc', '')}")
             _describe_fields(hints[f.name], f"{prefix}{f.name}.", lines, default)
         else:
-            lines.append(f"  {prefix}{f.name}: {default!r}  # {f.metadata.get('doc', '')}")
+            admits = _admits(f.metadata.get("rule"), hints[f.name])
+            lines.append(f"  {prefix}{f.name}: {default!r}  # {f'({admits}) ' if admits else ''}"
+                         f"{f.metadata.get('doc', '')}")
+
+
+def _admits(rule: Rule | None, tp: Any) -> str:
+    """The values a field admits, for the listing: its rule ('> 0', 'each >= 1'), or its type's choices (a
+    Literal), with 'or null' where null is admitted; '' for fields that take any value of their type."""
+    args = typing.get_args(tp)
+    nullable = typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in args
+    inner = next((a for a in args if a is not type(None)), tp) if nullable else tp
+    if rule is not None:
+        text = rule.summary(is_list=typing.get_origin(inner) is tuple)
+    elif typing.get_origin(inner) is Literal:
+        text = f"one of {', '.join(map(str, typing.get_args(inner)))}"
+    else:
+        return ""
+    return f"{text} or null" if nullable else text

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from pow3rmap.cli import main
 from pow3rmap.config import BackendConfig, Config, Section, TrackingConfig, doc, load_config
 from pow3rmap.config.presets import PRESET_DIR
 from pow3rmap.config.solver import SolverSettings
@@ -224,3 +225,20 @@ def test_the_solver_settings_are_one_kind_checked_one_way():
                 load_config(overrides=[f"{section}.{f.name}=-1"])
             messages.append(str(info.value).replace(section, "SECTION"))
         assert messages[0] == messages[1] and f"SECTION.{f.name} must be" in messages[0]
+
+
+def test_config_list_shows_each_rule(capsys):
+    assert main(["config", "--list"]) == 0
+    section, lines = "", {}
+    for line in capsys.readouterr().out.splitlines():
+        if not line.startswith(" "):
+            section = line.rstrip(":")
+        else:
+            lines[f"{section}.{line.split(':')[0].strip()}"] = line
+    assert "(> 0) Voxel edge (metres)." in lines["tsdf.voxel_size"]
+    assert "(in [0, 1])" in lines["keyframes.min_overlap"]
+    assert "(each >= 1)" in lines["icp.iterations"] and "(each >= 1)" in lines["hybrid.icp.iterations"]
+    assert "(>= 1 or null)" in lines["runtime.threads"]
+    assert "(3 values)" in lines["depth_noise.coefficients"]
+    assert "(one of pow3r, sensor, oracle)" in lines["model.name"]
+    assert "# (" not in lines["data.calib"]  # a path admits any string
