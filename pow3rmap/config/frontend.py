@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 from ..errors import ConfigError
-from .schema import Section, doc
+from .schema import Section, doc, redefault
+from .solver import SolverSettings
 
 
 @dataclass(frozen=True)
@@ -16,7 +17,7 @@ class IcpConfig(Section, key="icp"):
 
     iterations: tuple[int, ...] = doc(
         "Gauss-Newton iterations per pyramid level, coarse to fine; its length is the number of levels.",
-        default=(10, 6, 4),
+        ge=1, default=(10, 6, 4),
     )
     source_stride: int = doc(
         "Frame tracking aligns every this-many-th source pixel on every level but the coarsest, against every "
@@ -38,16 +39,20 @@ class IcpConfig(Section, key="icp"):
     normal_filter: int = doc(
         "Bilateral kernel applied to the depth that normals are computed from (pixels); 0 = raw depth.", ge=0, default=5
     )
-    normal_sigma: float = doc("Range sigma of that bilateral filter (metres).", default=0.05)
+    normal_sigma: float = doc("Range sigma of that bilateral filter (metres; > 0 when the filter is on).", ge=0,
+                              default=0.05)
     max_cost_rise: float = doc(
-        "Lost when the finest-level RMSE rises by more than this fraction over its iterations.", default=0.05
+        "Lost when the finest-level RMSE rises by more than this fraction over its iterations (0 = any rise).",
+        ge=0, default=0.05
     )
     cost_floor: float = doc(
         "A cost rise counts only when the finest-level RMSE ends above this (metres): on clean synthetic depth the "
         "RMSE is float32 rounding (~1e-7 m) and its jitter is no sign of divergence.",
-        default=1e-4,
+        ge=0, default=1e-4,
     )
-    min_inlier_fraction: float = doc("Lost when fewer valid pixels than this fraction are inliers.", default=0.30)
+    min_inlier_fraction: float = doc(
+        "Lost when fewer valid pixels than this fraction are inliers (above 1 refuses every result: a hybrid "
+        "frame then always falls back to its network pass).", ge=0, default=0.30)
     target: Literal["keyframe", "local_model"] = doc(
         "Sensor front end: what a frame is aligned with. keyframe = the current keyframe's depth (the paper's "
         "frame-to-keyframe structure); local_model = the depth of the last model_keyframes keyframes rendered at "
@@ -57,7 +62,7 @@ class IcpConfig(Section, key="icp"):
     model_keyframes: int = doc("Keyframes rendered into the local model (icp.target local_model).", ge=1, default=3)
 
     def validate(self) -> None:
-        if not self.iterations or min(self.iterations) < 1:
+        if not self.iterations:  # (each is >= 1: the field's rule)
             raise ConfigError(f"icp.iterations must be a non-empty list of positive integers, got {self.iterations}")
         if self.normal_filter > 0 and not self.normal_sigma > 0:
             raise ConfigError(f"icp.normal_filter must be >= 0 (pixels) and icp.normal_sigma > 0 (metres) when it is "
@@ -77,15 +82,13 @@ class DepthNoiseConfig(Section, key="depth_noise"):
         default="kinect_v1")
     coefficients: tuple[float, ...] = doc(
         "c0, c1, c2 of σ(z) (metres, z in metres) for model custom; σ must stay positive up to icp.depth_max.",
-        default=(0.0015, 0.0, 0.002))
+        length=3, default=(0.0015, 0.0, 0.002))
     reference_depth: float = doc(
         "Depth whose reading has weight 1 (metres): a threshold in metres (icp.huber) holds there and scales with "
         "σ(z)/σ(reference_depth) elsewhere.", gt=0, default=1.0)
 
     def validate(self) -> None:
-        c = self.coefficients
-        if len(c) != 3:
-            raise ConfigError(f"depth_noise.coefficients must be three numbers c0, c1, c2, got {list(c)}")
+        c = self.coefficients  # three of them: the field's rule
         if self.model == "custom":
             # The quadratic's smallest value on (0, 20] m: at an end, or at its vertex when that lies inside.
             zs = [1e-3, 20.0] + ([-c[1] / (2 * c[2])] if c[2] > 0 and 0 < -c[1] / (2 * c[2]) < 20.0 else [])
@@ -118,7 +121,7 @@ class FeaturePoseConfig(Section, key="feature_pose"):
         "A suspect frame whose feature pose has not enough support keeps its ICP pose only when ICP's inlier "
         "fraction is at least this (0..1); below it the frame is lost (docs/performance.md, configuration "
         "choices).",
-        default=0.5,
+        ge=0, le=1, default=0.5,
     )
     max_features: int = doc(
         "SIFT features per image for the feature pose (strongest first); retrieval indexes the strongest "
@@ -145,7 +148,7 @@ class GeometryPoseConfig(Section, key="geometry_pose"):
     min_fitness: float = doc("Smallest fraction of the frame's down-sampled points that the geometric pose "
                               "places within the inlier distance of the other frame's (0..1).", ge=0, le=1,
                               default=0.3)
-    ransac_iterations: int = doc("RANSAC iterations at most (it stops earlier at 0.999 confidence).",
+    ransac_iterations: int = doc("RANSAC iterations at most (it stops earlier at 0.999 confidence).", ge=1,
                                   default=5000)
     weak_ratio: float = doc(
         "A pose direction is unconstrained when its eigenvalue of the point-to-plane normal matrix (points "
@@ -154,8 +157,9 @@ class GeometryPoseConfig(Section, key="geometry_pose"):
     min_texture: int = doc(
         "A keyframe with fewer SIFT features than this has too little texture for retrieval: its loop "
         "candidates, and a lost frame's relocalisation candidates, come from the poses (nearby keyframes whose "
-        "view overlaps) and are verified geometrically.", default=100)
-    nearby: int = doc("Candidates taken from the poses for such a keyframe or lost frame.", default=3)
+        "view overlaps) and are verified geometrically (0 = never too little).", ge=0, default=100)
+    nearby: int = doc("Candidates taken from the poses for such a keyframe or lost frame (0 = none).", ge=0,
+                      default=3)
     nearby_min_overlap: float = doc(
         "Fraction of a keyframe's points (at the current poses) that must fall inside a candidate's view.",
         ge=0, le=1, default=0.3)
@@ -177,7 +181,7 @@ class HybridConfig(Section, key="hybrid"):
         default="torch",
     )
     normal_angle_deg: float = doc("Correspondences whose normals differ by more than this are rejected (degrees; "
-                                   "torch kernel only).", default=30.0)
+                                   "torch kernel only; 180 = no gate).", gt=0, le=180, default=30.0)
     icp: IcpConfig = doc(
         "The ICP of ICP frames, as the sensor front end's icp section (target and model_keyframes do not apply); "
         "max_cost_rise and min_inlier_fraction decide when a frame falls back to a network pass. Defaults are the "
@@ -200,7 +204,7 @@ class SitesConfig(Section, key="sites"):
     """Where sensor depth enters the estimator (paper Sec. III-B); each site is an ablation switch."""
 
     scale: bool = doc("Scale site: rescale every pass to the sensor depth (paper Eq. 1).", default=True)
-    scale_min_pixels: int = doc("Passes with fewer valid depth pixels than this stay unscaled.", default=50)
+    scale_min_pixels: int = doc("Passes with fewer valid depth pixels than this stay unscaled.", ge=0, default=50)
     anchor: bool = doc(
         "Anchor site: before each backend solve, keyframe depths are replaced along their rays by the sensor "
         "depth where it has data (paper Sec. III-E); needs the scale site.",
@@ -217,38 +221,42 @@ class SitesConfig(Section, key="sites"):
 class MatchingConfig(Section, key="matching"):
     """Projective matching of pointmaps in ray space (paper Sec. III-C; docs/tracking.md §Projective matching)."""
 
-    max_iter: int = doc("Levenberg-Marquardt iterations per pixel.", default=10)
-    lambda_init: float = doc("Initial LM damping (dimensionless).", default=1e-8)
-    converged: float = doc("A match is accepted when its squared ray error is below this (unit rays).", default=1e-6)
-    max_distance: float = doc("Matches whose 3D points are farther apart than this are rejected (metres).",
+    max_iter: int = doc("Levenberg-Marquardt iterations per pixel (0 = the starting pixel).", ge=0, default=10)
+    lambda_init: float = doc("Initial LM damping (dimensionless); each step multiplies it by 0.1 or 10, so at 0 "
+                             "it would stay 0 (undamped Gauss-Newton).", gt=0, default=1e-8)
+    converged: float = doc("A match is accepted when its squared ray error is below this (unit rays; at 0 none "
+                           "would be).", gt=0, default=1e-6)
+    max_distance: float = doc("Matches whose 3D points are farther apart than this are rejected (metres).", gt=0,
                                default=0.10)
 
 
 @dataclass(frozen=True)
-class TrackingConfig(Section, key="tracking"):
+class TrackingConfig(SolverSettings, key="tracking"):
     """Frame-to-keyframe tracking: the starting pose, and the Sim(3) solve from matched pointmaps
-    (paper Sec. III-D, Eq. 3-4)."""
+    (paper Sec. III-D, Eq. 3-4); the solver's settings are the backend's kind (`SolverSettings`)."""
 
     init: Literal["previous", "constant_velocity"] = doc(
         "Starting pose of each frame (both front ends): the previous frame's pose relative to the keyframe, "
         "or that pose moved on by the last inter-frame motion.",
         default="constant_velocity",
     )
-    sigma_pixel: float = doc("Standard deviation of the reprojection residual (pixels).", default=1.0)
-    sigma_log_depth: float = doc(
-        "σ of the log-depth residual of frame-to-keyframe tracking (dimensionless; 10 weighs depth lightly "
-        "against the pixel rows). Not the global solve's: that is backend.sigma_log_depth.", default=10.0)
-    huber: float = doc("Huber threshold on whitened residuals (standard deviations).", default=1.345)
-    max_iter: int = doc("Gauss-Newton iterations at most.", default=50)
-    rel_cost_tol: float = doc("Stop when the cost changes by less than this fraction.", default=1e-3)
-    step_tol: float = doc("Stop when the update's norm is below this (tangent units).", default=1e-3)
+    sigma_pixel: float = redefault(SolverSettings, "sigma_pixel", 1.0)
+    sigma_log_depth: float = redefault(
+        SolverSettings, "sigma_log_depth", 10.0, "Frame-to-keyframe tracking's: 10 weighs depth lightly against the "
+        "pixel rows. Not the global solve's: that is backend.sigma_log_depth.")
+    huber: float = redefault(SolverSettings, "huber", 1.345)
+    max_iter: int = redefault(SolverSettings, "max_iter", 50)
+    rel_cost_tol: float = doc("Stop when the cost changes by less than this fraction (0 = never on the cost).", ge=0,
+                              default=1e-3)
+    step_tol: float = redefault(SolverSettings, "step_tol", 1e-3)
     check_every: int = doc(
         "Convergence is tested every this many iterations on CUDA, where each test is a device-to-host "
         "sync; on the CPU every iteration is tested.",
-        default=5,
+        ge=1, default=5,
     )
-    min_match_fraction: float = doc("Lost when fewer than this fraction of pixels survive matching.", default=0.05)
-    min_depth: float = doc("Points closer than this to a camera are not used (metres).", default=1e-3)
+    min_match_fraction: float = doc("Lost when fewer than this fraction of pixels survive matching (0..1).", ge=0,
+                                    le=1, default=0.05)
+    min_depth: float = redefault(SolverSettings, "min_depth", 1e-3)
 
 
 @dataclass(frozen=True)
@@ -258,26 +266,26 @@ class KeyframeConfig(Section, key="keyframes"):
     min_overlap: float = doc(
         "Sensor front end: a new keyframe when the ICP inlier fraction against the current keyframe "
         "drops below this (0..1).",
-        default=0.75,
+        ge=0.0, le=1.0, default=0.75,
     )
     omega_threshold: float = doc(
         "Two-view front ends: a new keyframe when ω_k (the smaller of the fraction of keyframe pixels matched "
-        "and the fraction of distinct frame pixels they hit) drops below this.",
-        default=0.333,
+        "and the fraction of distinct frame pixels they hit) drops below this (0..1).",
+        ge=0.0, le=1.0, default=0.333,
     )
     map_only: bool = doc(
         "Store map-only keyframes (geometry for the map, no estimator state; paper III-F), in every front end.",
         default=True,
     )
     map_only_omega: float = doc("Two-view front ends: a tracked frame with omega_threshold <= ω_k < this becomes "
-                                 "map-only.", default=0.45)
+                                 "map-only (0..1).", ge=0.0, le=1.0, default=0.45)
     map_only_overlap: float = doc(
         "Sensor front end: a tracked frame whose ICP overlap with its keyframe is min_overlap <= overlap < this "
-        "becomes map-only (it sees a part of the scene its keyframe does not).",
-        default=0.9,
+        "becomes map-only (it sees a part of the scene its keyframe does not; 0..1).",
+        ge=0.0, le=1.0, default=0.9,
     )
-    map_only_min_gap: int = doc("At least this many input frames between two map-only keyframes.", default=5)
-    map_only_max: int = doc("At most this many map-only keyframes per sequence.", default=200)
+    map_only_min_gap: int = doc("At least this many input frames between two map-only keyframes.", ge=0, default=5)
+    map_only_max: int = doc("At most this many map-only keyframes per sequence (0 = none).", ge=0, default=200)
     map_only_seen: float = doc(
         "A map-only candidate is redundant, and not kept, when more than this fraction of its points lies "
         "in the view of a map-only entry kept before (a revisit of a place already densified; 0..1, "
@@ -303,5 +311,5 @@ class KeyframeConfig(Section, key="keyframes"):
     reinit_after_lost: int = doc(
         "After this many consecutive lost frames, the next frame with valid depth starts a new keyframe "
         "at the predicted pose (frames).",
-        default=3,
+        ge=1, default=3,
     )
