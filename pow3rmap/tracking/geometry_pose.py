@@ -122,12 +122,20 @@ class GeometricPose:
     fitness: float
 
 
-def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseConfig) -> GeometricPose | None:
+def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseConfig,
+                   conditioned: bool = True) -> GeometricPose | None:
     """Pose of camera b in camera a from FPFH matches (RANSAC), or None when there is too little support:
-    either cloud degenerate, fewer than ``cfg.min_inliers`` inliers or a fitness below ``cfg.min_fitness``."""
+    either cloud degenerate (with ``conditioned``), fewer than ``cfg.min_inliers`` inliers or a fitness below
+    ``cfg.min_fitness``.
+
+    ``conditioned`` False leaves the conditioning to the caller: the feature check, whose pose is only a
+    hypothesis that ICP's own must agree with or be weighed against by colour, asks its own test (the ICP
+    pyramid's), and a near-degenerate view (two planes and a bit) still pins five directions down. An edge of
+    the pose graph moves whole maps, and keeps the strict test."""
     import open3d as o3d
 
-    if a.conditioning.degenerate or b.conditioning.degenerate or min(len(a), len(b)) < cfg.min_inliers:
+    degenerate = a.conditioning.degenerate or b.conditioning.degenerate
+    if (conditioned and degenerate) or min(len(a), len(b)) < cfg.min_inliers:
         return None
     reg = o3d.pipelines.registration
     distance = cfg.inlier_voxels * cfg.voxel
