@@ -21,7 +21,7 @@ import logging
 
 import numpy as np
 
-from ..geometry.pose_agreement import sample_points, view_overlap
+from ..geometry.pose_agreement import sample_normals, sample_points, view_overlap
 from .graph import LOOP, Edge
 from .keyframe_edges import POSE_CHECK_STRIDE
 from .state import BackendState
@@ -72,7 +72,7 @@ class LoopClosure(BackendState):
 
     def _nearby(self, depth: np.ndarray, K: np.ndarray, T_WC: np.ndarray, exclude: set[int]) -> list[int]:
         """Keyframes (not in ``exclude``, nor from a resumed map) whose view holds at least
-        ``geometry_pose.nearby_min_overlap`` of a view's points (``depth`` (H, W) metres with ``K``, at world
+        ``geometry_pose.nearby_min_overlap`` of a view's points (facing them: `view_overlap` with normals) (``depth`` (H, W) metres with ``K``, at world
         pose ``T_WC``) at the current poses, most overlapping first, ``geometry_pose.nearby`` at most."""
         geometry = self.geometry
         pts = sample_points(depth, K, POSE_CHECK_STRIDE)
@@ -83,6 +83,7 @@ class LoopClosure(BackendState):
             return []
         with self._lock:
             T_c_view = np.linalg.inv(np.stack([self.map.keyframes[c].T_WC for c in ids])) @ T_WC
-        overlap = view_overlap(pts, T_c_view, self.map.keyframes[ids[0]].K, depth.shape)
+        normals = sample_normals(depth, K, POSE_CHECK_STRIDE)  # the far side of what it sees is not an overlap
+        overlap = view_overlap(pts, T_c_view, self.map.keyframes[ids[0]].K, depth.shape, normals=normals)
         order = np.argsort(-overlap, kind="stable")
         return [ids[i] for i in order[:geometry.nearby] if overlap[i] >= geometry.nearby_min_overlap]

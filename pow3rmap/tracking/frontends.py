@@ -22,6 +22,7 @@ from ..errors import TrajectoryError
 from ..frames import Frame
 from ..types import PairPass, Pointmap, Track
 from ..geometry.pointmap import depth_scale_factor, fuse_most_confident
+from ..geometry.pose_agreement import disagreement_px, photometric_agreement, sample_intensity, sample_points
 from ..mapping.keyframes import Keyframe
 from ..models.base import PairPredictor, Predictor, is_pair_predictor
 from ..retrieval.features import LocalFeatures
@@ -30,7 +31,7 @@ from .geometry_pose import GeometryFeatures, describe_geometry, geometric_pose
 from .icp import ProjectiveIcp
 from .pointmap_tracker import PointmapTracker
 from .protocols import FrontEnd
-from .sensor_tracking import SensorFrame, SensorTracker
+from .sensor_tracking import AGREEMENT_STRIDE, SensorFrame, SensorTracker
 
 
 # Points used to align two views of one keyframe for a relative pose (plenty for 6 DoF, cheap on a CPU).
@@ -127,14 +128,40 @@ class IcpFrontEnd:
             guess = None if sift is None else sift.T_ab
         textureless = features_c is None or features_k is None or self.low_texture(features_c) or \
             self.low_texture(features_k)
+        geometric = False
         if guess is None and self.geometry.enabled and textureless:  # too little texture: the geometry alone
             pose = geometric_pose(self._geometric(kf_c.frame), self._geometric(kf_k.frame), self.geometry)
-            guess = None if pose is None else pose.T_ab
+            guess, geometric = (None, False) if pose is None else (pose.T_ab, True)
         if guess is None:
             return None
         # Every source pixel (icp.source_stride is for tracking): a loop edge moves the whole graph.
         r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), guess, stride=1)
-        return r.T_target_source if r.ok else None
+        if not r.ok:
+            return None
+        return self._weigh_geometric(kf_c, kf_k, r.T_target_source) if geometric else r.T_target_source
+
+    def _weigh_geometric(self, kf_c: Keyframe, kf_k: Keyframe, T_geometric: np.ndarray) -> np.ndarray | None:
+        """A geometric T_ck (refined) against ICP from the current poses, as the feature check weighs one
+        (`SensorTracker._weighed`): the faces of a symmetric scene register onto each other as well as onto
+        themselves, so where the two disagree the pose whose colour agrees better stands (the geometric one where
+        the colour cannot tell). None when ICP from the current poses fails and they disagree: the candidate
+        came from those poses, and a geometric pose with nothing beside it is not enough for an edge that
+        moves the map (on the cabinet every such pose put the keyframe on another face of the box)."""
+        if not self.geometry.colour_decides:
+            return T_geometric
+        T_now = np.linalg.inv(kf_c.T_WC) @ kf_k.T_WC
+        r = self.icp.align(self._pyramid(kf_k.frame), self._pyramid(kf_c.frame), T_now, stride=1)
+        frame, K = kf_k.frame, kf_c.frame.K
+        points = sample_points(frame.depth, frame.K, AGREEMENT_STRIDE)
+        if r.ok and disagreement_px(points, K, r.T_target_source, T_geometric) <= self.feature_pose.agree_px:
+            return T_geometric
+        if not r.ok:
+            return None
+        grey = sample_intensity(frame.rgb, frame.depth, AGREEMENT_STRIDE)
+        now_colour, geometry_colour = (
+            photometric_agreement(points, grey, kf_c.frame.depth, kf_c.frame.rgb, K, T, self.icp_cfg.gate)
+            for T in (r.T_target_source, T_geometric))
+        return r.T_target_source if now_colour > geometry_colour else T_geometric
 
     def low_texture(self, features) -> bool:
         """Does a keyframe or lost frame with these SIFT features have too little texture for retrieval (fewer
