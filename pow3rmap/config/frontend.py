@@ -113,9 +113,10 @@ class GeometryPoseConfig(Section, key="geometry_pose"):
     ransac_iterations: int = doc("RANSAC iterations at most (it stops earlier at 0.999 confidence).",
                                   default=5000)
     colour_decides: bool = doc(
-        "When ICP's pose and a geometric pose of the feature check disagree, keep the one under which the two "
-        "images' grey levels correlate better (geometry alone is ambiguous where the scene is symmetric); "
-        "false = the geometric pose, as a SIFT pose would be.", default=True)
+        "When ICP's pose and a geometric pose disagree (feature check, loop and relocalisation poses), keep the "
+        "one under which the two images' grey levels correlate better (geometry alone is ambiguous where the "
+        "scene is symmetric); false = the rules before it: a restart from the geometric pose decides, views "
+        "whose voxel clouds are degenerate get no geometric pose.", default=True)
     weak_ratio: float = doc(
         "A pose direction is unconstrained when its eigenvalue of the point-to-plane normal matrix (points "
         "centred, rotations scaled by their spread) is below this fraction of the largest. One plane leaves 3, "

@@ -142,7 +142,7 @@ class IcpFrontEnd:
 
     def _weigh_geometric(self, kf_c: Keyframe, kf_k: Keyframe, T_geometric: np.ndarray) -> np.ndarray | None:
         """A geometric T_ck (refined) against ICP from the current poses, as the feature check weighs one
-        (`SensorTracker._weighed`): the faces of a symmetric scene register onto each other as well as onto
+        (`SensorTracker._colour_decides`): the faces of a symmetric scene register onto each other as well as onto
         themselves, so where the two disagree the pose whose colour agrees better stands (the geometric one where
         the colour cannot tell). None when ICP from the current poses fails and they disagree: the candidate
         came from those poses, and a geometric pose with nothing beside it is not enough for an edge that

@@ -115,11 +115,12 @@ def describe_geometry(frame: Frame, cfg: GeometryPoseConfig) -> GeometryFeatures
 @dataclass(frozen=True, eq=False)
 class GeometricPose:
     """``T_ab`` (4, 4) float64 camera b → camera a; ``inliers``: RANSAC correspondences within the distance;
-    ``fitness``: their fraction of b's points."""
+    ``fitness``: their fraction of b's points; ``conditioned``: neither cloud is degenerate."""
 
     T_ab: np.ndarray
     inliers: int
     fitness: float
+    conditioned: bool = True
 
 
 def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseConfig,
@@ -128,10 +129,10 @@ def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseCo
     either cloud degenerate (with ``conditioned``), fewer than ``cfg.min_inliers`` inliers or a fitness below
     ``cfg.min_fitness``.
 
-    ``conditioned`` False leaves the conditioning to the caller: the feature check, whose pose is only a
-    hypothesis that ICP's own must agree with or be weighed against by colour, asks its own test (the ICP
-    pyramid's), and a near-degenerate view (two planes and a bit) still pins five directions down. An edge of
-    the pose graph moves whole maps, and keeps the strict test."""
+    ``conditioned`` False leaves the conditioning to the caller (the pose's ``conditioned`` says what this test
+    found): the feature check, whose pose is only a hypothesis to weigh against ICP's by the colour, asks its
+    own test (the ICP pyramid's); a near-degenerate view (two planes and a bit) still pins five directions down.
+    An edge of the pose graph moves whole maps, and keeps the strict test."""
     import open3d as o3d
 
     degenerate = a.conditioning.degenerate or b.conditioning.degenerate
@@ -149,7 +150,7 @@ def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseCo
     inliers = len(result.correspondence_set)
     if not np.isfinite(T).all() or inliers < cfg.min_inliers or result.fitness < cfg.min_fitness:
         return None
-    return GeometricPose(T.copy(), inliers, float(result.fitness))
+    return GeometricPose(T.copy(), inliers, float(result.fitness), not degenerate)
 
 
 def pyramid_conditioning(vertices, normals, weak_ratio: float) -> Conditioning:

@@ -25,7 +25,7 @@ Per frame (``feature_pose.when: suspect``, the default):
 
 Where SIFT has too little support (no texture), the check's pose comes from the geometry instead
 (`geometry_pose`: FPFH + RANSAC, refined by ICP), so a textureless frame is checked like any other; geometry
-alone is ambiguous in symmetric scenes, so where the two ICP minima disagree the colour decides (`_weighed`). A frame
+alone is ambiguous in symmetric scenes, so where the two ICP minima disagree the colour decides (`_colour_decides`). A frame
 whose geometry leaves pose directions unconstrained (one plane, two planes: the eigenvalues of the
 point-to-plane normal matrix) is always checked; when neither colour nor geometry can pose it, its ICP pose
 is kept but marked unverified (counted and warned), never passed off as tracked.
@@ -143,7 +143,13 @@ class SensorTracker:
         if self.cfg.when == "never":
             return (self._unverified(source, r), False) if r.ok else (r, True)
         self.counts.feature_checks += 1
-        T_feature, geometric = self._feature_pose(source, target)
+        T_feature, refined, trusted = self._feature_pose(source, target)
+        if refined is not None:
+            decided = self._colour_decides(source, target, r, refined)
+            if decided is not None:
+                return decided, True
+            if not trusted:  # a near-degenerate view's geometric pose only counts where the colour backs it
+                T_feature = None
         if T_feature is None:
             self.counts.not_enough_support += 1
             if r.ok and r.inlier_fraction < self.cfg.unverified_min_overlap:
@@ -154,36 +160,11 @@ class SensorTracker:
             if degenerate and r.ok:
                 return self._unverified(source, r), False
             return r, True
-        if geometric:
-            return self._weighed(source, target, r, T_feature), True
         return self._checked(source, target, r, T_feature), True
 
-    def _weighed(self, source: SensorFrame, target: SensorFrame, r: IcpResult, refined: IcpResult) -> IcpResult:
-        """ICP's result against a geometric pose (``refined``: ICP from the RANSAC pose, ok). Restarting ICP from
-        it, as `_checked` does, would only repeat ``refined``: two ICP minima disagree and neither is independent.
-        Geometry alone is ambiguous where the scene is symmetric (the faces of a box look alike), so when they
-        disagree the colour decides: the pose under which the two images' grey levels correlate better stands.
-        Where the colour cannot tell (flat grey, too little seen by both views), the geometric pose does."""
-        frame, K = source.frame, target.frame.K
-        points = sample_points(frame.depth, frame.K, AGREEMENT_STRIDE)
-        if r.ok and disagreement_px(points, K, r.T_target_source, refined.T_target_source) <= self.cfg.agree_px:
-            self.counts.agreed += 1
-            return r
-        if r.ok and self.geometry.colour_decides:
-            grey = sample_intensity(frame.rgb, frame.depth, AGREEMENT_STRIDE)
-            gate = self.icp.cfg.gate
-            icp_colour, geometry_colour = (
-                photometric_agreement(points, grey, target.frame.depth, target.frame.rgb, K, T, gate)
-                for T in (r.T_target_source, refined.T_target_source))
-            if icp_colour > geometry_colour:  # False when either is NaN: the colour cannot tell
-                self.counts.geometry_overruled += 1
-                return r
-        self.counts.restarted += 1
-        return refined
-
     def _checked(self, source: SensorFrame, target: SensorFrame, r: IcpResult, T_feature: np.ndarray) -> IcpResult:
-        """ICP's result against an independent pose ``T_feature`` (SIFT's): it stands when they agree, else ICP
-        restarts from the feature pose, else the frame is lost."""
+        """ICP's result against an independent pose ``T_feature``: it stands when they agree, else ICP restarts
+        from the feature pose, else the frame is lost."""
         points = sample_points(source.frame.depth, source.frame.K, AGREEMENT_STRIDE)
         K = target.frame.K
         apart = disagreement_px(points, K, r.T_target_source, T_feature)
@@ -202,29 +183,64 @@ class SensorTracker:
                f"(> feature_pose.agree_px {self.cfg.agree_px:g})")
         return IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
 
-    def _feature_pose(self, source: SensorFrame, target: SensorFrame) -> tuple:
-        """A pose independent of ICP's start and where it came from: SIFT's (4, 4) T_target_source when the colour
-        supports one, else the geometry's (FPFH RANSAC refined by ICP: that `IcpResult`, ``True``), else None.
+    def _colour_decides(self, source: SensorFrame, target: SensorFrame, r: IcpResult,
+                        refined: IcpResult) -> IcpResult | None:
+        """ICP's pose ``r`` against a geometric one (``refined``: ICP from the RANSAC pose, ok): ``r`` when they
+        agree; else the one the colour backs, or None to leave it to `_checked`'s restart (a well-conditioned
+        view) or to ICP alone (a near-degenerate one). A geometric pose is itself an ICP minimum, so a restart
+        from it confirms it without being independent of ICP, and geometry alone is ambiguous where the scene
+        is symmetric (the faces of a box look alike): the pose under which the two images' grey levels correlate
+        better stands (a lost ICP's never), if its ICP overlap is what ICP alone needs to stand without a check
+        (``feature_pose.unverified_min_overlap``: on blurred frames both poses are wrong, and explain 30-40 %).
+        Flat grey cannot tell (None)."""
+        frame = source.frame
+        points = sample_points(frame.depth, frame.K, AGREEMENT_STRIDE)
+        if r.ok and disagreement_px(points, target.frame.K, r.T_target_source,
+                                    refined.T_target_source) <= self.cfg.agree_px:
+            self.counts.agreed += 1
+            return r
+        if not self.geometry.colour_decides:
+            return None
+        grey = sample_intensity(frame.rgb, frame.depth, AGREEMENT_STRIDE)
+        icp_colour, geometry_colour = (
+            photometric_agreement(points, grey, target.frame.depth, target.frame.rgb, target.frame.K, T,
+                                  self.icp.cfg.gate) if ok else -np.inf
+            for T, ok in ((r.T_target_source, r.ok), (refined.T_target_source, True)))
+        enough = self.cfg.unverified_min_overlap  # what ICP alone must explain to stand without a check
+        if geometry_colour > icp_colour and refined.inlier_fraction >= enough:
+            self.counts.restarted += 1
+            return refined
+        if icp_colour > geometry_colour and r.inlier_fraction >= enough:
+            self.counts.geometry_overruled += 1
+            return r
+        return None  # NaN (the colour cannot tell), or the pose it backs explains too little of the frame
+
+    def _feature_pose(self, source: SensorFrame,
+                      target: SensorFrame) -> tuple[np.ndarray | None, IcpResult | None, bool]:
+        """A (4, 4) T_target_source independent of ICP's start, the ICP result it is when the geometry gave it,
+        and whether a restart may take it on its own: SIFT's pose when the colour supports one (None, True), else
+        the geometry's (FPFH RANSAC refined by ICP; True when the voxel clouds are well conditioned too), else
+        (None, None, False).
 
         The geometry is asked when the frame's ICP pyramid constrains every pose direction (`_degenerate`, the
         tracker's one test of it), not the voxel cloud's stricter test: on near-degenerate views (a cabinet on a
         floor: smallest eigenvalue 0.2-0.9 % of the largest there, 1.2-5 % on the pyramid) that refused 25 of 26
-        poses, and the pose here is weighed against ICP's (`_weighed`), never taken on trust."""
+        poses, and the pose here is weighed against ICP's (`_colour_decides`), never taken on trust."""
         feature = relative_pose(target.sift(self.cfg.max_features), target.frame, source.sift(self.cfg.max_features),
                                 source.frame, min_inliers=self.cfg.min_inliers)
         if feature is not None:
-            return feature.T_ab, False
+            return feature.T_ab, None, True
         if not self.geometry.enabled or source.conditioned(self.geometry.weak_ratio).degenerate:
-            return None, False
+            return None, None, False
         pose = geometric_pose(target.geometric(self.geometry), source.geometric(self.geometry), self.geometry,
                               conditioned=False)
         if pose is None:
-            return None, False
+            return None, None, False
         refined = self.icp.align(source.pyramid, target.pyramid, pose.T_ab)
         if not refined.ok:
-            return None, False
+            return None, None, False
         self.counts.geometric_poses += 1
-        return refined, True
+        return refined.T_target_source, refined, pose.conditioned
 
     def _degenerate(self, source: SensorFrame) -> bool:
         """Does the frame's geometry leave pose directions to the prior (counted once per frame)?"""
