@@ -150,6 +150,11 @@ class GeometryPoseConfig(Section, key="geometry_pose"):
                               default=0.3)
     ransac_iterations: int = doc("RANSAC iterations at most (it stops earlier at 0.999 confidence).", ge=1,
                                   default=5000)
+    colour_decides: bool = doc(
+        "When ICP's pose and a geometric pose disagree (feature check, loop and relocalisation poses), keep the "
+        "one under which the two images' grey levels correlate better (geometry alone is ambiguous where the "
+        "scene is symmetric); false = the rules before it: a restart from the geometric pose decides, views "
+        "whose voxel clouds are degenerate get no geometric pose.", default=True)
     weak_ratio: float = doc(
         "A pose direction is unconstrained when its eigenvalue of the point-to-plane normal matrix (points "
         "centred, rotations scaled by their spread) is below this fraction of the largest. One plane leaves 3, "

@@ -115,19 +115,28 @@ def describe_geometry(frame: Frame, cfg: GeometryPoseConfig) -> GeometryFeatures
 @dataclass(frozen=True, eq=False)
 class GeometricPose:
     """``T_ab`` (4, 4) float64 camera b → camera a; ``inliers``: RANSAC correspondences within the distance;
-    ``fitness``: their fraction of b's points."""
+    ``fitness``: their fraction of b's points; ``conditioned``: neither cloud is degenerate."""
 
     T_ab: np.ndarray
     inliers: int
     fitness: float
+    conditioned: bool = True
 
 
-def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseConfig) -> GeometricPose | None:
+def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseConfig,
+                   conditioned: bool = True) -> GeometricPose | None:
     """Pose of camera b in camera a from FPFH matches (RANSAC), or None when there is too little support:
-    either cloud degenerate, fewer than ``cfg.min_inliers`` inliers or a fitness below ``cfg.min_fitness``."""
+    either cloud degenerate (with ``conditioned``), fewer than ``cfg.min_inliers`` inliers or a fitness below
+    ``cfg.min_fitness``.
+
+    ``conditioned`` False leaves the conditioning to the caller (the pose's ``conditioned`` says what this test
+    found): the feature check, whose pose is only a hypothesis to weigh against ICP's by the colour, asks its
+    own test (the ICP pyramid's); a near-degenerate view (two planes and a bit) still pins five directions down.
+    An edge of the pose graph moves whole maps, and keeps the strict test."""
     import open3d as o3d
 
-    if a.conditioning.degenerate or b.conditioning.degenerate or min(len(a), len(b)) < cfg.min_inliers:
+    degenerate = a.conditioning.degenerate or b.conditioning.degenerate
+    if (conditioned and degenerate) or min(len(a), len(b)) < cfg.min_inliers:
         return None
     reg = o3d.pipelines.registration
     distance = cfg.inlier_voxels * cfg.voxel
@@ -141,7 +150,7 @@ def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseCo
     inliers = len(result.correspondence_set)
     if not np.isfinite(T).all() or inliers < cfg.min_inliers or result.fitness < cfg.min_fitness:
         return None
-    return GeometricPose(T.copy(), inliers, float(result.fitness))
+    return GeometricPose(T.copy(), inliers, float(result.fitness), not degenerate)
 
 
 def pyramid_conditioning(vertices, normals, weak_ratio: float) -> Conditioning:
