@@ -84,11 +84,40 @@ class EdgeBuilding(BackendState):
                 return Candidate(None, 0.0)
             if redundant_if_explained and self._pose_error_px(kf_c, kf_k, T_ck) <= self.cfg.redundant_px:
                 return Candidate(None, 0.0, redundant=True)
+            if kind == LOOP and self._turns_against_path(c, k, kf_c, kf_k, T_ck):
+                return Candidate(None, 0.0, inconsistent=True)
             # Matching starts from T_ck: pose k (a copy) as if it were there, c unchanged.
             moved = Keyframe(kf_k.frame_index, kf_k.timestamp, kf_c.T_WC @ T_ck, kf_k.K, kf_k.pointmap, kf_k.frame)
             extra = {**(extra or {}), k: moved}
         edge = self._edge(c, k, kind, extra, measured=self.frontend.needs_initial_pose)
         return Candidate(edge, edge.match_fraction)
+
+    def _turns_against_path(self, c: int, k: int, kf_c: Keyframe, kf_k: Keyframe, T_ck: np.ndarray) -> bool:
+        """Does the measured T_ck rotate the current relative pose by more than the path joining c and k could have
+        drifted (``backend.loop_turn_per_hop`` per edge)? No path (a new part after a loss): no bound, no check."""
+        per_hop = self.cfg.loop_turn_per_hop
+        if per_hop <= 0:
+            return False
+        hops = self._hops(k, c, int(180.0 // per_hop) + 1)
+        if hops is None:
+            return False
+        with self._lock:
+            T_now = np.linalg.inv(kf_c.T_WC) @ kf_k.T_WC
+        R = T_now[:3, :3].T @ T_ck[:3, :3]
+        turn = np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+        return bool(turn > per_hop * hops)
+
+    def _hops(self, start: int, goal: int, limit: int) -> int | None:
+        """Edges on the shortest path from ``start`` to ``goal``, or None when none is within ``limit`` edges."""
+        seen, frontier = {start}, {start}
+        for hop in range(1, limit + 1):
+            frontier = {b for a in frontier for b in self._adjacent.get(a, ())} - seen
+            if goal in frontier:
+                return hop
+            if not frontier:
+                return None
+            seen |= frontier
+        return None
 
     def _pose_error_px(self, kf_c: Keyframe, kf_k: Keyframe, T_ck: np.ndarray) -> float:
         """How far a measured relative pose T_ck is from the current poses': the median distance (pixels of c)

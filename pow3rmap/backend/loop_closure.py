@@ -60,6 +60,9 @@ class LoopClosure(BackendState):
             if cand.redundant:
                 self.stats.redundant_candidates += 1
                 continue
+            if cand.inconsistent:
+                self.stats.loop_inconsistent += 1
+                continue
             if cand.edge is None:
                 self.stats.loop_no_pose += 1
             elif cand.fraction < self.cfg.min_match_fraction:

@@ -47,6 +47,7 @@ class BackendStats:
     redundant_candidates: int = 0
     loop_no_pose: int = 0  # candidates without a relative pose (too little feature support, or ICP failed)
     loop_low_fraction: int = 0  # candidates whose edge's match fraction is below backend.min_match_fraction
+    loop_inconsistent: int = 0  # measured poses that turn against the graph's path more than it could have drifted
     recovery_edges: int = 0  # a relocalised frame's edges to the keyframes made just before the loss
     revisit_candidates: int = 0  # a revisit's pair (keyframe left, keyframe reused) without an edge yet
     revisit_edges: int = 0  # of those, accepted (loop edges, counted in loop_edges too)
@@ -65,6 +66,7 @@ class Candidate:
     edge: Edge | None
     fraction: float
     redundant: bool = False  # near in the graph, and its measured relative pose agrees with the current poses
+    inconsistent: bool = False  # joined by a path, and its measured pose turns against it beyond the path's drift
 
 
 @dataclass

@@ -125,6 +125,11 @@ class DepthPyramid:
                     math.nan)
         return self._normals[level]
 
+    @property
+    def weighted(self) -> bool:
+        """Are this pyramid's readings weighed by a noise model (`weighted_normal` differs from `normal`)?"""
+        return self._noise is not None
+
     def weighted_normal(self, level: int):
         """The (H_l, W_l, 3) Open3D tensor of `normal` × σ(z_ref)/σ(z) at each pixel's depth: the target normals
         that make the point-to-plane kernel weigh residuals by their information (the normals themselves when the
@@ -187,6 +192,12 @@ class ProjectiveIcp:
                 # least, so that its cost-rise test has two costs).
                 if (level > 0 or len(finest_costs) > 1) and self._converged(r.transformation):
                     break
+        if target.weighted:
+            # Inliers are counted in metres, as without the weighting: the scaled residual's gate grows with the
+            # noise (52 cm at 3 m), and counting through it let wrong poses against far walls look overlapped
+            # (the cabinet's loops to the wrong face of the box). One more finest-level association.
+            metric = self._step(source, target, 0, T, stride, weighted=False)
+            fitness = 0.0 if metric is None else float(metric.fitness)
         T_np = T.cpu().numpy()
         inlier_fraction = self._inlier_fraction(source, self._source_level(source, 0, stride), fitness)
         rmse = finest_costs[-1] if finest_costs else math.nan
@@ -208,7 +219,7 @@ class ProjectiveIcp:
 
         T = o3d.core.Tensor(np.asarray(T_target_source, dtype=np.float64), device=self.device)
         stride = self.cfg.source_stride
-        r = self._step(source, target, 0, T, stride)
+        r = self._step(source, target, 0, T, stride, weighted=False)
         return 0.0 if r is None else self._inlier_fraction(source, self._source_level(source, 0, stride),
                                                            float(r.fitness))
 
@@ -227,16 +238,18 @@ class ProjectiveIcp:
         into the full-resolution target) on every level but the coarsest when ``stride`` is 2."""
         return min(level + stride.bit_length() - 1, source.levels - 1)
 
-    def _step(self, source: DepthPyramid, target: DepthPyramid, level: int, T, stride: int):
+    def _step(self, source: DepthPyramid, target: DepthPyramid, level: int, T, stride: int, weighted: bool = True):
         """One Gauss-Newton step of Open3D's kernel at the target's ``level`` from pose T (an o3d Tensor), or None
         when its normal equations are singular. The source points are projected with the target level's
-        intrinsics, so a source sampled more sparsely (`_source_level`) still lands on the target's pixels."""
+        intrinsics, so a source sampled more sparsely (`_source_level`) still lands on the target's pixels.
+        ``weighted``: the target's noise-scaled normals (the steps), else its unit normals (counting inliers)."""
         import open3d as o3d
 
         try:
             return o3d.t.pipelines.odometry.compute_odometry_result_point_to_plane(
                 source.vertex(self._source_level(source, level, stride)).as_tensor(), target.vertex(level).as_tensor(),
-                target.weighted_normal(level), target.intrinsics[level], T, self.cfg.gate, self.cfg.huber)
+                target.weighted_normal(level) if weighted else target.normal(level).as_tensor(), target.intrinsics[level],
+                T, self.cfg.gate, self.cfg.huber)
         except RuntimeError as exc:
             # Open3D reports a degenerate system (a single plane, too few associations) only as a
             # RuntimeError whose text says so; that is a tracking failure, anything else a bug.

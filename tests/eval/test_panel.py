@@ -99,8 +99,10 @@ def test_chamfer_against_the_gt_depth_reference_matches_eval_geometry(tmp_path, 
     panel.write_text(f"root: {BUNDLED_SAMPLE.parent}\nsequences:\n"
                      f"  - {{name: s, path: {BUNDLED_SAMPLE.name}, gt: trajectory.log, model: sensor, "
                      f"reference: gt-depth, reference_every: 1, "
-                     # every pixel and iteration: the 5-pose alignment amplifies tracking noise (test_geometry_cli)
-                     f"set: [data.max_frames=5, icp.source_stride=1, icp.converged=0]}}\n")
+                     # every pixel and iteration: the 5-pose alignment amplifies tracking noise (test_geometry_cli);
+                     # the sample's synthetic depth has no sensor noise, so every reading counts alike (Kinect v1
+                     # weights move its 5 poses by 0.8 mm instead of 0.2, which the alignment tilts into 3 cm)
+                     f"set: [data.max_frames=5, icp.source_stride=1, icp.converged=0, depth_noise.model=uniform]}}\n")
     (r,) = run_panel(panel, tmp_path / "out")
     reference = tmp_path / "out" / "references" / "s_every1.ply"
     assert r.status == "ok" and reference.is_file()
