@@ -14,11 +14,13 @@ loop verification and relocalisation finds nothing. The depth still has structur
   translation along their intersection). A frame whose geometry is degenerate is not trusted to ICP alone.
 
 RANSAC draws from Open3D's global generator, seeded before every call, and runs on one Open3D thread
-(threads draw in a varying order), so the same frames always give the same pose.
+(threads draw in a varying order), so the same frames always give the same pose. The tracker and the deferred
+backend's worker both call it, so the seed, the draws and the thread count are held under one lock.
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +35,10 @@ GRID_STRIDE = 4
 # FPFH neighbours: 50 within 5 voxels. FPFH is most of the cost (~40 ms for ~2300 points on one core).
 FPFH_NEIGHBOURS = 50
 RANSAC_SEED = 0
+# Open3D's random generator and its thread count are the process's: the tracker (feature check) and the deferred
+# backend's worker (loop verification) both register geometrically, and a seed set by one thread must not be drawn
+# from by the other. Whoever seeds, draws and restores holds this lock for the whole of it.
+_OPEN3D_PROCESS_STATE = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -140,7 +146,7 @@ def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseCo
         return None
     reg = o3d.pipelines.registration
     distance = cfg.inlier_voxels * cfg.voxel
-    with open3d_threads(1):
+    with _OPEN3D_PROCESS_STATE, open3d_threads(1):
         o3d.utility.random.seed(RANSAC_SEED)
         result = reg.registration_ransac_based_on_feature_matching(
             b.cloud, a.cloud, b.fpfh, a.fpfh, True, distance, reg.TransformationEstimationPointToPoint(False), 3,
