@@ -101,9 +101,23 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     sequence = open_input(seq_arg, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
                           long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib, settings=cfg.source)
     try:
-        return _run_on(cfg, sequence, seq_arg, out_dir, device, show_progress, record, viewer)
+        return _run_on(sensor_noise_of(cfg, sequence), sequence, seq_arg, out_dir, device, show_progress, record,
+                       viewer)
     finally:
         sequence.close()  # a camera or a recording file is released whatever happened
+
+
+def sensor_noise_of(cfg: Config, sequence) -> Config:
+    """``cfg`` with ``depth_noise.model: auto`` resolved: the model the sequence's calibration file names for its
+    sensor, else `depth_noise.DEFAULT_MODEL`; config.yaml then records what the run used."""
+    import dataclasses
+
+    from .geometry.depth_noise import DEFAULT_MODEL
+
+    if cfg.depth_noise.model != "auto":
+        return cfg
+    named = getattr(getattr(sequence, "calibration", None), "depth_noise", None)
+    return dataclasses.replace(cfg, depth_noise=dataclasses.replace(cfg.depth_noise, model=named or DEFAULT_MODEL))
 
 
 def default_run_name(seq: str | Path) -> str:

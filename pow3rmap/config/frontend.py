@@ -69,17 +69,23 @@ class IcpConfig(Section, key="icp"):
                               f"on, got {self.normal_filter} and {self.normal_sigma}")
 
 
+# The sensor models a calibration file may name for its camera (`depth_noise` there; `custom` needs coefficients,
+# which belong in the run's configuration).
+SENSOR_NOISE_MODELS = ("kinect_v1", "time_of_flight", "stereo", "uniform")
+
+
 @dataclass(frozen=True)
 class DepthNoiseConfig(Section, key="depth_noise"):
     """The depth sensor's axial noise σ(z) = c0 + c1·z + c2·z² (metres), which weighs every depth reading by its
     information 1/σ² wherever depth is weighed: the sensor front end's ICP and overlap, and the map's fusion
     (`pow3rmap.geometry.depth_noise` cites where each model comes from; docs/sensor_tracking.md §Depth noise)."""
 
-    model: Literal["kinect_v1", "time_of_flight", "stereo", "uniform", "custom"] = doc(
-        "kinect_v1 = structured light (Kinect v1, Asus Xtion, PrimeSense; Nguyen et al. 2012), time_of_flight = "
-        "Kinect v2 / Azure Kinect class (Fankhauser et al. 2015), stereo = active stereo (RealSense D400 class), "
-        "uniform = every reading alike (no weighting), custom = depth_noise.coefficients.",
-        default="kinect_v1")
+    model: Literal["auto", "kinect_v1", "time_of_flight", "stereo", "uniform", "custom"] = doc(
+        "auto = the sequence's calibration file's depth_noise when it names one, else kinect_v1; kinect_v1 = "
+        "structured light (Kinect v1, Asus Xtion, PrimeSense; Nguyen et al. 2012), time_of_flight = Kinect v2 / "
+        "Azure Kinect class (Fankhauser et al. 2015), stereo = active stereo (RealSense D400 class), uniform = every "
+        "reading alike (no weighting; noise-free synthetic depth), custom = depth_noise.coefficients.",
+        default="auto")
     coefficients: tuple[float, ...] = doc(
         "c0, c1, c2 of σ(z) (metres, z in metres) for model custom; σ must stay positive up to icp.depth_max.",
         length=3, default=(0.0015, 0.0, 0.002))

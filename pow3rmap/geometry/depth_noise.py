@@ -20,6 +20,9 @@ publishes, for a surface facing the camera:
   is the RMS floor at close range).
 - ``uniform``: every reading alike (σ = 1 mm): the weighting is off, every point counts the same.
 - ``custom``: ``depth_noise.coefficients``.
+- ``auto`` (the default): the sequence's calibration file names its sensor (``depth_noise: uniform`` in the bundled
+  sample's, whose depth is rendered without noise); the runner resolves it before the run, and where nothing
+  does (a `Mapper` fed frames) it is ``kinect_v1``.
 
 `DepthNoise.weight` is σ(z_ref)/σ(z): 1 at ``depth_noise.reference_depth``, so that a threshold in metres (ICP's
 Huber) keeps its meaning for points at that depth and scales with the noise elsewhere.
@@ -40,6 +43,9 @@ SENSOR_MODELS: dict[str, tuple[float, float, float]] = {
 }
 
 
+DEFAULT_MODEL = "kinect_v1"  # what ``auto`` is when no calibration file names the sensor: every shared real sequence's
+
+
 @dataclass(frozen=True)
 class DepthNoise:
     """σ(z) = c0 + c1·z + c2·z² (metres) of one sensor, and weights relative to ``reference_depth``."""
@@ -51,7 +57,8 @@ class DepthNoise:
 
     @classmethod
     def from_config(cls, cfg: DepthNoiseConfig) -> "DepthNoise":
-        c = cfg.coefficients if cfg.model == "custom" else SENSOR_MODELS[cfg.model]
+        model = DEFAULT_MODEL if cfg.model == "auto" else cfg.model
+        c = cfg.coefficients if model == "custom" else SENSOR_MODELS[model]
         return cls(float(c[0]), float(c[1]), float(c[2]), cfg.reference_depth)
 
     @property

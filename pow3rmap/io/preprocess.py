@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import yaml
 
+from pow3rmap.config.frontend import SENSOR_NOISE_MODELS
 from pow3rmap.config.presets import resolve_file
 from pow3rmap.errors import CalibrationError, ConfigError, DepthError, ImageReadError
 
@@ -34,7 +35,7 @@ logger = logging.getLogger(__name__)
 _OPENCV_DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
 
 _REQUIRED_YAML_KEYS = ("fx", "fy", "cx", "cy", "depth_scale")
-_OPTIONAL_YAML_KEYS = ("distortion", "width", "height")
+_OPTIONAL_YAML_KEYS = ("distortion", "width", "height", "depth_noise")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -60,6 +61,8 @@ class Calibration:
         distortion: OpenCV coefficients ``(k1, k2, p1, p2[, k3, ...])`` or None. All zeros is
             treated as no distortion.
         width, height: optional raw image size the calibration belongs to; checked when given.
+        depth_noise: optional name of the depth sensor's noise model (`pow3rmap.geometry.depth_noise`), which
+            ``depth_noise.model: auto`` takes; None = not stated.
     """
 
     fx: float
@@ -70,6 +73,7 @@ class Calibration:
     distortion: tuple[float, ...] | None = None
     width: int | None = None
     height: int | None = None
+    depth_noise: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy", "depth_scale"):
@@ -97,6 +101,9 @@ class Calibration:
             if not _is_real_number(value) or float(value) != int(value) or int(value) < 1:
                 raise CalibrationError(f"calibration '{name}' must be a positive integer, got {value!r}")
             object.__setattr__(self, name, int(value))
+        if self.depth_noise is not None and self.depth_noise not in SENSOR_NOISE_MODELS:
+            raise CalibrationError(f"'depth_noise' must be one of {', '.join(SENSOR_NOISE_MODELS)}, "
+                                   f"got {self.depth_noise!r}")
 
     @staticmethod
     def _validated_distortion(distortion: Any) -> tuple[float, ...] | None:
@@ -130,7 +137,7 @@ def load_calibration_yaml(path: str | Path) -> Calibration:
     """Read a calibration YAML file.
 
     Required keys: ``fx fy cx cy depth_scale``; optional: ``distortion: [k1, k2, p1, p2, k3]``,
-    ``width``, ``height``. Any other key is an error (a typo such as ``depth_scal`` must not fall back
+    ``width``, ``height``, ``depth_noise`` (the sensor's noise model). Any other key is an error (a typo such as ``depth_scal`` must not fall back
     to a default silently).
 
     Raises:

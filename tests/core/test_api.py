@@ -35,7 +35,9 @@ def _ply(path):
 def test_the_mapper_gives_the_runs_trajectory_cloud_and_mesh(path, tmp_path):
     assert main(["-q", "run", str(path), "--out", str(tmp_path / "cli")]) == 0
     seq = open_sequence(path)
-    with pow3rmap.Mapper(model="sensor") as m:
+    # The run takes the sensor's noise model from the sequence's calibration file (the bundled sample's depth is
+    # noise-free: uniform); a mapper fed frames is told it, as its caller knows the camera.
+    with pow3rmap.Mapper(model="sensor", depth_noise__model=seq.calibration.depth_noise or "auto") as m:
         results = _feed(seq, m)
         poses = m.poses()
         cloud, mesh = m.point_cloud(), m.mesh()

@@ -1,5 +1,7 @@
 """The calibration presets shipped in pow3rmap/presets/calib load and describe the published cameras."""
 
+import dataclasses
+
 import pytest
 
 from pow3rmap.config.presets import PRESET_DIR
@@ -15,11 +17,19 @@ def test_preset_loads(path):
     assert calib.depth_scale > 0 and calib.fx > 0
 
 
+def _camera(calibration):
+    # The camera alone: the sample also names its sensor noise (its renders are the clean ones), which the preset,
+    # for clean and noisy renders alike, leaves to the run.
+    return dataclasses.replace(calibration, depth_noise=None)
+
+
 def test_augmented_icl_preset_equals_the_bundled_samples_calibration():
     preset = load_calibration_yaml(PRESET_DIR / "calib" / "augmented_icl_nuim.yaml")
-    assert preset == load_calibration_yaml(BUNDLED_SAMPLE / "calibration.yaml")
+    assert preset == _camera(load_calibration_yaml(BUNDLED_SAMPLE / "calibration.yaml"))
+    assert load_calibration_yaml(BUNDLED_SAMPLE / "calibration.yaml").depth_noise == "uniform"
 
 
 def test_a_calibration_preset_is_found_by_name(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # no checkout here: --calib calib/NAME reads the shipped file
-    assert load_calibration_yaml("calib/augmented_icl_nuim") == load_calibration_yaml(BUNDLED_SAMPLE / "calibration.yaml")
+    assert load_calibration_yaml("calib/augmented_icl_nuim") == _camera(load_calibration_yaml(BUNDLED_SAMPLE /
+                                                                                             "calibration.yaml"))

@@ -81,8 +81,10 @@ def test_a_run_on_the_recording_reproduces_the_folder_run(recording, tmp_path):
     got = _trajectory(tmp_path / "recording" / "trajectory.txt")
     assert len(got) == len(expected) == FRAMES
     np.testing.assert_allclose(got[:, 0], expected[:, 0], rtol=0, atol=1e-6)  # the recording keeps TUM's stamps
-    # Measured 0.36 mm at most (2.59, 2 CPU cores); the alignment's 1-2 % of changed depth pixels is all that differs.
-    assert np.linalg.norm(got[:, 1:4] - expected[:, 1:4], axis=1).max() < 1e-3
+    # Measured 1.02 mm at most (0.36 before ICP weighed depth by its noise, whose weights the few changed far pixels
+    # move more; 2 CPU cores); the alignment's 1-2 % of changed depth pixels is all that differs. A wrong frame or
+    # stamp would be centimetres off.
+    assert np.linalg.norm(got[:, 1:4] - expected[:, 1:4], axis=1).max() < 2e-3
     import json
 
     summary = json.loads((tmp_path / "recording" / "summary.json").read_text())
