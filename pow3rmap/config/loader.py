@@ -21,8 +21,8 @@ from typing import Any, Literal, Mapping, Sequence
 import yaml
 
 from ..errors import ConfigError
-from .frontend import (DepthNoiseConfig, FeaturePoseConfig, GeometryPoseConfig, HybridConfig, IcpConfig, KeyframeConfig, MatchingConfig,
-                       SitesConfig, TrackingConfig)
+from .frontend import (DepthNoiseConfig, FeaturePoseConfig, GeometryPoseConfig, HybridConfig, IcpConfig, KeyframeConfig,
+                       MatchingConfig, SitesConfig, TrackingConfig)
 from .mapping import BackendConfig, MapConfig, RelocConfig, RetrievalConfig, TsdfConfig
 from .presets import resolve_file
 from .run import DataConfig, ModelConfig, OracleConfig, ResumeConfig, RuntimeConfig, SourceConfig, ViewerConfig

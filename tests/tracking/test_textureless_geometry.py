@@ -78,9 +78,10 @@ def test_the_cabinet_is_tracked_from_its_geometry_weighed_by_its_colour():
     # the check now asks the ICP pyramid's (1.2-5 %), so nearly every check has a pose (measured 27 of 29).
     assert tracking["geometric_poses"] >= 0.8 * tracking["feature_checks"]
     # Before: 3 frames lost, 21.7 cm SE3 ATE, 7 loop edges all on the wrong face of the box (0.8-3.1 m off). Measured
-    # now: none lost, 21.7 cm (10.9 cm with depth_noise.model=uniform: docs/sensor_tracking.md §The cabinet), 5 loop
-    # edges within 24 cm and 8° of the truth; the 6 candidates that swapped faces turned 90-180° against the
-    # tracked path and were refused. 25 cm leaves room for the run-to-run variation of a concurrent backend.
+    # now: none lost, 21.7 cm (10.9 cm with depth_noise.model=uniform: docs/sensor_tracking.md §Where colour has no
+    # support), 5 loop edges within 24 cm and 8° of the truth; the 6 candidates that swapped faces turned 90-180°
+    # against the tracked path and were refused. 25 cm leaves room for the run-to-run variation of a concurrent
+    # backend.
     assert len(posed) == len(case.frames)
     assert score.ate_se3 < 0.25
     assert backend["loop_edges"] >= 1 and backend["loop_inconsistent"] >= 1
