@@ -76,7 +76,8 @@ class LoopClosure(BackendState):
     def _nearby(self, depth: np.ndarray, K: np.ndarray, T_WC: np.ndarray, exclude: set[int]) -> list[int]:
         """Keyframes (not in ``exclude``, nor from a resumed map) whose view holds at least
         ``geometry_pose.nearby_min_overlap`` of a view's points (facing them: `view_overlap` with normals)
-        (``depth`` (H, W) metres with ``K``, at world pose ``T_WC``) at the current poses, most overlapping first, ``geometry_pose.nearby`` at most."""
+        (``depth`` (H, W) metres with ``K``, at world pose ``T_WC``) at the current poses, most overlapping first,
+        ``geometry_pose.nearby`` at most."""
         geometry = self.geometry
         pts = sample_points(depth, K, POSE_CHECK_STRIDE)
         if not len(pts):

@@ -137,7 +137,8 @@ def load_calibration_yaml(path: str | Path) -> Calibration:
     """Read a calibration YAML file.
 
     Required keys: ``fx fy cx cy depth_scale``; optional: ``distortion: [k1, k2, p1, p2, k3]``,
-    ``width``, ``height``, ``depth_noise`` (the sensor's noise model). Any other key is an error (a typo such as ``depth_scal`` must not fall back
+    ``width``, ``height``, ``depth_noise`` (the sensor's noise model).
+    Any other key is an error (a typo such as ``depth_scal`` must not fall back
     to a default silently).
 
     Raises:
