@@ -12,6 +12,7 @@ from pow3rmap.errors import ConfigError
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.io.datasets.pingpong import PingPong
 from pow3rmap.pipeline import Pipeline
+from pow3rmap.runner import sensor_noise_of
 from pow3rmap.testing import BUNDLED_SAMPLE, SHARED_DATA
 
 KITCHEN = SHARED_DATA / "7scenes_redkitchen_first500"
@@ -19,7 +20,8 @@ KITCHEN = SHARED_DATA / "7scenes_redkitchen_first500"
 
 def _ping_pong(seq, round_trips: int, *overrides: str) -> tuple[Pipeline, PingPong, int]:
     frames = PingPong(seq, round_trips)
-    pipeline = Pipeline(load_config(None, ["model.name=sensor", *overrides]), torch.device("cpu"))
+    # The sensor's noise model from the sequence's calibration, as `pow3rmap run` takes it (the sample's is noise-free).
+    pipeline = Pipeline(sensor_noise_of(load_config(None, ["model.name=sensor", *overrides]), seq), torch.device("cpu"))
     after_first_pass = 0
     for read in frames.reads():
         pipeline.process(read)
