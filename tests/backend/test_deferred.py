@@ -116,3 +116,20 @@ def test_deferred_work_gives_single_modes_poses_and_edges_bit_for_bit():
     for a, b in zip(single.poses(), deferred.poses()):
         assert np.array_equal(a, b)
     assert [r.status for r in single.results] == [r.status for r in deferred.results]
+
+
+@needs_kitchen
+def test_deferred_work_gives_single_modes_poses_bit_for_bit_without_texture():
+    # Flat grey: every feature check and loop verification registers geometrically (FPFH + RANSAC), on the tracker's
+    # thread and on the deferred worker's, both seeding and drawing from Open3D's one process-wide generator (held
+    # under geometry_pose's lock). A seed drawn from by the other thread would change poses from one run to another.
+    from pow3rmap.eval.stress import grey_case
+
+    frames = grey_case(open_sequence(KITCHEN), 8).frames[:40]
+    single, deferred = _run(frames, "single"), _run(frames, "auto")
+    assert deferred.summary()["backend"]["mode"] == "deferred"
+    assert single.summary()["tracking"]["geometric_poses"] >= 1  # the geometric path ran
+    assert [(e.i, e.j, e.kind) for e in single.backend.graph.edges] == \
+        [(e.i, e.j, e.kind) for e in deferred.backend.graph.edges]
+    for a, b in zip(single.poses(), deferred.poses()):
+        assert np.array_equal(a, b)

@@ -34,26 +34,26 @@ needs_fr1 = pytest.mark.skipif(not FR1.is_dir(), reason="../shared/data/tum_fr1_
 needs_cabinet = pytest.mark.skipif(not CABINET.is_dir(), reason="../shared/data/tum_fr3_cabinet_58kf is not present")
 CPU = torch.device("cpu")
 
-# Run bounds of the newer cases, from the measurements on main of 2026-12-25 (2-core EPYC, docs/sensor_tracking.md)
-# plus a stated margin. Work on ICP's weighting and on the geometric registration moves these numbers (the goals:
-# cabinet ≤ 5 cm with a loop edge and nothing lost; stride 1 within 1.2x stride 4): when it does, re-measure with
-# bench_tracking --stress and update them here, with the measurement.
-# fr1/rpy 120 at stride 1, measured: 6.08 cm SE3 ATE, worst 14.5 cm, 10.7 cm over its 26 far frames, 1 frame lost
-# (in the fast roll); Open3D's dense SLAM 4.7 / 10.9 / 8.3 cm. Margin ~1 cm (~15 %), 1 more lost frame.
-FR1_MAX_LOST, FR1_ATE_M, FR1_WORST_M, FR1_FAR_ATE_M = 2, 0.07, 0.16, 0.12
-# fr1/rpy 120 at stride 4 measured 5.37 cm (17 keyframes against stride 1's 20): a ratio of 1.13, inside the
-# issue's 1.2 by 6 %. The bound is 1.3, 15 % above the measurement, the margin the ATE bounds have.
-FR1_MAX_STRIDE_RATIO = 1.3
-# cabinet, measured in two runs (its geometric path varies run to run): 21.45 / 21.65 cm SE3 ATE, worst 54 / 56 cm,
-# 3 frames lost, none relocalised, 6 / 7 loop edges (Open3D's dense SLAM: 8.4 / 7.2 cm). Margins: 3.4 cm (15 %) on
-# the ATE, half the loop edges; none on the lost frames, which the goal is to bring to 0.
-CABINET_MAX_LOST, CABINET_ATE_M, CABINET_MIN_LOOP_EDGES = 3, 0.25, 3
-# Kitchen far depth (frames 166-279, depth beyond 2 m only), measured: 1.14 cm SE3 ATE, worst 2.5 cm, nothing lost
-# (Open3D: 0.89 / 2.5 cm). A 3.8 s window, so below the whole clip's ~3 cm floor; margin ~0.8 cm / 1.5 cm.
+# Run bounds of the newer cases, from the measurements of 2026-12-25 with depth weighed by its noise, the geometric
+# registration weighed by colour and the loop consistency check (2-core EPYC, bench_tracking --stress,
+# docs/sensor_tracking.md), plus a stated margin; when tracking work moves them, re-measure and update them here.
+# fr1/rpy 120 at stride 1, measured: 3.58 cm SE3 ATE, worst 9.0 cm, 6.1 cm over its 26 far frames, 1 frame lost
+# (relocalised; 6.08 / 14.5 / 10.7 cm before the weighting). Margin ~15 %, 1 more lost frame.
+FR1_MAX_LOST, FR1_ATE_M, FR1_WORST_M, FR1_FAR_ATE_M = 2, 0.042, 0.105, 0.072
+# fr1/rpy 120 at stride 4 measured 3.29 cm (18 keyframes against stride 1's 21): a ratio of 1.09, inside the
+# issue's 1.2. The bound is 1.25, 15 % above the measurement, the margin the ATE bounds have.
+FR1_MAX_STRIDE_RATIO = 1.25
+# cabinet, measured: 21.7 cm SE3 ATE, worst 81 cm, nothing lost, 5 loop edges (before: 21.65 cm, 3 lost, 7 loop edges
+# all on the wrong face of the box; Open3D's dense SLAM 7.2-8.4 cm). Margins: 3.3 cm (15 %) on the ATE, 2 loop
+# edges; none on the lost frames (the goal is none).
+CABINET_MAX_LOST, CABINET_ATE_M, CABINET_MIN_LOOP_EDGES = 0, 0.25, 3
+# Kitchen far depth (frames 166-279, depth beyond 2 m only), measured: 1.36 cm SE3 ATE, worst 3.2 cm, nothing lost
+# (1.14 / 2.5 cm before the weighting: where every point is far there is no near one to trust more; Open3D:
+# 0.89 / 2.5 cm). A 3.8 s window, so below the whole clip's ~2.5 cm; margin ~0.6 cm / 0.8 cm.
 KITCHEN_FAR_ATE_M, KITCHEN_FAR_WORST_M = 0.02, 0.04
-# Kitchen at strides 1 and 4, measured: 3.06 and 3.22 cm SE3 ATE (24 and 22 keyframes), a ratio of 0.95. The bound
-# is the issue's goal, 1.2 (25 % above); the ATEs' are the clip's ~3 cm floor plus 1 cm.
-KITCHEN_MAX_STRIDE_RATIO, KITCHEN_ATE_M = 1.2, 0.045
+# Kitchen at strides 1 and 4, measured: 2.45 and 2.52 cm SE3 ATE (24 and 22 keyframes), a ratio of 0.97. The bound
+# is the issue's goal, 1.2 (25 % above); the ATEs' are the measurements plus 1 cm.
+KITCHEN_MAX_STRIDE_RATIO, KITCHEN_ATE_M = 1.2, 0.035
 
 
 @pytest.fixture(scope="module")
