@@ -179,7 +179,10 @@ class SensorTracker:
         if not r.ok and not restart.ok:
             return r  # ICP failed from every start: lost for ICP's own reason
         self.counts.rejected += 1
-        why = (f"ICP and feature poses disagree by {min(apart, apart_restart):.0f} px "
+        # The disagreement of the poses ICP converged to (a lost ICP's pose says nothing): each is beyond agree_px,
+        # or it would have stood above.
+        converged = [px for px, result in ((apart, r), (apart_restart, restart)) if result.ok]
+        why = (f"ICP and feature poses disagree by {min(converged):.0f} px "
                f"(> feature_pose.agree_px {self.cfg.agree_px:g})")
         return IcpResult(r.T_target_source, r.inlier_fraction, r.rmse, ok=False, reason=why)
 
