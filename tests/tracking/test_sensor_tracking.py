@@ -233,3 +233,30 @@ def test_a_relocalised_frame_is_also_joined_to_the_keyframes_made_before_the_los
     summary = pipeline.summary()["backend"]
     assert summary["recovery_edges"] >= 1
     assert pipeline.backend.graph.has_edge(before - 1, before)  # the keyframe tracking was lost against
+
+
+def test_a_rejected_frame_names_the_disagreement_of_the_pose_icp_converged_to():
+    # ICP lost 1 cm from the feature pose, its restart converged 12 cm away: the frame is lost, and the message must
+    # give the converged pose's disagreement (it gave the lost one's, e.g. "16 px (> 20)").
+    from pow3rmap.config import FeaturePoseConfig
+    from pow3rmap.testing import BUNDLED_SAMPLE
+    from pow3rmap.tracking.icp import IcpResult
+    from pow3rmap.tracking.sensor_tracking import AGREEMENT_STRIDE, SensorFrame, SensorTracker
+
+    frame = open_sequence(BUNDLED_SAMPLE, max_frames=1)[0]
+    near, far = np.eye(4), np.eye(4)
+    near[0, 3], far[0, 3] = 0.01, 0.12
+
+    class Restarts:  # ICP's restart from the feature pose converges to `far`
+        def align(self, source, target, T_init):
+            return IcpResult(far, 0.9, 1e-3, ok=True)
+
+    tracker = SensorTracker(Restarts(), FeaturePoseConfig(), min_overlap=0.75)
+    view = SensorFrame(frame, pyramid=None)
+    lost = IcpResult(near, 0.2, 1e-3, ok=False, reason="cost rose")
+    result = tracker._checked(view, view, lost, np.eye(4))
+    points = sample_points(frame.depth, frame.K, AGREEMENT_STRIDE)
+    expected = disagreement_px(points, frame.K, far, np.eye(4))
+    assert expected > FeaturePoseConfig().agree_px > disagreement_px(points, frame.K, near, np.eye(4))
+    assert not result.ok and tracker.counts.rejected == 1
+    assert f"disagree by {expected:.0f} px" in result.reason
