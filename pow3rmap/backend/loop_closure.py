@@ -21,9 +21,8 @@ import logging
 
 import numpy as np
 
-from ..geometry.pose_agreement import sample_normals, sample_points, view_overlap
+from ..geometry.pose_agreement import most_seen, seen_by
 from .graph import LOOP, Edge
-from .keyframe_edges import POSE_CHECK_STRIDE
 from .state import BackendState
 
 log = logging.getLogger(__name__)
@@ -78,16 +77,10 @@ class LoopClosure(BackendState):
         ``geometry_pose.nearby_min_overlap`` of a view's points (facing them: `view_overlap` with normals)
         (``depth`` (H, W) metres with ``K``, at world pose ``T_WC``) at the current poses, most overlapping first,
         ``geometry_pose.nearby`` at most."""
-        geometry = self.geometry
-        pts = sample_points(depth, K, POSE_CHECK_STRIDE)
-        if not len(pts):
-            return []
         ids = [c for c in range(self._frozen, len(self.map)) if c not in exclude]
         if not ids:
             return []
         with self._lock:
-            T_c_view = np.linalg.inv(np.stack([self.map.keyframes[c].T_WC for c in ids])) @ T_WC
-        normals = sample_normals(depth, K, POSE_CHECK_STRIDE)  # the far side of what it sees is not an overlap
-        overlap = view_overlap(pts, T_c_view, self.map.keyframes[ids[0]].K, depth.shape, normals=normals)
-        order = np.argsort(-overlap, kind="stable")
-        return [ids[i] for i in order[:geometry.nearby] if overlap[i] >= geometry.nearby_min_overlap]
+            views = np.stack([self.map.keyframes[c].T_WC for c in ids])
+        overlap = seen_by(depth, K, T_WC, views, K_views=self.map.keyframes[ids[0]].K, facing=True)
+        return [ids[i] for i in most_seen(overlap, self.geometry.nearby_min_overlap, self.geometry.nearby)]

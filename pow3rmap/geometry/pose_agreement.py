@@ -147,3 +147,30 @@ def view_overlap(points: np.ndarray, T_c_view: np.ndarray, K: np.ndarray, shape:
         facing = ~((N * P).sum(-1) > 0)  # n · (camera − p) < 0 means its back; NaN compares False: kept
         inside &= facing
     return inside.mean(axis=1)
+
+
+# Every 16th pixel (~770 points at 512×384) ranks which views see a view: loop candidates from the poses, revisits,
+# map-only culling. Plenty to tell 30 % overlap from 85 %, at ~0.2 ms a ranking.
+VIEW_STRIDE = 16
+
+
+def seen_by(depth: np.ndarray, K: np.ndarray, T_WC: np.ndarray, T_WC_views: np.ndarray,
+            K_views: np.ndarray | None = None, facing: bool = False) -> np.ndarray:
+    """(M,) fraction of a view's points (``depth`` (H, W) metres with ``K``, every `VIEW_STRIDE`-th pixel, at world
+    pose ``T_WC`` (4, 4)) inside each of M views at world poses ``T_WC_views`` (M, 4, 4), whose intrinsics are
+    ``K_views`` (the view's own when None) and size the view's. ``facing``: a point must face the view too
+    (`view_overlap` with the points' normals: the far side of what a view sees is not an overlap)."""
+    points = sample_points(depth, K, VIEW_STRIDE)
+    if not len(points):
+        return np.zeros(len(T_WC_views))
+    normals = sample_normals(depth, K, VIEW_STRIDE) if facing else None
+    return view_overlap(points, np.linalg.inv(T_WC_views) @ T_WC, K if K_views is None else K_views, depth.shape,
+                        normals=normals)
+
+
+def most_seen(overlap: np.ndarray, min_overlap: float, limit: int | None = None) -> list[int]:
+    """Positions in ``overlap`` (M,) of the views holding at least ``min_overlap``, most overlapping first (ties in
+    their order), ``limit`` at most (None: all)."""
+    order = np.argsort(-overlap, kind="stable")
+    kept = [int(i) for i in order if overlap[i] >= min_overlap]
+    return kept if limit is None else kept[:limit]

@@ -18,11 +18,11 @@ import numpy as np
 
 from ..config import Config
 from ..frames import Frame
+from ..geometry.pose_agreement import seen_by
 from ..mapping.keyframes import EntryImage, KeyframeMap, MapOnlyKeyframe
 from ..mapping.spill import SpillStore
 from ..tracking.protocols import FrontEnd
 from .map_points import MapPointCounter
-from .revisit import seen_by
 
 MIB = 2**20
 
@@ -77,7 +77,7 @@ class MapEntries:
         if seen >= 1.0 or not self.map.map_only:
             return False
         poses = np.stack([m.T_WC(self.map) for m in self.map.map_only])
-        if not (seen_by(frame, T_WC, poses) > seen).any():
+        if not (seen_by(frame.depth, frame.K, T_WC, poses) > seen).any():
             return False
         self.map_only_redundant += 1
         return True

@@ -26,14 +26,11 @@ import numpy as np
 from ..config import Config
 from ..errors import ConfigError
 from ..frames import Frame
-from ..geometry.pose_agreement import sample_points, view_overlap
+from ..geometry.pose_agreement import most_seen, seen_by
 from ..mapping.keyframes import KeyframeMap
 from ..timing import StageTimer
 from ..tracking.protocols import FrontEnd
 from ..types import Track
-
-# Every 16th pixel (~770 points at 512×384) says which views a frame overlaps: enough to rank them.
-OVERLAP_STRIDE = 16
 
 
 @dataclass(frozen=True)
@@ -50,13 +47,6 @@ class Revisit:
     tracked_against: int
     reused: int
     T_tracked_reused: np.ndarray
-
-
-def seen_by(frame: Frame, T_WC: np.ndarray, T_WC_views: np.ndarray) -> np.ndarray:
-    """(M,) fraction of the frame's points (every `OVERLAP_STRIDE`-th pixel, at world pose ``T_WC``) inside each
-    of M views at (M, 4, 4) world poses, with the frame's intrinsics and size (one camera)."""
-    points = sample_points(frame.depth, frame.K, OVERLAP_STRIDE)
-    return view_overlap(points, np.linalg.inv(T_WC_views) @ T_WC, frame.K, frame.shape)
 
 
 def revisits_enabled(cfg: Config, frontend: FrontEnd) -> bool:
@@ -114,7 +104,6 @@ class Revisits:
         """Keyframes other than ``exclude`` whose views hold at least ``keyframes.revisit_overlap`` of the frame's
         points at world pose ``T_WC`` (at the current poses), most overlapping first."""
         ids = [k for k in range(len(self.map)) if k != exclude]
-        overlap = seen_by(frame, T_WC, np.stack([self._keyframe_pose(k) for k in ids]))
-        order = np.argsort(-overlap, kind="stable")
-        return [ids[i] for i in order if overlap[i] >= self.cfg.keyframes.revisit_overlap]
+        overlap = seen_by(frame.depth, frame.K, T_WC, np.stack([self._keyframe_pose(k) for k in ids]))
+        return [ids[i] for i in most_seen(overlap, self.cfg.keyframes.revisit_overlap)]
 
