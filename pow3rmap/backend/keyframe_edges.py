@@ -9,10 +9,13 @@ explain (within ``backend.redundant_px``) and that is a few edges from the keyfr
 from __future__ import annotations
 
 
+from collections.abc import Iterator
+
 import numpy as np
 import torch
 
 from ..geometry.pose_agreement import disagreement_px
+from ..geometry.umeyama import rotation_angle_deg
 from ..mapping.keyframes import Keyframe
 from .edges import compact_directions, grid_pixels, matched_direction
 from .graph import LOOP, Edge
@@ -38,15 +41,20 @@ class EdgeBuilding(BackendState):
         self._adjacent.setdefault(i, set()).add(j)
         self._adjacent.setdefault(j, set()).add(i)
 
-    def _within(self, start: set[int], hops: int) -> set[int]:
-        """Keyframes at most ``hops`` edges from ``start`` (each edge is a tracked or verified relative pose)."""
+    def _rings(self, start: set[int], hops: int) -> Iterator[set[int]]:
+        """The keyframes exactly 1, 2, ... ``hops`` edges from ``start`` (each edge is a tracked or verified
+        relative pose), one set per hop, ending early when the graph around ``start`` is exhausted."""
         seen, frontier = set(start), set(start)
         for _ in range(hops):
             frontier = {b for a in frontier for b in self._adjacent.get(a, ())} - seen
             if not frontier:
-                break
+                return
             seen |= frontier
-        return seen
+            yield frontier
+
+    def _within(self, start: set[int], hops: int) -> set[int]:
+        """Keyframes at most ``hops`` edges from ``start``."""
+        return set(start).union(*self._rings(start, hops))
 
     def _remember(self, k: int, features) -> None:
         if self.retrieval is not None and features is not None:
@@ -98,26 +106,13 @@ class EdgeBuilding(BackendState):
         per_hop = self.cfg.loop_turn_per_hop
         if per_hop <= 0:
             return False
-        hops = self._hops(k, c, int(180.0 // per_hop) + 1)
+        # Edges on the shortest path from k to c; none within 180° / per_hop edges: no turn could break the bound.
+        hops = next((n for n, ring in enumerate(self._rings({k}, int(180.0 // per_hop) + 1), 1) if c in ring), None)
         if hops is None:
             return False
         with self._lock:
             T_now = np.linalg.inv(kf_c.T_WC) @ kf_k.T_WC
-        R = T_now[:3, :3].T @ T_ck[:3, :3]
-        turn = np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-        return bool(turn > per_hop * hops)
-
-    def _hops(self, start: int, goal: int, limit: int) -> int | None:
-        """Edges on the shortest path from ``start`` to ``goal``, or None when none is within ``limit`` edges."""
-        seen, frontier = {start}, {start}
-        for hop in range(1, limit + 1):
-            frontier = {b for a in frontier for b in self._adjacent.get(a, ())} - seen
-            if goal in frontier:
-                return hop
-            if not frontier:
-                return None
-            seen |= frontier
-        return None
+        return rotation_angle_deg(T_now[:3, :3].T @ T_ck[:3, :3]) > per_hop * hops
 
     def _pose_error_px(self, kf_c: Keyframe, kf_k: Keyframe, T_ck: np.ndarray) -> float:
         """How far a measured relative pose T_ck is from the current poses': the median distance (pixels of c)
