@@ -1,6 +1,6 @@
 """The raw-union point cloud of a map: every entry's confident pixels in the world, averaged per voxel.
 
-Each entry is reduced to its occupied voxels first (sums of positions and colours, and counts), and the
+Each entry is reduced to its occupied voxels first (sums of positions and colours, and their weights), and the
 per-entry partials are then merged, so the working memory follows the number of occupied voxels, not
 the number of pixels (a 500-frame kitchen map holds 17 M confident pixels and ~1 M voxels). Sums are
 taken in float64 over points sorted by voxel, by differences of cumulative sums, so the result does not
@@ -40,7 +40,7 @@ def voxel_reduce(keys: Tensor, sums: Tensor, counts: Tensor) -> tuple[Tensor, Te
     """Merge rows that share a key.
 
     Args:
-        keys: (N,) int64. sums: (N, C) float64. counts: (N,) int64.
+        keys: (N,) int64. sums: (N, C) float64. counts: (N,) int64 counts or float64 weights.
 
     Returns:
         unique keys (M,) ascending, their summed ``sums`` (M, C) and ``counts`` (M,).
@@ -84,12 +84,11 @@ def voxel_union(snapshot, conf_threshold: float, depth_max: float, voxel_size: f
         ijk = torch.floor(P / voxel_size).long()
         colour = torch.from_numpy(rgb)[keep].double()
         w = X.new_ones(len(P)) if noise is None or noise.uniform else noise.information(X[:, 2])
-        merged.add(*voxel_reduce(_pack(ijk), torch.cat([P * w[:, None], colour * w[:, None], w[:, None]], dim=1),
-                                 torch.ones(len(P), dtype=torch.int64)))
-    _, s, n = merged.result()
-    if n.numel() == 0:
+        merged.add(*voxel_reduce(_pack(ijk), torch.cat([P, colour], dim=1) * w[:, None], w))
+    _, s, w = merged.result()
+    if w.numel() == 0:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-    mean = s[:, :6] / s[:, 6:]  # the weighted mean; with every weight 1, sum / count as before
+    mean = s / w[:, None]  # the weighted mean; with every weight 1 (exact in float64), sum / count
     points = mean[:, :3].float().numpy()
     colours = torch.clamp(torch.round(mean[:, 3:]), 0, 255).to(torch.uint8).numpy()
     return points, colours
@@ -104,8 +103,8 @@ class _Partials:
 
     def __init__(self) -> None:
         self.keys = torch.zeros(0, dtype=torch.int64)
-        self.sums = torch.zeros(0, 7, dtype=torch.float64)  # weighted position, colour, and the weight
-        self.counts = torch.zeros(0, dtype=torch.int64)
+        self.sums = torch.zeros(0, 6, dtype=torch.float64)  # weighted position and colour
+        self.counts = torch.zeros(0, dtype=torch.float64)  # the weights' sums
         self._pending: list[tuple[Tensor, Tensor, Tensor]] = []
         self._rows = 0
 
@@ -116,7 +115,7 @@ class _Partials:
             self._fold()
 
     def result(self) -> tuple[Tensor, Tensor, Tensor]:
-        """Unique keys (M,) ascending, their sums (M, 7) and counts (M,)."""
+        """Unique keys (M,) ascending, their weighted sums (M, 6) and weights (M,)."""
         self._fold()
         return self.keys, self.sums, self.counts
 
