@@ -18,12 +18,15 @@ background thread, so the front end goes on tracking. Edges are always built on 
 and keyframe depths and writes back under a lock, carrying keyframes added meanwhile along with the
 keyframe they were tracked from.
 
-`Backend` is this module's class; its parts are mixins, one module each, each naming what it uses of it.
+`Backend` is a façade: `Backend.__init__` builds its parts, one module each, and hands each its collaborators —
+the `graph.FactorGraph` (edges and adjacency), the `poses.PoseStore` (the lock, the resumed keyframes, the
+write-back), the `keyframe_edges.EdgeBuilder`, the `loop_closure.LoopCloser`, the `relocalisation.Relocaliser`,
+the `solve_schedule.SolveScheduler` and the work's runner (`deferred.InlineWork` or `deferred.DeferredWork`).
+Each part keeps its own counters; `Backend.summary` merges them.
 """
 
 from __future__ import annotations
 
-import threading
 import time
 from typing import Callable
 
@@ -31,26 +34,27 @@ import numpy as np
 import torch
 
 from ..config import BackendConfig, GeometryPoseConfig, MatchingConfig, RelocConfig
+from ..frames import Frame
 from ..mapping.keyframes import KeyframeMap
 from ..timing import StageTimer
 from ..tracking.protocols import PairSource
 from .confidence_map import ConfidenceMap
+from .deferred import DeferredWork, InlineWork
 from .edges import MatchWeights
-from .graph import CONSECUTIVE, LOOP, RELOC, Edge, FactorGraph
-from .keyframe_edges import EdgeBuilding
-from .loop_closure import LoopClosure
+from .graph import CONSECUTIVE, RELOC, Edge, FactorGraph
+from .keyframe_edges import EdgeBuilder
+from .loop_closure import LoopCloser
 from .planes import AnchoredPlanes
-from .relocalisation import Relocalisation, Relocalising
+from .poses import PoseStore
+from .records import KeyframeCosts, SolveRecord
+from .relocalisation import Relocalisation, Relocaliser
 from .settings import resolve_settings
-from .solve_schedule import SolveScheduling
-from .deferred import DeferredWork
-from .solve_worker import SolveWorker
-from .state import BackendStats, SolveRecord
+from .solve_schedule import SolveScheduler
 
-__all__ = ["Backend", "BackendStats", "Relocalisation", "SolveRecord"]
+__all__ = ["Backend", "Relocalisation", "SolveRecord"]
 
 
-class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
+class Backend:
     """Factor graph, retrieval database and the global solve, behind one small interface."""
 
     def __init__(self, cfg: BackendConfig, frontend: PairSource, keyframes: KeyframeMap, retrieval, device: torch.device,
@@ -61,36 +65,24 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         is the depth-anchoring site (``sites.anchor``); ``sync`` waits for the device at the boundaries of the
         timer's parts (`StageTimer`, ``runtime.profile``); ``geometry``: how many candidates the poses give a
         keyframe without texture (``geometry_pose``)."""
-        self.cfg = cfg
-        self.geometry = geometry if geometry is not None else GeometryPoseConfig()
-        self.matching, self.reloc, self.min_gap, self.anchor = matching, reloc, min_gap, anchor
-        self.frontend = frontend
-        self.map = keyframes
-        self.retrieval = retrieval
-        self.device = device
-        self.graph = FactorGraph()
-        self.stats = BackendStats()
-        phi = None
-        if frontend.learned_confidence:
-            path = cfg.confidence_map
-            phi = ConfidenceMap.load(path) if path else ConfidenceMap.default()
-        self.weights = MatchWeights(phi, cfg.q_min)
+        self.cfg, self.map, self.retrieval = cfg, keyframes, retrieval
         self.settings = resolve_settings(cfg, solve_policy=frontend.solve_policy, metric_depth=frontend.metric_depth,
                                          pixel_stride=frontend.pixel_stride, correspondences=frontend.correspondences,
                                          concurrent=frontend.concurrent_backend, device=device)
-        self._features: dict[int, object] = {}
-        self._frozen = 0  # keyframes below this index came from a resumed map: no solve moves them
-        self._adjacent: dict[int, set[int]] = {}  # every edge's keyframes (solve windows, redundancy)
-        self._anchored = AnchoredPlanes(anchor, device)  # the keyframes' anchored depths, resident on the device
-        self.keyframe_ms: dict[int, float] = {}  # backend wall time each keyframe caused (edges, loops, solves)
-        self.solves: list[SolveRecord] = []
-        self._rays: torch.Tensor | None = None
-        self.timer = StageTimer(sync=sync)  # describe, query, verify, edges, check (ms, all keyframes); solves: stats.solve_ms
-        self._lock = threading.Lock()  # keyframe poses: written by the solve, read by the front end
-        self._worker: SolveWorker | None = None
-        self._deferred = DeferredWork() if self.settings.mode == "deferred" else None
-        if cfg.mode == "thread":
-            self._worker = SolveWorker(self._lock, lambda window: self._solve(window, len(self.map) - 1))
+        self.graph = FactorGraph()
+        self.poses = PoseStore(keyframes)
+        self.timer = StageTimer(sync=sync)  # describe, query, verify, edges, check (ms, all keyframes); solves: their stats
+        self.costs = KeyframeCosts()
+        phi = (ConfidenceMap.load(cfg.confidence_map) if cfg.confidence_map else ConfidenceMap.default()) \
+            if frontend.learned_confidence else None
+        self.edges = EdgeBuilder(cfg, matching, self.settings, frontend, keyframes, self.graph, self.poses,
+                                 MatchWeights(phi, cfg.q_min), retrieval, self.timer)
+        self.loops = LoopCloser(cfg, geometry if geometry is not None else GeometryPoseConfig(), min_gap, frontend,
+                                keyframes, self.graph, self.poses, self.edges, retrieval, self.timer)
+        self.relocaliser = Relocaliser(reloc, frontend, keyframes, self.poses, self.edges, self.loops, retrieval)
+        self.work = DeferredWork() if self.settings.mode == "deferred" else InlineWork()
+        self.scheduler = SolveScheduler(cfg, self.settings, keyframes, self.graph, self.poses, self.edges,
+                                        AnchoredPlanes(anchor, device), self.work, self.costs, self.timer, device)
 
     # -- the interface the pipeline uses ----------------------------------------------------------
 
@@ -104,55 +96,13 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         keyframe it was tracked against, which the consecutive edge joins (None: k − 1).
 
         Deferred mode: the work runs on the background thread; the previous keyframe's is joined first."""
-        self._run(lambda: self._connect(k, reloc, tracked, k - 1 if parent is None else parent))
+        self.work.run(lambda: self._connect(k, reloc, tracked, k - 1 if parent is None else parent))
 
     def add_revisit(self, i: int, j: int, T_ij: np.ndarray) -> None:
         """A tracked frame made existing keyframe j current again after keyframe i (`pipeline.revisit`): an edge
         (i, j) matched from the measured relative pose ``T_ij`` (j's camera in i's), unless the graph has one or
         the current poses already explain it (within ``backend.redundant_px``); a solve when it is new."""
-        self._run(lambda: self._connect_revisit(i, j, T_ij))
-
-    def _run(self, work) -> None:
-        """``work`` now, or (deferred mode) on the background thread after the previous work is joined."""
-        if self._deferred is None:
-            work()
-            return
-        self._deferred.join()
-        self._deferred.submit(work)
-
-    def _connect_revisit(self, i: int, j: int, T_ij: np.ndarray) -> None:
-        """`add_revisit`'s work."""
-        t0 = time.perf_counter()
-        if not self.graph.has_edge(i, j):
-            self.stats.revisit_candidates += 1
-            cand = self._candidate(i, j, LOOP, T_ck=T_ij, redundant_if_explained=True)
-            if cand.redundant:
-                self.stats.redundant_candidates += 1
-            elif cand.edge is not None and cand.fraction >= self.cfg.min_match_fraction:
-                self._accept(cand.edge)
-                self.stats.revisit_edges += 1
-                self._request_solve(self._solve_window(j, [cand.edge], [cand.edge]))
-        self._charge(j, (time.perf_counter() - t0) * 1e3)
-
-    def _connect(self, k: int, reloc: Relocalisation | None, tracked: bool, parent: int) -> None:
-        """`add_keyframe`'s work."""
-        t0 = time.perf_counter()
-        new: list[Edge] = []
-        if reloc is not None:
-            for edge in reloc.edges:
-                self._accept(edge)
-                new.append(edge)
-            self._remember(k, reloc.features)
-        else:
-            if k > 0 and tracked:  # built now, while its pass is at hand: a later solve costs no more for it
-                edge = self._edge(parent, k, CONSECUTIVE)
-                self._accept(edge)
-                new.append(edge)
-            new += self._close_loops(k)
-        constraints = [e for e in new if e.kind != CONSECUTIVE]
-        if k > 0 and (self.settings.every_keyframe or constraints):
-            self._request_solve(self._solve_window(k, new, constraints))
-        self._charge(k, (time.perf_counter() - t0) * 1e3)
+        self.work.run(lambda: self._connect_revisit(i, j, T_ij))
 
     def add_resumed_keyframe(self, k: int) -> None:
         """Keyframe k of a resumed map (`pow3rmap.pipeline.Pipeline.resume_from`): indexed for retrieval, so
@@ -161,13 +111,46 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
         kf = self.map.keyframes[k]
         if self.retrieval is not None:
             with self.timer("describe"):
-                self._remember(k, self.retrieval.describe(kf.frame, known=kf.features))
-        self._frozen = max(self._frozen, k + 1)
+                self.edges.remember(k, self.retrieval.describe(kf.frame, known=kf.features))
+        self.poses.freeze_below(k + 1)
+
+    def relocalise(self, frame: Frame, features=None, strict: bool | None = None,
+                   T_WC_guess: np.ndarray | None = None) -> Relocalisation | None:
+        """Place a lost frame against the map (`relocalisation.Relocaliser.relocalise`), once pending solves are
+        done; None when it cannot be placed."""
+        if not self.relocaliser.ready():
+            return None
+        self.wait()
+        return self.relocaliser.relocalise(frame, features, strict, T_WC_guess)
 
     def pose(self, k: int) -> np.ndarray:
         """Keyframe k's current T_WC (consistent with a solve running on the worker thread)."""
-        with self._lock:
-            return self.map.keyframes[k].T_WC.copy()
+        return self.poses.pose(k)
+
+    def join(self) -> None:
+        """Deferred mode: wait for the keyframe work on the background thread and write its poses (`deferred`);
+        nothing otherwise."""
+        self.work.join()
+
+    def wait(self) -> None:
+        """Block until the deferred work is joined and no solve is pending or running; re-raise a worker failure."""
+        self.work.join()
+        self.scheduler.wait()
+
+    def close(self) -> None:
+        """Finish pending work and stop the background threads."""
+        self.wait()
+        self.scheduler.close()
+        self.work.close()
+
+    @property
+    def solves(self) -> list[SolveRecord]:
+        return self.scheduler.records
+
+    @property
+    def keyframe_ms(self) -> dict[int, float]:
+        """Keyframe → the backend wall time (ms) it caused: edges, loops, solves."""
+        return self.costs.as_dict()
 
     @property
     def resolved(self) -> dict:
@@ -177,18 +160,40 @@ class Backend(EdgeBuilding, LoopClosure, Relocalising, SolveScheduling):
     def summary(self) -> dict:
         """Counters and timings for summary.json's ``backend``; ``resolved`` holds what the "auto" settings
         resolved to in this run (config.yaml keeps what was asked for)."""
-        s = self.stats.as_dict()
+        solve = self.scheduler.stats
+        s = {**solve.__dict__, **self.loops.stats.__dict__, **self.relocaliser.stats.__dict__}
         s.update(edges=len(self.graph), consecutive_edges=self.graph.count(CONSECUTIVE),
                  reloc_edges=self.graph.count(RELOC), mode=self.settings.mode,
                  correspondences=sum(len(d) for d in self.graph.directed()), resolved=self.resolved)
-        with self._lock:
-            ms = np.array(list(self.keyframe_ms.values()), dtype=np.float64)
-        if ms.size:
-            s.update(keyframe_ms_median=float(np.median(ms)), keyframe_ms_p95=float(np.percentile(ms, 95)),
-                     keyframe_ms_max=float(ms.max()))
-        if self._deferred is not None:
-            d = self._deferred
-            s.update(joins=d.joins, joins_waited=d.waited, join_wait_ms=round(1e3 * d.wait_s, 3))
-        stages = {**self.timer.totals_ms, "solve": self.stats.solve_ms} if self.stats.solves else self.timer.totals_ms
+        s.update(self.costs.percentiles(), **self.work.summary())
+        stages = {**self.timer.totals_ms, "solve": solve.solve_ms} if solve.solves else self.timer.totals_ms
         s["stage_ms"] = {k: round(v, 3) for k, v in stages.items()}  # totals over the run
         return s
+
+    # -- a keyframe's work (on the background thread in deferred mode) ----------------------------
+
+    def _connect(self, k: int, reloc: Relocalisation | None, tracked: bool, parent: int) -> None:
+        t0 = time.perf_counter()
+        new: list[Edge] = []
+        if reloc is not None:
+            for edge in reloc.edges:
+                self.edges.accept(edge)
+                new.append(edge)
+            self.edges.remember(k, reloc.features)
+        else:
+            if k > 0 and tracked:  # built now, while its pass is at hand: a later solve costs no more for it
+                edge = self.edges.edge(parent, k, CONSECUTIVE)
+                self.edges.accept(edge)
+                new.append(edge)
+            new += self.loops.close(k)
+        constraints = [e for e in new if e.kind != CONSECUTIVE]
+        if k > 0 and (self.settings.every_keyframe or constraints):
+            self.scheduler.request(self.scheduler.window(k, new, constraints))
+        self.costs.charge(k, (time.perf_counter() - t0) * 1e3)
+
+    def _connect_revisit(self, i: int, j: int, T_ij: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        edge = self.loops.revisit(i, j, T_ij)
+        if edge is not None:
+            self.scheduler.request(self.scheduler.window(j, [edge], [edge]))
+        self.costs.charge(j, (time.perf_counter() - t0) * 1e3)

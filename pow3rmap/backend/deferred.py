@@ -30,6 +30,26 @@ from typing import Callable
 SWITCH_INTERVAL_S = 0.0002
 
 
+class InlineWork:
+    """``backend.mode: single`` and ``thread``: a keyframe's work runs at once on the caller's thread, and a solve's
+    poses are written as soon as it has them. The same interface as `DeferredWork`."""
+
+    def run(self, job: Callable[[], None]) -> None:
+        job()
+
+    def hold(self, write: Callable[[], None]) -> None:
+        write()
+
+    def join(self) -> None:
+        """Nothing is ever pending."""
+
+    def close(self) -> None:
+        """No thread to end."""
+
+    def summary(self) -> dict:
+        return {}
+
+
 class DeferredWork:
     """One background thread running one job at a time; `join` waits for it and then runs what it held back."""
 
@@ -41,6 +61,11 @@ class DeferredWork:
         self.joins = 0  # joins that found a job (summary.json backend.joins)
         self.waited = 0  # of those, joins that had to wait for it
         self.wait_s = 0.0  # the caller's seconds spent waiting
+
+    def run(self, job: Callable[[], None]) -> None:
+        """Join the previous job, then start ``job`` on the thread."""
+        self.join()
+        self.submit(job)
 
     def submit(self, job: Callable[[], None]) -> None:
         """Run ``job`` on the thread; the previous job must have been joined."""
@@ -72,6 +97,10 @@ class DeferredWork:
         job.result()  # a failure in the job is raised here, on the caller's thread
         for write in held:
             write()
+
+    def summary(self) -> dict:
+        """summary.json's joins, joins_waited and join_wait_ms."""
+        return dict(joins=self.joins, joins_waited=self.waited, join_wait_ms=round(1e3 * self.wait_s, 3))
 
     def close(self) -> None:
         """Join, then end the thread (a later `submit` starts another)."""

@@ -14,6 +14,7 @@ fixed per-keyframe buffer.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,12 +64,19 @@ class Edge:
 
 @dataclass
 class FactorGraph:
-    """Edges between keyframes; never pruned (the paper keeps every edge)."""
+    """Edges between keyframes, never pruned (the paper keeps every edge), and who is joined to whom.
+
+    The adjacency is kept as edges arrive, so ``has_edge`` is O(1) and the rings around a keyframe cost what
+    they visit, not the whole edge list.
+    """
 
     edges: list[Edge] = field(default_factory=list)
+    _adjacent: dict[int, set[int]] = field(default_factory=dict, repr=False)
 
     def add(self, edge: Edge) -> None:
         self.edges.append(edge)
+        self._adjacent.setdefault(edge.i, set()).add(edge.j)
+        self._adjacent.setdefault(edge.j, set()).add(edge.i)
 
     def directed(self) -> list[DirectedEdge]:
         """Every direction of every edge that carries correspondences."""
@@ -78,10 +86,38 @@ class FactorGraph:
         return out
 
     def has_edge(self, i: int, j: int) -> bool:
-        return any({e.i, e.j} == {i, j} for e in self.edges)
+        return j in self._adjacent.get(i, ())
 
     def neighbours(self, k: int) -> set[int]:
-        return {e.j if e.i == k else e.i for e in self.edges if k in (e.i, e.j)}
+        """The keyframes one edge from k."""
+        return set(self._adjacent.get(k, ()))
+
+    def rings(self, start: Iterable[int], hops: int) -> Iterator[set[int]]:
+        """The keyframes exactly 1, 2, ... ``hops`` edges from ``start`` (each edge is a tracked or verified
+        relative pose), one set per hop, ending early when the graph around ``start`` is exhausted."""
+        seen, frontier = set(start), set(start)
+        for _ in range(hops):
+            frontier = {b for a in frontier for b in self._adjacent.get(a, ())} - seen
+            if not frontier:
+                return
+            seen |= frontier
+            yield frontier
+
+    def within(self, start: Iterable[int], hops: int) -> set[int]:
+        """Keyframes at most ``hops`` edges from ``start``."""
+        start = set(start)
+        return start.union(*self.rings(start, hops))
+
+    def hops(self, a: int, b: int, most: int) -> int | None:
+        """Edges on the shortest path from a to b; None when there is none of at most ``most`` edges."""
+        return next((n for n, ring in enumerate(self.rings({a}, most), 1) if b in ring), None)
+
+    def parts(self, nodes: Iterable[int]) -> dict[int, int]:
+        """{keyframe: the lowest keyframe of its connected part} over ``nodes`` and the edges between them
+        (`component_roots`)."""
+        nodes = list(nodes)
+        inside = set(nodes)
+        return component_roots(nodes, [e for e in self.edges if e.i in inside and e.j in inside])
 
     def count(self, kind: str) -> int:
         return sum(e.kind == kind for e in self.edges)
@@ -102,9 +138,10 @@ def gauge_keyframes(num_keyframes: int, directed: list[DirectedEdge]) -> list[in
     return sorted(set(lowest.values()))
 
 
-def component_roots(nodes, directed: list[DirectedEdge]) -> dict[int, int]:
+def component_roots(nodes, directed) -> dict[int, int]:
     """{keyframe: the lowest keyframe of its connected component} over ``nodes`` and the edges between them
-    (union-find; every edge's keyframes must be among ``nodes``)."""
+    (anything with ``.i`` and ``.j``: `DirectedEdge` or `Edge`; union-find; every edge's keyframes must be among
+    ``nodes``)."""
     parent = {k: k for k in nodes}
 
     def root(a: int) -> int:
