@@ -82,17 +82,10 @@ def account(pipeline) -> Ledger:
             for d in (edge.forward, edge.backward):
                 for t in (d.pix_j, d.pix_i, d.q):
                     ledger.add("backend edges", t)
-        for features in backend._features.values():
+        for features in backend.edges.features.values():
             ledger.add("keyframe features", features)
-    frontend = pipeline.frontend
-    current = getattr(frontend, "_keyframe", None)
-    if current is not None and hasattr(current, "pyramid"):
-        ledger.add_owner("pyramid caches", current.pyramid, current.pyramid.nbytes)
-    for _frame, pyramid in getattr(frontend, "_pyramids", {}).values():
-        ledger.add_owner("pyramid caches", pyramid, pyramid.nbytes)
-    for _frame, geometry in getattr(frontend, "_geometries", {}).values():
-        # FPFH (33, N) and the cloud's points and normals, float64 in Open3D's own buffers.
-        ledger.add_owner("pyramid caches", geometry, geometry.fpfh.data.nbytes + 2 * 3 * 8 * len(geometry.cloud.points))
+    for owner, nbytes in pipeline.frontend.caches():
+        ledger.add_owner("pyramid caches", owner, nbytes)
     for _position, frame, prediction in pipeline._lost_recent:
         ledger.add("frames kept", frame.rgb)
         ledger.add("frames kept", frame.depth)

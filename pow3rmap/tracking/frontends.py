@@ -29,7 +29,7 @@ from ..models.base import PairPredictor, Predictor, is_pair_predictor
 from ..retrieval.features import LocalFeatures
 from ..retrieval.relative_pose import relative_pose
 from .geometry_pose import GeometryFeatures, describe_geometry, geometric_pose
-from .icp import ProjectiveIcp
+from .icp import DepthPyramid, ProjectiveIcp
 from .pointmap_tracker import PointmapTracker
 from .protocols import FrontEnd
 from .sensor_tracking import AGREEMENT_STRIDE, SensorFrame, SensorTracker
@@ -66,7 +66,7 @@ class IcpFrontEnd:
         self.tracker = SensorTracker(self.icp, feature_pose, keyframe_rule.min_overlap, self.geometry)
         self._keyframe: SensorFrame | None = None
         self._recent: deque[Keyframe] = deque(maxlen=icp.model_keyframes)  # the local model's keyframes
-        self._pyramids: dict[int, tuple[Frame, object]] = {}  # a few keyframes' pyramids (loop candidates recur)
+        self._pyramids: dict[int, tuple[Frame, DepthPyramid]] = {}  # a few keyframes' pyramids (loop candidates recur)
         self._geometries: dict[int, tuple[Frame, GeometryFeatures]] = {}  # the same for geometric features
 
     @property
@@ -218,6 +218,16 @@ class IcpFrontEnd:
         self._pyramids.clear()
         self._geometries.clear()
 
+    def caches(self) -> list[tuple[object, int]]:
+        """(owner, bytes) of what the caches hold now: the current keyframe's pyramid, the loop candidates'
+        pyramids and geometric features, for the memory ledger (`tools.memory_ledger`)."""
+        held: list[tuple[object, int]] = []
+        if self._keyframe is not None:
+            held.append((self._keyframe.pyramid, self._keyframe.pyramid.nbytes))
+        held += [(pyramid, pyramid.nbytes) for _frame, pyramid in self._pyramids.values()]
+        held += [(g, g.nbytes) for _frame, g in self._geometries.values()]
+        return held
+
     def reuse_keyframe(self, keyframe: Keyframe) -> None:
         """The keyframe's pyramid (cached, or built again from its depth) becomes the ICP target."""
         self._keyframe = self._target(keyframe)
@@ -345,6 +355,10 @@ class PointmapFrontEnd:
 
     def release_caches(self) -> None:
         """Nothing: the predictor's token cache is a few frames' worth."""
+
+    def caches(self) -> list[tuple[object, int]]:
+        """Nothing held to go faster (see `release_caches`)."""
+        return []
 
     def reuse_keyframe(self, keyframe: Keyframe) -> None:
         """The last pass's matches are no warm start against another keyframe (not called: no reuse yet)."""

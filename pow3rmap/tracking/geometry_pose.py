@@ -103,6 +103,11 @@ class GeometryFeatures:
     def __len__(self) -> int:
         return len(self.cloud.points)
 
+    @property
+    def nbytes(self) -> int:
+        """What it holds: FPFH (33, N) and the cloud's points and normals, float64 in Open3D's own buffers."""
+        return self.fpfh.data.nbytes + 2 * 3 * 8 * len(self.cloud.points)
+
 
 def describe_geometry(frame: Frame, cfg: GeometryPoseConfig) -> GeometryFeatures:
     """FPFH features of the frame's depth (``cfg.voxel`` down-sampling, up to ``cfg.depth_max``)."""

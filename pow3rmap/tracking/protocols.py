@@ -125,6 +125,10 @@ class FrontEnd(PairSource, Protocol):
         """Drop what is kept only to go faster (a run has ended; the caches fill again if it goes on)."""
         ...
 
+    def caches(self) -> list[tuple[object, int]]:
+        """(owner, bytes) of what is kept only to go faster, for the memory ledger."""
+        ...
+
     def on_lost(self) -> None:
         """Forget per-frame state after a lost frame."""
         ...
