@@ -22,9 +22,9 @@ from .version import __version__
 
 # OpenMP threads that wait at a barrier spin for 300,000 iterations by default (libgomp, the runtime of the torch
 # CPU wheels) before they sleep. On a machine busy with other work that spinning takes the cores the other thread
-# of the same barrier needs: measured on 2 cores beside two busy processes, the oracle pipeline ran at 0.1 FPS
-# instead of 1.3 with 10,000 (4.9 FPS idle either way; docs/performance.md, "On a busy machine"). The runtime
-# reads this once, when it loads (with torch), so it is set before any torch import; a value the user set wins.
+# of the same barrier needs, and the two-view pipeline slows by several times beside busy processes, while a
+# shorter spin costs nothing measurable idle (docs/performance.md, "On a busy machine"). The runtime reads this
+# once, when it loads (with torch), so it is set before any torch import; a value the user set wins.
 if "GOMP_SPINCOUNT" not in os.environ and "OMP_WAIT_POLICY" not in os.environ:
     os.environ["GOMP_SPINCOUNT"] = "10000"
 

@@ -69,9 +69,10 @@ def reset_peak_memory(device: torch.device) -> None:
 def release_free_host_memory() -> None:
     """Hand the host heap's free pages back to the system (glibc's ``malloc_trim``; nothing elsewhere).
 
-    A run frees the per-frame buffers it allocated (pyramids, images) into the allocator, which keeps them:
-    on the 500-frame kitchen 120 MB at the end of the loop. The map products then allocate large arrays of
-    their own; trimmed first, the process's peak is that much lower (docs/map.md §Long sessions)."""
+    A run frees the per-frame buffers it allocated (pyramids, images) into the allocator, which keeps them
+    (on a long run, a large part of the loop's resident set). The map products then allocate large arrays of
+    their own; trimmed first, the process's peak is that much lower (docs/performance.md §Figures behind the
+    code)."""
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:  # not glibc: nothing to trim

@@ -21,8 +21,8 @@ class IcpConfig(Section, key="icp"):
     )
     source_stride: int = doc(
         "Frame tracking aligns every this-many-th source pixel on every level but the coarsest, against every "
-        "target pixel: 2 reads a quarter of the points for 1 % of ATE (docs/performance.md §Real time on two cores); "
-        "loop and relocalisation checks align every pixel. 1 = every pixel everywhere.",
+        "target pixel: 2 reads a quarter of the points at the same accuracy (docs/performance.md §Real time on two "
+        "cores); loop and relocalisation checks align every pixel. 1 = every pixel everywhere.",
         choices=(1, 2), default=2,
     )
     converged: float = doc(

@@ -106,8 +106,8 @@ class BackendConfig(SolverSettings, key="backend"):
     loop_turn_per_hop: float = doc(
         "Sensor front end: a loop candidate joined to the new keyframe by a path of h edges gets no edge when its "
         "measured relative pose turns the current one by more than h times this (degrees): tracked edges drift a "
-        "few degrees each (1-5° measured on TUM fr1/rpy), a registration that swaps two faces of a symmetric object "
-        "turns by 90-180° (docs/backend.md §Loop consistency). 0 = no check.", ge=0, default=15.0)
+        "few degrees each, a registration that swaps two faces of a symmetric object turns by 90-180° "
+        "(docs/backend.md §Loop consistency). 0 = no check.", ge=0, default=15.0)
     max_correspondences: int | None = doc(
         "Correspondences kept per edge direction, spread evenly over the matched pixels (after pixel_stride); "
         "0 = all of them (the paper); null = 1024 for the sensor front end and 8192 for the two-view front ends, "

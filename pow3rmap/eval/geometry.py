@@ -158,9 +158,9 @@ def evaluate_geometry(
 
 
 # The trajectory alignment fits camera positions only: when they barely leave a line (a short or
-# rotation-only run) the rotation about that line is undetermined and the map lands tilted. Measured on
-# TUM fr1/rpy's first second (spread 4.5 mm across the line, ATE 6.4 mm): a 27 cm "Chamfer" for a map
-# 1.3 cm from the reference at the GT pose. The spread must exceed the ATE (the positions' own noise)
+# rotation-only run) the rotation about that line is undetermined and the map lands tilted: on a spread
+# below the ATE a map close to the reference at the GT pose scores a Chamfer many times its true error
+# (docs/performance.md §Figures behind the code). The spread must exceed the ATE (the positions' own noise)
 # several times for the rotation to mean something.
 MIN_SPREAD_OVER_ATE = 3.0
 

@@ -18,8 +18,8 @@ def sample_points(depth: np.ndarray, K: np.ndarray, stride: int) -> np.ndarray:
 
     Args: depth (H, W) metres, 0 or non-finite = none; K (3, 3) at (H, W).
     """
-    # Only the kept pixels are back-projected (the whole image was: 1.7 ms at 512×384 for the 1/256 kept at stride
-    # 16), with `backproject_depth`'s arithmetic, so the points are the same to the bit.
+    # Only the kept pixels are back-projected (back-projecting the whole image cost several times more, for the
+    # 1/256 kept at stride 16), with `backproject_depth`'s arithmetic, so the points are the same to the bit.
     H, W = np.shape(depth)
     d = torch.from_numpy(np.ascontiguousarray(np.asarray(depth, dtype=np.float64)[::stride, ::stride]))
     K = torch.from_numpy(np.asarray(K, dtype=np.float64))
@@ -150,7 +150,7 @@ def view_overlap(points: np.ndarray, T_c_view: np.ndarray, K: np.ndarray, shape:
 
 
 # Every 16th pixel (~770 points at 512×384) ranks which views see a view: loop candidates from the poses, revisits,
-# map-only culling. Plenty to tell 30 % overlap from 85 %, at ~0.2 ms a ranking.
+# map-only culling. Plenty to tell 30 % overlap from 85 %, at a cost small beside a frame's tracking.
 VIEW_STRIDE = 16
 
 

@@ -126,7 +126,7 @@ class MapSnapshot:
                       config_yaml=np.array(self.config_yaml))
         with atomic_path(path, suffix=".tmp.npz") as tmp:
             # What np.savez_compressed writes (a zip of .npy members, read by np.load), at deflate level 1:
-            # on a 500-frame kitchen map 1.9 s instead of 3.4 s at the default level 6, for a file 9 % larger.
+            # markedly faster than the default level 6 for a slightly larger file (docs/performance.md).
             with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
                 for name, value in arrays.items():
                     with zf.open(f"{name}.npy", "w", force_zip64=True) as member:

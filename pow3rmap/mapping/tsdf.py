@@ -71,11 +71,11 @@ def integrate_tsdf(
             pixels without a prediction).
         block_count: capacity of the block hash map. None (the default): exactly the blocks the entries touch,
             found in a first pass over them (Open3D's own `compute_unique_block_coordinates`, whose results
-            the integration then reuses; 0.4 s for the 500-frame kitchen's 99 entries, 1981 blocks), plus one
+            the integration then reuses, so the pass costs little of the integration), plus one
             entry's batch (Open3D grows the map when a batch would not fit). An int
             PREALLOCATES block_count × 80 KiB (a block is 16³ voxels of 20 bytes), used or not; Open3D's hash
-            map grows by itself when full (checked on the CPU with Open3D 0.20: capacity 10 grew to 452
-            blocks, at ~100 ms a frame of rehashing, and a peak of three capacities while it copies). Open3D
+            map grows by itself when full (checked on the CPU with Open3D 0.20: a small capacity grew, at the
+            cost of rehashing on every frame that grows it and a peak of three capacities while it copies). Open3D
             errors (e.g. out of device memory) propagate as RuntimeError.
         device: where the grid lives, e.g. ``o3d.core.Device("CUDA:0")``.
 

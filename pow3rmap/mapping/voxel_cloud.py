@@ -97,9 +97,9 @@ def voxel_union(snapshot, conf_threshold: float, depth_max: float, voxel_size: f
 class _Partials:
     """Per-entry voxel partials, merged as they come: whenever the pending ones hold half as many rows as the
     merged voxels, they are folded in, so memory stays within a small multiple of the map's occupied voxels (all
-    partials of a 500-frame kitchen map at once took 1.7 GB more than the map) and a merged row is sorted again
-    once per half of the rows it is merged with. The schedule depends only on the rows' counts: the same map,
-    the same sums."""
+    partials at once took more than the map itself: docs/performance.md §Long sessions) and a merged row is sorted
+    again once per half of the rows it is merged with. The schedule depends only on the rows' counts: the same
+    map, the same sums."""
 
     def __init__(self) -> None:
         self.keys = torch.zeros(0, dtype=torch.int64)

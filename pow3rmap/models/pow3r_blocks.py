@@ -91,8 +91,8 @@ def add_into(fresh: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
 
     ``fresh`` must be a tensor this block just computed (never the block's input, which the caller
     may still read: the two decoder streams read each other's previous tokens). Reusing its memory
-    avoids one allocation per residual; on this project's VMs fresh pages cost ~3 µs each to fault
-    in, i.e. a few ms per residual at 512×384. With autograd on, or with mixed dtypes (where the sum
+    avoids one allocation per residual, and the faulting-in of its fresh pages, which costs noticeable
+    time per residual at 512×384. With autograd on, or with mixed dtypes (where the sum
     would be promoted), it is an ordinary out-of-place add.
     """
     if torch.is_grad_enabled() or fresh.dtype != other.dtype:

@@ -152,7 +152,7 @@ def main(argv=None) -> int:
     device = resolve_device(args.device)
     cfg = load_config(overrides=args.set, flags=sequence_flags(args))
     seq, frames, stamps, gt = load_frames(args.seq, cfg, None)
-    # Warm-up (first-call allocations, lazy imports: torch's first broadcast_shapes alone takes ~0.4 s) of
+    # Warm-up (first-call allocations, lazy imports: torch's first broadcast_shapes alone is slow) of
     # every system, the backend's solve included, then measure in the same process.
     run(frames[:3], cfg, device)
     run_open3d_slam(frames[:3], device)

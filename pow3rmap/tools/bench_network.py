@@ -17,7 +17,7 @@ Two passes are timed per variant:
 * ``track``: what the pipeline does per frame, `Pow3rPredictor.predict_pair` of a new frame against a
   keyframe whose encoder tokens are cached: image normalisation and priors, one encoder pass, both
   decoders, both heads (the goal: <= 8 ms in bf16 on an H100);
-* ``pair``: `Pow3R.forward` of two views (both encoded, as upstream's 7.8 s CPU timing in the fixture).
+* ``pair``: `Pow3R.forward` of two views (both encoded, as upstream's CPU timing in the fixture).
 
 Variants run interleaved (one pass of each per round, after warm-up rounds, which also compile), so a
 noisy neighbour slows all alike; medians and best times, the ratio to fp32 measured in the same process,

@@ -32,7 +32,7 @@ from ..frames import Frame
 # Pixel grid the depth is back-projected on before voxel down-sampling: every 4th pixel still puts several
 # samples in each 5 cm voxel at 1-3 m (a pixel spans ~1 cm at 4 px there), for a sixteenth of the points.
 GRID_STRIDE = 4
-# FPFH neighbours: 50 within 5 voxels. FPFH is most of the cost (~40 ms for ~2300 points on one core).
+# FPFH neighbours: 50 within 5 voxels. FPFH is most of the registration's cost (docs/performance.md).
 FPFH_NEIGHBOURS = 50
 RANSAC_SEED = 0
 # Open3D's random generator and its thread count are the process's: the tracker (feature check) and the deferred
@@ -162,7 +162,7 @@ def geometric_pose(a: GeometryFeatures, b: GeometryFeatures, cfg: GeometryPoseCo
 def pyramid_conditioning(vertices, normals, weak_ratio: float) -> Conditioning:
     """`conditioning` of one level of an ICP depth pyramid: ``vertices`` and ``normals`` are Open3D
     (H, W, 3) images (NaN where invalid), e.g. the coarsest level; every 2nd pixel of it (~2500 points at
-    512×384) costs ~0.5 ms, against ~2 ms for all, and sees the same planes."""
+    512×384) costs a fraction of all of them, and sees the same planes."""
     p = vertices.as_tensor().cpu().numpy()[::2, ::2].reshape(-1, 3)
     n = normals.as_tensor().cpu().numpy()[::2, ::2].reshape(-1, 3)
     return conditioning(p, n, weak_ratio)

@@ -73,8 +73,8 @@ def smooth_depth(depth: np.ndarray | torch.Tensor, diameter: int, sigma_depth: f
     """The normals' bilateral smoothing of a depth map (H, W) metres, on the device the depth is on.
 
     ``sigma_space`` is diameter / 2 + 0.5 pixels. On the CPU (a host array or a CPU tensor) it is OpenCV's
-    ``cv2.bilateralFilter``, some 40× faster there than the same filter as torch ops (0.8 ms against 30-54 ms
-    per 512×384 frame, one thread of a 2-core Xeon); elsewhere it is `torch_icp.bilateral_filter`, on the
+    ``cv2.bilateralFilter``, far faster there than the same filter as torch ops (docs/performance.md §Hybrid
+    ICP frames); elsewhere it is `torch_icp.bilateral_filter`, on the
     device, with no host copy. The two agree to micrometres (tests/tracking/test_torch_icp.py), so a CPU run
     and a GPU run see the same normals.
     """

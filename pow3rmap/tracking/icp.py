@@ -55,9 +55,8 @@ class DepthPyramid:
 
     A frame that is only tracked needs neither its normals (point-to-plane ICP reads the target's) nor, with
     ``icp.source_stride`` 2, its finest vertex map; a keyframe needs both. Building each map when it is first
-    read is what a tracked frame then pays for (building the whole pyramid took 16.7 ms per 512×384 frame on
-    one core of a 2-core EPYC; the kitchen's predict stage fell from 11.1 to 0.7 ms a frame), and the maps are
-    the same ones.
+    read is what a tracked frame then pays for (building the whole pyramid was most of the predict stage:
+    docs/performance.md §Real time on two cores), and the maps are the same ones.
     """
 
     def __init__(self, depth: np.ndarray, K: np.ndarray, levels: int, depth_max: float, o3d_device,
@@ -112,7 +111,7 @@ class DepthPyramid:
 
     def normal(self, level: int):
         """The Open3D (H_l, W_l, 3) normal image of ``level``. Central differences of raw Kinect depth are too
-        noisy to steer point-to-plane ICP (measured on TUM fr1/rpy: 26 cm ATE raw vs 1.2 cm smoothed), so the
+        noisy to steer point-to-plane ICP (on TUM fr1/rpy raw normals lose the track: docs/performance.md), so the
         normals come from an edge-preserving (bilateral) smoothed copy; the vertices stay raw."""
         if self._normals[level] is None:
             if self._normal_filter <= 0:

@@ -27,10 +27,10 @@ Conventions (integer pixel centres, (u, v) = (column, row), n = v·W + u) are in
 CPU performance (the arithmetic is that of the plain formulas, bit for bit; only the way torch is
 driven differs, see the comments at each place):
 
-- Bool-masked selects (``torch.where``, ``masked_fill``) are scalar loops on the CPU, 5-15x slower
-  than a vectorised multiply; selections are exact arithmetic on finite operands instead: ``lerp``
+- Bool-masked selects (``torch.where``, ``masked_fill``) are scalar loops on the CPU, several times
+  slower than a vectorised multiply; selections are exact arithmetic on finite operands instead: ``lerp``
   by a 0/1 weight returns exactly one of its ends, ``nan_to_num`` then a 0/1 multiply zeroes.
-- The gradient image is channels-last, which grid_sample gathers ~1.4x faster.
+- The gradient image is channels-last, which grid_sample gathers faster.
 - On the CPU the LM runs in chunks of pixels small enough to stay in cache, each chunk split into
   one batch row per thread (grid_sample parallelises over the batch only), with every buffer
   allocated once per chunk (`_Workspace`).
@@ -55,9 +55,9 @@ __all__ = ["Matches", "ray_gradient_image", "match_projective"]
 _SMOOTH_OUTER, _SMOOTH_CENTRE = 3.0, 10.0
 _SCHARR_NORM = 1.0 / 32.0
 
-# Pixels per LM chunk and CPU thread (see `_cpu_blocking`; every core has its own L2 cache): measured
-# best at 512×384, with 1 thread 32k (16k-64k within noise), with 2 threads 2 × 32k (24k-64k per
-# thread within noise; 16k and below lose to the per-kernel overhead).
+# Pixels per LM chunk and CPU thread (see `_cpu_blocking`; every core has its own L2 cache): the best of the
+# sizes timed at 512×384 with 1 and 2 threads (a broad optimum; much smaller chunks lose to the per-kernel
+# overhead; docs/performance.md §Figures behind the code).
 _CPU_CHUNK_PIXELS_PER_THREAD = 32768
 
 # LM damping schedule (docs/tracking.md §Projective matching).
@@ -174,7 +174,7 @@ def ray_gradients_into(image: Tensor) -> Tensor:
     """Fill channels 3-8 of image (B, H, W, 9) with ∂/∂u and ∂/∂v of its unit rays (channels 0-2).
 
     Channels last: ``.permute(0, 3, 1, 2)`` of it is a channels-last (B, 9, H, W) image, whose nine
-    values per pixel are adjacent, which makes grid_sample's CPU kernel ~1.4x faster. The
+    values per pixel are adjacent, which makes grid_sample's CPU kernel faster. The
     derivatives are written straight into their channels (no concatenation pass).
     """
     padded = _pad_linear(image[..., 0:3])
@@ -235,7 +235,7 @@ def _cpu_blocking(B: int, P: int, device: torch.device) -> tuple[int, int]:
       stride-0 view) every thread works.
     - C: one LM iteration is ~40 elementwise kernels, all memory-bound; on the full 512×384 image
       their working set (~40 MB) streams from memory, on chunks of ~32k pixels per thread it mostly
-      stays in the L2 caches, and the matching runs ~1.25x faster. Smaller chunks lose to kernel
+      stays in the L2 caches, and the matching runs faster. Smaller chunks lose to kernel
       overhead.
     On CUDA (and for B > 1, where the batch already feeds grid_sample's threads) k = 1, and C = 1
     everywhere but the CPU.
@@ -273,7 +273,7 @@ class _Workspace:
     iterations through ``out=`` and in-place ops.
 
     Why: one LM iteration is ~40 small kernels; allocating each result anew hands them cold memory,
-    reused buffers stay in the cache (~8 % off the CPU matching). Only grid_sample's output is
+    reused buffers stay in the cache (a measurable share of the CPU matching). Only grid_sample's output is
     allocated per call (it has no ``out=``).
     """
 
@@ -335,8 +335,8 @@ def _channel_sum(products: Tensor, out: Tensor) -> Tensor:
     """Sum over the 3-long channel axis (dim −2) of (…, 3, Q) into out (…, Q).
 
     Written as (p0 + p1) + p2, the order in which ``sum(dim=-2)`` adds them (bit-identical), because
-    torch's reduction kernel over a 3-long outer axis is 2x slower than two elementwise adds (and
-    vector_norm over it an order of magnitude slower).
+    torch's reduction kernel over a 3-long outer axis is slower than two elementwise adds on the CPU (and
+    vector_norm over it much slower still).
     """
     return torch.add(products[..., 0, :], products[..., 1, :], out=out).add_(products[..., 2, :])
 
@@ -361,7 +361,7 @@ def _damped_step(terms: Tensor, lam: Tensor, out: Tensor, ws: _Workspace) -> Ten
 def _inverse_where_positive(det: Tensor, out: Tensor) -> Tensor:
     """1/det where det > 0, else 0: ``torch.where(det > 0, 1/det, 0)`` without its scalar CPU loop.
 
-    (det > 0)/det, with the comparison written as 1.0/0.0 floats (a bool result is 3x slower), is
+    (det > 0)/det, with the comparison written as 1.0/0.0 floats (a bool result is slower), is
     1/det where positive, ±0 where negative and NaN where det is ±0 or NaN, which ``nan_to_num``
     zeroes (keeping ±inf, as 1/det of a subnormal det would be).
     """
@@ -447,7 +447,7 @@ def _gather_points(points_flat: Tensor, idx: Tensor) -> Tensor:
     """points_flat (B, P, C) at linear indices idx (B, Q) -> (B, Q, C).
 
     As one row gather (index_select) on the flattened (B·P, C) table: the same values as
-    ``torch.gather`` with an expanded index, 2-3x faster on CPU.
+    ``torch.gather`` with an expanded index, faster on CPU.
     """
     B, P, C = points_flat.shape
     if B > 1:

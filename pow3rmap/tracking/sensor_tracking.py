@@ -2,10 +2,10 @@
 
 ICP converges only from a start inside its basin. From the motion prior that holds at 30 Hz with slow
 motion; after a gap, a jump or at a low frame rate it can converge to a wrong pose that still explains
-most pixels (26 cm off across an 8-frame gap on TUM fr1/rpy, 63 cm on the 7-Scenes kitchen at stride 16),
-and nothing in ICP's own residuals tells. A second, independent pose does: SIFT matches between the
-frame and its keyframe, lifted by the frame's depth, give a PnP RANSAC pose (`retrieval.relative_pose`)
-whose error (1-5 cm, 0.2-2.5° on the kitchen at stride 16) is far inside ICP's basin.
+most pixels (tens of centimetres off across a gap on TUM fr1/rpy and on the 7-Scenes kitchen at stride 16:
+docs/performance.md §Figures behind the code), and nothing in ICP's own residuals tells. A second, independent
+pose does: SIFT matches between the frame and its keyframe, lifted by the frame's depth, give a PnP RANSAC pose
+(`retrieval.relative_pose`) whose error is far inside ICP's basin.
 
 Per frame (``feature_pose.when: suspect``, the default):
 
@@ -13,8 +13,8 @@ Per frame (``feature_pose.when: suspect``, the default):
    frame's pose (a wrong velocity after a gap sends the first one astray); the better one is kept.
 2. A frame is *suspect* when ICP is lost or its overlap is below ``keyframes.min_overlap``: those are the
    frames furthest from their keyframe, where the start is worst, and every wrong track we measured was
-   one of them. Only suspect frames pay for SIFT (~40 ms on a 2-core CPU), so at 30 Hz it runs on the few
-   frames that become keyframes, whose SIFT the retrieval needs anyway.
+   one of them. Only suspect frames pay for SIFT (a large share of a frame's time on a CPU), so at 30 Hz it
+   runs on the few frames that become keyframes, whose SIFT the retrieval needs anyway.
 3. The feature pose. None ("not enough support": too few matches with depth, or RANSAC inliers) leaves
    the decision to ICP, which must then clear ``unverified_min_overlap`` (0.5). Otherwise, when ICP's pose lands the frame's points within ``agree_px`` of the
    feature pose's, ICP stands; else ICP is restarted from the feature pose and kept if it converges and
@@ -54,8 +54,8 @@ log = logging.getLogger(__name__)
 
 # Every 8th pixel of the frame's depth (~3000 points at 512×384) measures the disagreement of two poses.
 AGREEMENT_STRIDE = 8
-# Coarsest-level iterations × this for a start without a velocity: 10 iterations stop 2.9 cm short of ICP's own
-# minimum at 2.8°/frame (kitchen, stride 4), 20 reach it (docs/sensor_tracking.md §Fast rotation).
+# Coarsest-level iterations × this for a start without a velocity: the default 10 stop short of ICP's own
+# minimum in the kitchen's fastest rotation at stride 4, 20 reach it (docs/sensor_tracking.md §Fast rotation).
 WIDE_START = 2
 
 
@@ -194,7 +194,7 @@ class SensorTracker:
         from it confirms it without being independent of ICP, and geometry alone is ambiguous where the scene
         is symmetric (the faces of a box look alike): the pose under which the two images' grey levels correlate
         better stands (a lost ICP's never), if its ICP overlap is what ICP alone needs to stand without a check
-        (``feature_pose.unverified_min_overlap``: on blurred frames both poses are wrong, and explain 30-40 %).
+        (``feature_pose.unverified_min_overlap``: on blurred frames both poses are wrong, and explain less).
         Flat grey cannot tell (None)."""
         frame = source.frame
         points = sample_points(frame.depth, frame.K, AGREEMENT_STRIDE)
@@ -226,9 +226,9 @@ class SensorTracker:
         (None, None, False).
 
         The geometry is asked when the frame's ICP pyramid constrains every pose direction (`_degenerate`, the
-        tracker's one test of it), not the voxel cloud's stricter test: on near-degenerate views (a cabinet on a
-        floor: smallest eigenvalue 0.2-0.9 % of the largest there, 1.2-5 % on the pyramid) that refused 25 of 26
-        poses, and the pose here is weighed against ICP's (`_colour_decides`), never taken on trust."""
+        tracker's one test of it), not the voxel cloud's stricter test, which refused nearly every pose on
+        near-degenerate views (a cabinet on a floor: docs/performance.md §Figures behind the code), and the pose
+        here is weighed against ICP's (`_colour_decides`), never taken on trust."""
         feature = relative_pose(target.sift(self.cfg.max_features), target.frame, source.sift(self.cfg.max_features),
                                 source.frame, min_inliers=self.cfg.min_inliers)
         if feature is not None:

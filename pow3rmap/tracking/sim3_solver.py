@@ -264,12 +264,12 @@ def _vector3(a: float, b: float, c: float, like: Tensor) -> Tensor:
 # --------------------------------------------------------------------------------------------------
 #
 # CPU performance notes (the arithmetic per pixel is unchanged, bit for bit): ``torch.where`` with a
-# bool mask is a scalar loop on the CPU, 5-10x slower than a vectorised multiply, so masking is done
+# bool mask is a scalar loop on the CPU, several times slower than a vectorised multiply, so masking is done
 # by multiplying with the 0/1 mask after ``nan_to_num`` has made the operand finite (exact: x·1 = x,
 # finite·0 = 0). The per-pixel rows are written straight into the float64 matrix of the normal
 # equations (no 21-row stack, no separate conversion pass): a (3, 6, n) matrix of contiguous float64
 # rows holding only the structurally non-zero entries, whose Gram matrix is one batched (6, n)·(n, 6)
-# product (a (n, 6)-strided layout measured 2x slower to fill).
+# product (a (n, 6)-strided layout is slower to fill).
 
 
 # Pixels per chunk of the per-pixel work on the CPU (see `_Problem`): small enough that the ~20
@@ -284,11 +284,11 @@ class _Problem:
     Layout: per-pixel quantities are kept as rows of (3, P) tensors ("structure of arrays"), so every
     elementwise op runs over contiguous (P,) vectors. The (P, 3, 7) layout of
     :func:`~pow3rmap.testing.project_log_depth_jacobian_left_sim3` would cost a strided
-    21-way stack per iteration (the whole solve measured about 2x slower on CPU with it); the rows
+    21-way stack per iteration (the whole solve was markedly slower on CPU with it); the rows
     below are that function's rows (docs/design.md §Geometry formulas), checked against it in the tests.
 
     On the CPU the pixels are processed in chunks of `_CPU_CHUNK_PIXELS` whose partial sums (float64)
-    are added up: the same per-pixel arithmetic, up to ~1.25x faster for the cache (1 thread; less
+    are added up: the same per-pixel arithmetic, faster for the cache (most with 1 thread; less
     with 2). Elsewhere one chunk.
     """
 
