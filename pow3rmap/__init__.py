@@ -1,16 +1,24 @@
 """pow3rmap: real-time RGB-D SLAM and dense mapping with the Pow3R two-view network.
 
-The package layout follows the paper's pipeline (Fig. 2):
+The package layout follows the paper's pipeline (Fig. 2); docs/design.md §Layout lists every module:
 
+- ``pipeline/``  the one loop (predict → scale → track → keyframe decision → map, the backend on each new
+  keyframe), lost frames and relocalisation, revisits, map-only entries, resuming a map
 - ``models/``    predictors (``pow3r`` network, ``sensor`` depth, ``oracle``) behind one protocol
 - ``tracking/``  front end: projective matching, Sim(3) tracking, keyframe policy, ICP
-- ``backend/``   global optimisation: edges, factor graph solve, loop closure, relocalisation
+- ``backend/``   global optimisation: edges, factor graph solve, loop closure, relocalisation, solve schedule,
+  the worker thread (``backend.mode: thread``) and the deferred keyframe work (``backend.mode: deferred``)
 - ``retrieval/`` image retrieval over features or encoder tokens (loop and relocalisation candidates)
-- ``mapping/``   the map: keyframe store, voxel cloud, TSDF and export
+- ``mapping/``   the map: keyframe store, map-only entries spilled to disk, voxel cloud, TSDF and export
 - ``geometry/``  pure functions: Lie groups, camera model (conventions are written there once)
-- ``io/``        dataset readers, image preprocessing, trajectory files
-- ``eval/``      trajectory and geometry evaluation, panels
+- ``io/``        dataset readers and streamed sources, frames read ahead (prefetch), image preprocessing,
+  trajectory files
+- ``eval/``      trajectory and geometry evaluation, stress cases, panels
 - ``viewer/``    rerun recordings and the live web viewer
+- ``config/``    typed configuration sections, their rules, the loader and the shipped presets (``presets/``)
+- ``tools/``     the benchmarks, run as ``python -m pow3rmap.tools.NAME``
+- top level: ``cli`` (the only module that prints), ``runner`` (``pow3rmap run``), ``api`` (``Mapper``),
+  ``run_hooks``, ``outputs``, ``types``, ``errors``, ``device``, ``frames``, ``timing``, ``testing``, ``version``
 
 The library never configures logging handlers; only the CLI does.
 """
