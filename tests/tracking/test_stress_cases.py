@@ -3,10 +3,10 @@ the fastest rotation at lower frame rates, a gap inside it, ICL-NUIM's noise-fre
 far depth, TUM fr3/cabinet's textureless loop at 1.5 Hz, the kitchen with only its depth beyond 2 m, and the drift
 per keyframe (stride 1 against stride 4).
 
-Bounds are physical, from measurements on a 2-core Xeon (docs/sensor_tracking.md). The kitchen's ground truth
-is KinectFusion's own estimate: depth-only tracking and it disagree by ~3 cm on any part of the clip (2.9-3.2 cm
-for the textured kitchen at every stride), and by up to 10 cm per frame during its fastest rotation, where
-Open3D's dense SLAM is 3-17 cm off as well. Skipped with a reason when the shared data is absent.
+Bounds are physical, from measurements on a 2-core Xeon (docs/performance.md §Sensor tracking stress cases). The
+kitchen's ground truth is KinectFusion's own estimate: depth-only tracking and it disagree by ~3 cm on any part of
+the clip (2.9-3.2 cm for the textured kitchen at every stride), and by up to 10 cm per frame during its fastest
+rotation, where Open3D's dense SLAM is 3-17 cm off as well. Skipped with a reason when the shared data is absent.
 """
 
 import dataclasses
@@ -36,7 +36,8 @@ CPU = torch.device("cpu")
 
 # Run bounds of the newer cases, from the measurements of 2026-12-25 with depth weighed by its noise, the geometric
 # registration weighed by colour and the loop consistency check (2-core EPYC, bench_tracking --stress,
-# docs/sensor_tracking.md), plus a stated margin; when tracking work moves them, re-measure and update them here.
+# docs/performance.md §Sensor tracking stress cases), plus a stated margin; when tracking work moves them,
+# re-measure and update them here.
 # fr1/rpy 120 at stride 1, measured: 3.58 cm SE3 ATE, worst 9.0 cm, 6.1 cm over its 26 far frames, 1 frame lost
 # (relocalised; 6.08 / 14.5 / 10.7 cm before the weighting). Margin ~15 %, 1 more lost frame.
 FR1_MAX_LOST, FR1_ATE_M, FR1_WORST_M, FR1_FAR_ATE_M = 2, 0.042, 0.105, 0.072
