@@ -25,8 +25,9 @@ from typing import Callable
 
 # The interpreter's thread switch interval while deferred work exists (seconds; CPython's default is 0.005). Open3D's
 # and torch's kernels release the GIL, but a thread returning from one waits for the GIL until the thread running
-# Python gives it up, by default after 5 ms: the tracker, whose ICP steps take 0.4-2 ms, then waits longer than it
-# computes (one ICP loop beside a busy Python thread: 1.17 s alone, 2.53 s at 5 ms, 1.33 s at 0.2 ms; 2-core EPYC).
+# Python gives it up, by default after 5 ms: the tracker, whose ICP steps are shorter than that, then waits longer than
+# it computes; at 0.2 ms an ICP loop beside a busy Python thread runs nearly as fast as alone (docs/performance.md
+# §Figures behind the code).
 SWITCH_INTERVAL_S = 0.0002
 
 

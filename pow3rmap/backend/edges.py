@@ -137,7 +137,7 @@ def project_match(X_ii: Tensor, X_ji: Tensor, K: Tensor, max_distance: float) ->
     """Projective matching when X_ii is ray-constrained by construction (back-projected sensor depth):
     the pixel whose ray explains X_ji[m] is then the rounded projection of X_ji[m], so the ray-space
     Levenberg-Marquardt of `match_projective` reduces to one projection (same pixel up to its
-    convergence tolerance, ~100x cheaper). Same 3D gate at the final pixel.
+    convergence tolerance, at a small fraction of the cost). Same 3D gate at the final pixel.
 
     X_ii (H, W, 3), X_ji (H, W, 3) or (M, 3) (points of some of j's pixels), K (3, 3) -> n (M,) int64 pixel of
     i for every given point of j, valid (M,) bool.

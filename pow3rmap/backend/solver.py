@@ -74,7 +74,7 @@ OK, SINGULAR, NO_EDGES = "", "singular", "no edges"
 
 # Padded correspondences per chunk of edges (edges × longest edge). On the CPU small enough for the
 # chunk's planes to stay in cache, and large enough that ~40 kernel launches per chunk do not dominate
-# short edges (measured 163 → 100 ns per correspondence at 600 correspondences per edge); on a GPU
+# short edges (docs/performance.md §Figures behind the code); on a GPU
 # large, to fill the device. ``backend.edge_chunk`` caps the edges per chunk either way.
 _CPU_CHUNK_BUDGET = 1 << 16
 _GPU_CHUNK_BUDGET = 1 << 21

@@ -19,10 +19,7 @@ from pow3rmap.testing import REPO
 PACKAGE = REPO / "pow3rmap"
 
 # Comments of packages another change is rewriting right now, allowed until it lands: (path, the figure).
-PENDING = {
-    ("backend/edges.py", "~100x cheaper"),
-    ("backend/solver.py", "163 → 100 ns"),
-}
+PENDING: set[tuple[str, str]] = set()
 
 _NUMBER = r"~?\d+(?:[.,]\d+)?"
 _UNIT = r"(?:ms|µs|ns|s|FPS|cm|mm|MB|GB|MiB|GiB|KiB)"
