@@ -303,8 +303,10 @@ def test_depth_of_another_size_is_aligned_to_colour_by_librealsense(tmp_path):
 @requires_tum
 def test_a_camera_that_outpaces_the_reader_loses_its_oldest_pairs(recording):
     # A camera cannot wait for the reader: with a full queue its oldest pair goes, and the newest frames are
-    # read. A player in real time (the recording's 30 fps) stands for the camera, opened as one (live).
-    from pow3rmap.io.datasets.realsense import RealSenseStream, import_pyrealsense2, video_streams
+    # read. A player in real time (the recording's 30 fps) stands for the camera, opened as one (live). The reader
+    # takes one pair, then nothing until the camera has sent its last frame (an event: the player stops), so the
+    # camera has outpaced it by the whole recording, however loaded the machine.
+    from pow3rmap.io.datasets.realsense import QUEUE_FRAMESETS, RealSenseStream, import_pyrealsense2, video_streams
     from pow3rmap.io.datasets.sources import SourceOptions
 
     rs = import_pyrealsense2()
@@ -312,18 +314,30 @@ def test_a_camera_that_outpaces_the_reader_loses_its_oldest_pairs(recording):
     device = context.load_device(str(recording))  # real time: librealsense's default for a player
     stream = RealSenseStream(rs, context, device, video_streams(device), "camera", live=True,
                              options=SourceOptions(), frames=0)
+    player = device.as_playback()
     numbers = []
     try:
         for read in stream.reads():  # a camera does not end: read up to the recording's last frame
             numbers.append(int(read.frame.name.split()[-1]))
             if numbers[-1] == FRAMES - 1:
                 break
-            time.sleep(0.25)  # 7.5 frame periods per frame read
+            if len(numbers) == 1:
+                _wait_for(lambda: player.current_status() == rs.playback_status.stopped, "the camera's last frame")
     finally:
         stream.close()
     assert numbers == sorted(set(numbers)) and numbers[-1] == FRAMES - 1
-    assert stream.dropped >= 3  # 15 frames in 0.5 s, at most 4 in the queue and 1 read per 0.25 s
+    assert len(numbers) <= 2 + QUEUE_FRAMESETS  # the first pair, the queue, and one being paired as it filled
+    assert stream.dropped >= FRAMES - len(numbers) - stream.unpaired - 1  # at most one lost before the first read
     assert len(numbers) + stream.dropped + stream.unpaired <= FRAMES
+
+
+def _wait_for(condition, what: str, polls: int = 6000) -> None:
+    """Poll ``condition`` every 10 ms until it holds; fail after ``polls`` polls (a minute: a hang, not a pace)."""
+    for _ in range(polls):
+        if condition():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"waited a minute for {what}")
 
 
 # ------------------------------------------------------------------------------------------------
