@@ -225,6 +225,34 @@ class Mapper:
             raise error
         return out
 
+    def export_colmap(self, folder: str | Path, points: int | None = None) -> Path:
+        """A COLMAP text model of the map's keyframes (``folder/sparse/0``), with their images and depth
+        (``pow3rmap export --colmap``; docs/map.md); ``points``: the map points' budget (default 100,000).
+        Returns the folder. The mapper keeps only its keyframes' images: `save` the run and export every frame
+        from a sequence with the CLI.
+
+        Raises:
+            OutputError: the folder exists and holds files, or cannot be written.
+        """
+        return self._export(folder, "colmap", points)
+
+    def export_nerfstudio(self, folder: str | Path, points: int | None = None) -> Path:
+        """nerfstudio's ``transforms.json`` of the map's keyframes, with their images, depth and the map points
+        (``pow3rmap export --nerfstudio``; docs/map.md). As `export_colmap` otherwise."""
+        return self._export(folder, "nerfstudio", points)
+
+    def _export(self, folder: str | Path, kind: str, points: int | None) -> Path:
+        from .mapping.splat import SPLAT_POINTS
+        from .mapping.splat_sources import export_snapshot
+
+        snapshot = self._snapshot()
+        marks = self.pipeline.frame_marks()
+        marked = {r.timestamp for r, mark in zip(self.pipeline.results, marks) if mark}
+        target = Path(folder).absolute()
+        export_snapshot(snapshot, self.cfg, self.pipeline.keyframe_marks(), marked, {target: (kind,)},
+                        SPLAT_POINTS if points is None else points)
+        return target
+
     def close(self) -> None:
         """Finish the backend's work, delete the spill file and give Open3D its threads back; the mapper takes no
         more frames."""

@@ -193,9 +193,10 @@ def _add_export(sub, common: argparse.ArgumentParser) -> None:
     exp = sub.add_parser(
         "export",
         parents=[common],
-        help="rebuild maps from a finished run",
+        help="rebuild maps from a finished run, or export it for COLMAP / nerfstudio",
         description="Rebuild the fused point cloud (and with --mesh a TSDF mesh) of a finished run from its "
-        "map.npz, without re-running SLAM. Defaults come from the run's own config.yaml.",
+        "map.npz, without re-running SLAM, or export its images, poses and map points for Gaussian-splatting and "
+        "NeRF trainers (--colmap, --nerfstudio). Defaults come from the run's own config.yaml.",
     )
     exp.add_argument("run_dir", metavar="RUN_DIR", help="output folder of `pow3rmap run`")
     exp.add_argument("--pcd", metavar="PATH", help="point cloud to write, .ply or .pcd (default: "
@@ -204,6 +205,14 @@ def _add_export(sub, common: argparse.ArgumentParser) -> None:
     exp.add_argument("--voxel", type=float, metavar="M", help="voxel down-sampling in metres (0 = none)")
     exp.add_argument("--mesh", metavar="PATH", help="also (or only, without --pcd) write a TSDF mesh "
                      "(.ply/.obj/.glb/.gltf); settings in the tsdf config section")
+    exp.add_argument("--colmap", metavar="DIR", help="write a COLMAP text model (DIR/sparse/0), the images the run "
+                     "used (DIR/images) and their depth (DIR/depths) into DIR, a new or empty folder")
+    exp.add_argument("--nerfstudio", metavar="DIR", help="write nerfstudio's transforms.json with the images, depth "
+                     "PNGs and the map points (sparse_pc.ply) into DIR (may be --colmap's DIR)")
+    exp.add_argument("--all-frames", action="store_true", help="--colmap/--nerfstudio: every posed frame instead "
+                     "of the keyframes (reads the run's sequence again); marked frames never")
+    exp.add_argument("--points", type=int, metavar="N", help="--colmap/--nerfstudio: at most N map points "
+                     "(default 100000)")
     exp.set_defaults(handler=_cmd_export)
 
 
@@ -452,7 +461,20 @@ def _cmd_fit_codebook(args: argparse.Namespace) -> int:
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from .mapping.export import export_run
+    from .mapping.splat import SPLAT_POINTS
+    from .mapping.splat_sources import export_splat_run
 
+    splat = args.colmap is not None or args.nerfstudio is not None
+    if not splat and (args.all_frames or args.points is not None):
+        raise Pow3rmapError("--all-frames and --points go with --colmap or --nerfstudio")
+    if splat:
+        written = export_splat_run(args.run_dir, args.colmap, args.nerfstudio, args.all_frames,
+                                   SPLAT_POINTS if args.points is None else args.points)
+        for folder, n in written.items():
+            print(f"pow3rmap: {n['images']} images, {n['points']} map points ({n['observations']} observations) "
+                  f"written to {folder}")
+        if args.pcd is None and args.mesh is None:
+            return 0
     for e in export_run(args.run_dir, args.pcd, args.conf_threshold, args.voxel, args.mesh):
         what = f"mesh of {e.count} faces" if e.kind == "mesh" else f"{e.count} points"
         print(f"pow3rmap: {what} from {e.entries} map entries written to {e.path}")
