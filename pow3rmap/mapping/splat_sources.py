@@ -125,8 +125,12 @@ def run_sequence_path(run: Path) -> str:
     if not isinstance(seq, str) or seq == "pow3rmap.Mapper":
         raise OutputError("the run's frames were handed in by pow3rmap.Mapper and are not on disk; only its "
                           "keyframes can be exported (leave out --all-frames)", path)
-    if "://" not in seq and not Path(seq).exists():
-        raise OutputError(f"the run's sequence {seq} is gone (summary.json names it): --all-frames reads every "
+    if "://" in seq:
+        raise OutputError(f"the run read a camera ({seq}), whose frames cannot be read again; only its keyframes "
+                          "can be exported (leave out --all-frames)", path)
+    if not Path(seq).exists():
+        where = "" if Path(seq).is_absolute() else ", read from the current folder"
+        raise OutputError(f"the run's sequence {seq} is gone (summary.json names it{where}): --all-frames reads every "
                           "frame again, since the run keeps only its keyframes' images; leave it out to export "
                           "the keyframes", path)
     return seq

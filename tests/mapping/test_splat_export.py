@@ -68,24 +68,31 @@ def _check_model(folder, run, expected_stamps):
         assert mark == "" and np.abs(image.projection_center() - position).max() < 1e-6
         if stamp_of[image.name] in keyframes:
             assert np.abs(image.projection_center() - keyframes[stamp_of[image.name]][1]).max() < 1e-6
-    depth_png = {im.image_id: np.asarray(Image.open(folder / "depths" / im.name)) for im in rec.images.values()}
-    assert all(d.dtype == np.uint16 and d.shape == (H, W) for d in depth_png.values())
+    ids = np.array(sorted(rec.points3D))
+    xyz = np.array([rec.points3D[i].xyz for i in ids])
+    row = {int(i): k for k, i in enumerate(ids)}
+    for pid in ids[:: max(1, len(ids) // 300)].tolist():  # tracks and POINTS2D lines agree (a sample of points)
+        track = rec.points3D[pid].track.elements
+        assert len(track) >= 1
+        assert all(rec.images[e.image_id].points2D[e.point2D_idx].point3D_id == pid for e in track)
     errors, listed = [], 0
-    for pid, point in rec.points3D.items():
-        assert len(point.track.elements) >= 1
-        for element in point.track.elements:
-            image = rec.images[element.image_id]
-            assert image.points2D[element.point2D_idx].point3D_id == pid  # images.txt lists it too
-            X = _cam_from_world(image) * point.xyz
-            assert X[2] > 0
-            xy = camera.img_from_cam(X)
-            assert 0 <= xy[0] < W and 0 <= xy[1] < H
-            assert np.abs(np.asarray(image.points2D[element.point2D_idx].xy) - xy).max() < 1e-3
-            d = depth_png[image.image_id][int(xy[1]), int(xy[0])]
-            assert d > 0
-            errors.append(abs(X[2] - d / 1000.0))
-            listed += 1
-    assert listed > 1000 and np.median(errors) < 0.02
+    for image in rec.images.values():
+        observed = image.get_observation_points2D()  # the 2D points of images.txt that name a map point
+        X = xyz[[row[o.point3D_id] for o in observed]]
+        pose = _cam_from_world(image)
+        X = X @ pose.rotation.matrix().T + pose.translation
+        xy = camera.img_from_cam(X)
+        assert (X[:, 2] > 0).all() and (xy >= 0).all() and (xy[:, 0] < W).all() and (xy[:, 1] < H).all()
+        assert np.abs(np.array([o.xy for o in observed]) - xy).max() < 1e-6
+        depth = np.asarray(Image.open(folder / "depths" / image.name))
+        assert depth.dtype == np.uint16 and depth.shape == (H, W)
+        d = depth[xy[:, 1].astype(int), xy[:, 0].astype(int)] / 1000.0
+        assert (d > 0).all()
+        errors.append(np.abs(X[:, 2] - d))
+        listed += len(observed)
+    errors = np.concatenate(errors)
+    assert listed == sum(len(p.track.elements) for p in rec.points3D.values()) > 1000
+    assert np.median(errors) < 0.02
     return rec, transforms, np.median(errors)
 
 
