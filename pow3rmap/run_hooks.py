@@ -60,7 +60,7 @@ class RunObservers:
         if self.progress is not None:
             p = self.pipeline
             self.progress.update(1)
-            self.progress.set_postfix(kf=len(p.map), pts=short_count(p.map_points), lost=p.lost_frames,
+            self.progress.set_postfix(kf=len(p.map), pts=short_count(p.map_points), lost=p.stats.lost_frames,
                                       state=outcome.status)
 
     def close_progress(self) -> None:

@@ -18,10 +18,14 @@ frame; a caller may also feed frames to `step` one at a time.
 Every frame's pose is stored relative to a keyframe (`StepResult.reference`, ``T_ref``), so backend
 corrections and loop closures move all frames: `Pipeline.poses` recomposes them.
 
-The loop is `loop.Pipeline`; beside it: lost frames and relocalisation (`lost`), the frame statuses and
-marks (`status`), what a step reports (`results`), loading a finished run's map to resume it (`resume`), the
-hybrid mode's ICP frames (`icp_frames`), the motion prior (`motion`), the map's point count (`map_points`)
-and the frame marks (`marks`).
+The loop is `loop.Pipeline`. Its stages are its own methods; what they share is two records, where tracking
+stands (`state.TrackingState`) and the counts (`state.PipelineStats`), and the map's side, the keyframes' current
+poses and new keyframes (`map_stage`). The policies the loop calls are objects given those in their constructor:
+lost frames and relocalisation (`lost`), revisits that reuse keyframes (`revisit`), map-only entries
+(`map_entries`) and a resumed map's first frames (`resume`, which also loads that map). Beside them: the frame
+statuses and marks (`status`), what a step reports and hands the backend (`results`), the hybrid mode's ICP
+frames (`icp_frames`), the motion prior (`motion`), the map's point count (`map_points`) and the frame marks
+(`marks`).
 """
 
 from .loop import MIN_VALID_DEPTH_PIXELS, FrameSource, Pipeline, check_ground_truth

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol
 
@@ -16,7 +17,7 @@ from ..config import Config
 from ..device import synchronize
 from ..errors import ConfigError, DatasetError
 from ..frames import Frame, FrameRead
-from ..mapping.keyframes import Keyframe, KeyframeMap
+from ..mapping.keyframes import KeyframeMap
 from ..mapping.store import MapSnapshot
 from ..models import Predictor, make_predictor
 from ..retrieval import make_retrieval
@@ -25,14 +26,16 @@ from ..tracking.frontends import make_frontend
 from ..tracking.protocols import FrontEnd
 from ..types import Track
 from .icp_frames import HybridFrames
-from .map_points import MapPointCounter
-from .marks import frame_mark, joined_keyframes
-from .motion import motion_prior
 from .lost import LostFrames
 from .map_entries import MapEntries
-from .revisit import Revisit, Revisits
-from .results import AddedKeyframe, FrameOutcome, StepResult, tracked_result
-from .resume import ResumeError, load_map
+from .map_points import MapPointCounter
+from .map_stage import KeyframeMaker, KeyframePoses
+from .marks import frame_mark, joined_keyframes
+from .motion import motion_prior
+from .results import AddedKeyframe, FrameOutcome, Placed, Revisit, StepResult, tracked_result
+from .resume import ResumeWindow, load_map
+from .revisit import Revisits
+from .state import PipelineStats, TrackingState
 from .status import FrameMark, FrameStatus
 
 log = logging.getLogger(__package__)  # ``pow3rmap.pipeline``, the name log lines have always shown
@@ -65,8 +68,31 @@ def check_ground_truth(frames, predictor: Predictor) -> int:
     return missing
 
 
-class Pipeline(LostFrames, Revisits, MapEntries):
-    """Pow3R-SLAM's per-frame loop, for any predictor (`make_frontend` picks the front end by its ``two_view``)."""
+@dataclass(frozen=True)
+class Tracked:
+    """The front-end stage's outcome for one frame (`Pipeline.step`).
+
+    Attributes:
+        reference: the keyframe it was tracked against (the current one).
+        track: its track (a hybrid ICP frame's alignment as one: overlap as the score, verified).
+        prediction: the front end's prediction for it (None for a hybrid ICP frame: no pass).
+        by_icp: a hybrid ICP frame, which never becomes a keyframe nor updates the map.
+    """
+
+    reference: int
+    track: Track
+    prediction: object = None
+    by_icp: bool = False
+
+
+class Pipeline:
+    """Pow3R-SLAM's per-frame loop, for any predictor (`make_frontend` picks the front end by its ``two_view``).
+
+    Its parts are objects given what they use: the tracking state (`state`) and the counts (`stats`) they share,
+    the keyframes' poses (`keyframe_poses`) and new keyframes (`keyframe_maker`), and the policies `step` calls:
+    lost frames (`lost`), revisits (`revisit`), map-only entries (`map_entries`) and a resumed map's first frames
+    (`resume`).
+    """
 
     def __init__(self, cfg: Config, device: torch.device, predictor: Predictor | None = None,
                  frontend: FrontEnd | None = None, spill_dir: str | Path | None = None):
@@ -82,20 +108,9 @@ class Pipeline(LostFrames, Revisits, MapEntries):
         self.results: list[StepResult] = []
         # Under runtime.profile every stage boundary waits for the device, so stage_ms is each stage's own work.
         self.timer = StageTimer(sync=(lambda: synchronize(device)) if cfg.runtime.profile else None)
-        self.lost_frames = 0
-        self.relocalisations = 0
-        self.skipped_frames = 0  # the skip policy's counts (`process`)
-        self.frames_without_gt = 0
+        self.state = TrackingState()
+        self.stats = PipelineStats()
         self._points = MapPointCounter(cfg.map.conf_threshold)
-        self._T_kf_prev = np.eye(4)  # previous frame relative to the current keyframe
-        self._consecutive_lost = 0
-        # The lost frames since the last tracked one (result position, frame, prediction): tracked again
-        # against the keyframe a relocalisation makes (`_retrack_lost`). Bounded: a re-anchoring ends them.
-        self._lost_recent: list[tuple[int, Frame, object]] = []
-        self.retracked_frames = 0
-        self.resumed_keyframes = 0  # keyframes loaded from a finished run's map (`resume_from`)
-        self.relocalised_at: int | None = None  # the frame that placed a resumed session against that map
-        self._resume_left = 0  # frames that may still try to relocalise against it
         needs_retrieval = cfg.retrieval.enabled and (cfg.backend.enabled or cfg.reloc.enabled)
         self.retrieval = make_retrieval(cfg.retrieval, self.predictor, device) if needs_retrieval else None
         self.backend = (Backend(cfg.backend, self.frontend, self.map, self.retrieval, device, matching=cfg.matching,
@@ -103,8 +118,15 @@ class Pipeline(LostFrames, Revisits, MapEntries):
                                 sync=self.timer.sync, geometry=cfg.geometry_pose)
                         if cfg.backend.enabled else None)
         self.hybrid = HybridFrames(cfg.hybrid, device) if cfg.hybrid.enabled else None
-        self._init_revisits()
-        self._init_map_entries(spill_dir)
+        self.keyframe_poses = KeyframePoses(self.map, self.backend, self.timer)
+        self.keyframe_maker = KeyframeMaker(self.frontend, self.map, self._points, self.state, self.timer)
+        self.lost = LostFrames(cfg.keyframes, self.frontend, self.backend, self.map, self.keyframe_poses,
+                               self.keyframe_maker, self.state, self.stats, self.timer)
+        self.revisit = Revisits(cfg.keyframes, self.frontend, self.map, self.keyframe_poses, self.state, self.stats,
+                                self.timer)
+        self.map_entries = MapEntries(cfg.keyframes, cfg.map, self.frontend, self.map, self._points, self.stats,
+                                      spill_dir)
+        self.resume = ResumeWindow(cfg.resume, self.lost, self.keyframe_maker, self.state, self.stats)
 
     def resume_from(self, snapshot: MapSnapshot) -> None:
         """Continue the map of a finished run (``map.npz``) instead of starting a new one.
@@ -127,23 +149,32 @@ class Pipeline(LostFrames, Revisits, MapEntries):
             raise ConfigError("resuming a map relocalises against it: it needs backend.enabled, retrieval.enabled "
                               "and reloc.enabled")
         load_map(snapshot, self.map, self.device, self.backend.add_resumed_keyframe)
-        self.resumed_keyframes = len(self.map)
-        self._resume_left = self.cfg.resume.window
+        self.stats.resumed_keyframes = len(self.map)
+        self.state.resume_left = self.cfg.resume.window
 
     # -- the paper's Fig. 2, one frame ---------------------------------------------------------
 
     def step(self, frame: Frame) -> StepResult:
-        """Process one frame and return its pose and status (predict → … → map, then the backend)."""
-        result, added = self._front_end_step(frame)
-        if added is not None and self.backend is not None:
-            with self.timer("backend"):
-                if isinstance(added, Revisit):
-                    self.backend.add_revisit(added.tracked_against, added.reused, added.T_tracked_reused)
-                else:
-                    self.backend.add_keyframe(k=added.keyframe, reloc=added.reloc, tracked=added.tracked,
-                                              parent=added.parent)
-        self.results.append(result)
-        return result
+        """Process one frame and return its pose and status: the front end tracks it against the current
+        keyframe, the keyframe rule decides, the map takes it, then the backend connects what changed. A lost
+        frame goes to the backend's relocalisation instead of the decision."""
+        position = len(self.results)
+        if not self.map:
+            placed = self._first_keyframe(frame)
+        elif self.state.resume_left > 0:
+            placed = self.resume.frame(frame, position)  # a resumed map: placed against it before anything else
+        else:
+            tracked = self._front_end(frame)  # predict → scale → track: the front end alone
+            if not tracked.track.ok:
+                placed = self.lost.frame(frame, position, tracked.track.reason, tracked.track.score,
+                                         tracked.prediction)
+            else:
+                placed = self._map_stage(frame, tracked, self._decide(tracked))
+        for earlier, result in placed.retracked:
+            self.results[earlier] = result
+        self._backend_stage(placed.connect)
+        self.results.append(placed.result)
+        return placed.result
 
     def run(self, frames: FrameSource | Iterable[FrameRead] | Iterable[Frame],
             on_step: Callable[[FrameOutcome], None] | None = None) -> list[StepResult]:
@@ -167,22 +198,22 @@ class Pipeline(LostFrames, Revisits, MapEntries):
         """`step` the frame of ``read``, unless the skip policy passes over it.
 
         One broken frame (unreadable image, depth that is invalid or nearly empty) does not end a run: it is
-        skipped with a warning and counted (``skipped_frames``). A predictor that needs ground truth (the
-        oracle) passes over frames without a GT pose (``frames_without_gt``; `check_ground_truth` warned
+        skipped with a warning and counted (``stats.skipped_frames``). A predictor that needs ground truth (the
+        oracle) passes over frames without a GT pose (``stats.frames_without_gt``; `check_ground_truth` warned
         once).
         """
         position, frame = read.position, read.frame
         if frame is None:
             log.warning("skipping frame %d: %s", position, read.error)
-            self.skipped_frames += 1
+            self.stats.skipped_frames += 1
             return FrameOutcome(position, FrameStatus.SKIPPED)
         if self.predictor.needs_ground_truth and frame.pose_gt is None:
-            self.frames_without_gt += 1
+            self.stats.frames_without_gt += 1
             return FrameOutcome(position, FrameStatus.NO_GT)
         if np.count_nonzero(frame.depth) < MIN_VALID_DEPTH_PIXELS:
             log.warning("skipping frame %d (%s): fewer than %d pixels with valid depth",
                         frame.index, frame.name, MIN_VALID_DEPTH_PIXELS)
-            self.skipped_frames += 1
+            self.stats.skipped_frames += 1
             return FrameOutcome(position, FrameStatus.SKIPPED)
         keyframes_before = len(self.map)
         result = self.step(frame)
@@ -196,9 +227,13 @@ class Pipeline(LostFrames, Revisits, MapEntries):
             self.backend.close()
         self.frontend.release_caches()
 
+    def close(self) -> None:
+        """Delete the map entries' spill file, once nothing reads the map any more (after the outputs)."""
+        self.map_entries.close()
+
     def poses(self) -> list[np.ndarray]:
         """(4, 4) float64 T_WC of every processed frame, recomposed from the keyframes' current poses."""
-        return [self._keyframe_pose(r.reference) @ r.T_ref for r in self.results]
+        return [self.keyframe_poses.pose(r.reference) @ r.T_ref for r in self.results]
 
     def frame_marks(self) -> list[str]:
         """One entry per `results`: ``""`` for a posed frame, else why its pose is not one, by precedence
@@ -219,18 +254,26 @@ class Pipeline(LostFrames, Revisits, MapEntries):
         which hold their first session's poses); None without a backend (no graph: nothing to judge)."""
         if self.backend is None:
             return None
-        return joined_keyframes(self.backend.graph.edges, len(self.map), self.resumed_keyframes)
+        return joined_keyframes(self.backend.graph.edges, len(self.map), self.stats.resumed_keyframes)
 
     @property
     def keyframe_edges(self) -> int:
         """Edges between keyframes (the backend's factor graph owns them; 0 without a backend)."""
         return len(self.backend.graph) if self.backend is not None else 0
 
+    @property
+    def map_points(self) -> int:
+        """Keyframe and map-only pixels above map.conf_threshold so far (before voxel down-sampling); one host
+        read when pointmaps were added since the last call, none otherwise."""
+        return self._points.total
+
     def summary(self) -> dict:
         """Backend and relocalisation counters for summary.json."""
-        out: dict[str, object] = {"relocalisations": self.relocalisations, "retracked_frames": self.retracked_frames,
-                                  "revisits": self.revisits, "map_only_redundant": self.map_only_redundant,
-                                  "map_only_entries": len(self.map.map_only), "spilled_entries": self.spilled_entries}
+        out: dict[str, object] = {"relocalisations": self.stats.relocalisations,
+                                  "retracked_frames": self.stats.retracked_frames, "revisits": self.stats.revisits,
+                                  "map_only_redundant": self.stats.map_only_redundant,
+                                  "map_only_entries": len(self.map.map_only),
+                                  "spilled_entries": self.map_entries.spilled_entries}
         out.update(self.frontend.summary())
         if self.hybrid is not None:
             out["hybrid"] = self.hybrid.summary()
@@ -238,119 +281,86 @@ class Pipeline(LostFrames, Revisits, MapEntries):
             out["backend"] = self.backend.summary()
         return out
 
-    # -- the stages before the backend -----------------------------------------------------------
+    # -- the stages ------------------------------------------------------------------------------
 
-    def _front_end_step(self, frame: Frame) -> tuple[StepResult, AddedKeyframe | Revisit | None]:
-        """predict → scale → track → decide → map for one frame: its result, and what the backend connects: the
-        keyframe it added (`Backend.add_keyframe`), the keyframe it reused (`Backend.add_revisit`), or None."""
-        if not self.map:
-            k = self._add_keyframe(frame, np.eye(4))
-            return StepResult(frame.index, frame.timestamp, np.eye(4), FrameStatus.INIT, True), AddedKeyframe(k)
-        if self._resume_left > 0:
-            return self._resume_step(frame)
-        reference = self._reference
+    def _first_keyframe(self, frame: Frame) -> Placed:
+        """The first frame: the first keyframe, at the origin of the world frame."""
+        k = self.keyframe_maker.add(frame, np.eye(4))
+        return Placed(StepResult(frame.index, frame.timestamp, np.eye(4), FrameStatus.INIT, True), AddedKeyframe(k))
+
+    def _front_end(self, frame: Frame) -> Tracked:
+        """predict → scale → track against the current keyframe, from the motion prior; the front end may also try
+        the last frame's pose (ICP converges only locally) and check the result by other means (the sensor front
+        end's feature pose). A hybrid-mode ICP frame is tracked without the network unless ICP refuses it. No
+        world pose is read here: the backend is not asked anything before the frame is tracked."""
+        reference = self.state.reference(len(self.map))
         keyframe = self.map.keyframes[reference]
         if self.hybrid is not None:
             if self.hybrid.due(len(self.results)):
-                result = self._icp_frame(self.hybrid, frame, reference)
-                if result is not None:
-                    return result, None
+                with self.timer("icp"):
+                    r = self.hybrid.track(frame, keyframe, self._motion_prior())
+                if r is not None:
+                    return Tracked(reference, Track(r.T_target_source, True, "", r.inlier_fraction), by_icp=True)
             self.hybrid.network_frame()
         with self.timer("predict"):
             prediction = self.frontend.predict(frame, keyframe)
         with self.timer("scale"):
             prediction = self.frontend.scale(prediction, frame)
         with self.timer("track"):
-            track = self._track(prediction, keyframe)
-        if not track.ok:
-            return self._lost(frame, track.reason, track.score, prediction)
-        self._consecutive_lost = 0
+            track = self.frontend.track(prediction, keyframe, self._motion_prior(), self.state.T_kf_prev)
+        return Tracked(reference, track, prediction)
+
+    def _decide(self, tracked: Tracked) -> bool:
+        """decide: whether the tracked frame becomes a keyframe (a hybrid ICP frame never does)."""
+        if tracked.by_icp:
+            return False
         with self.timer("decide"):
-            new_keyframe = self.frontend.is_new_keyframe(track)
+            return self.frontend.is_new_keyframe(tracked.track)
+
+    def _map_stage(self, frame: Frame, tracked: Tracked, new_keyframe: bool) -> Placed:
+        """map: a frame the rule makes a keyframe makes an existing one current again where it can (a revisit),
+        else becomes one; any other frame is fused into its keyframe and may be kept as a map-only entry. World
+        poses compose the keyframes' current ones: before a keyframe, the backend's last work is joined first."""
+        self.state.consecutive_lost = 0
+        track, reference = tracked.track, tracked.reference
+        if tracked.by_icp:
+            self.state.T_kf_prev = track.T_kf
+            T_WC = self.keyframe_poses.pose(reference) @ track.T_kf
+            return Placed(tracked_result(frame, T_WC, track.score, reference, track.T_kf, by_icp=True))
         revisit = None
         if new_keyframe:
-            self._join_backend()  # the new keyframe's world pose composes the solved one of its reference
-            revisit = self._try_revisit(frame, prediction, track, reference)
-        if revisit is not None:  # the frame was tracked against an existing keyframe, now the current one
-            track, reference = revisit[1], revisit[0].reused
-            keyframe = self.map.keyframes[reference]
-        T_WC = self._keyframe_pose(reference) @ track.T_kf
-        self._lost_recent.clear()
+            self.keyframe_poses.join()  # the new keyframe's world pose composes the solved one of its reference
+            found = self.revisit.attempt(frame, tracked.prediction, track, reference)
+            if found is not None:  # tracked against an existing keyframe, now the current one
+                revisit, track = found
+                reference = revisit.reused
+        T_WC = self.keyframe_poses.pose(reference) @ track.T_kf
+        self.state.lost_recent.clear()
         if new_keyframe and revisit is None:
-            k = self._add_keyframe(frame, T_WC, prediction)
-            return (StepResult(frame.index, frame.timestamp, T_WC, FrameStatus.TRACKED, True, track.score,
-                               reference=k, tracked_against=reference, T_tracked=track.T_kf.copy(),
-                               verified=track.verified),
-                    AddedKeyframe(k, parent=reference))
+            k = self.keyframe_maker.add(frame, T_WC, tracked.prediction)
+            return Placed(StepResult(frame.index, frame.timestamp, T_WC, FrameStatus.TRACKED, True, track.score,
+                                     reference=k, tracked_against=reference, T_tracked=track.T_kf.copy(),
+                                     verified=track.verified),
+                          AddedKeyframe(k, parent=reference))
         with self.timer("map"):
-            self.frontend.update_keyframe(keyframe, track)
-            self._T_kf_prev = track.T_kf
-            self._maybe_add_map_only(frame, prediction, track, reference, T_WC)
-        result = tracked_result(frame, T_WC, track.score, reference, track.T_kf, verified=track.verified)
-        return result, (revisit[0] if revisit is not None else None)
+            self.frontend.update_keyframe(self.map.keyframes[reference], track)
+            self.state.T_kf_prev = track.T_kf
+            self.map_entries.maybe_add(frame, tracked.prediction, track, reference, T_WC)
+        return Placed(tracked_result(frame, T_WC, track.score, reference, track.T_kf, verified=track.verified),
+                      revisit)
 
-    # -- helpers --------------------------------------------------------------------------------
+    def _backend_stage(self, connect: AddedKeyframe | Revisit | None) -> None:
+        """backend: connect the keyframe a frame made, or the one it made current again (edges, the solve)."""
+        if connect is None or self.backend is None:
+            return
+        with self.timer("backend"):
+            if isinstance(connect, Revisit):
+                self.backend.add_revisit(connect.tracked_against, connect.reused, connect.T_tracked_reused)
+            else:
+                self.backend.add_keyframe(k=connect.keyframe, reloc=connect.reloc, tracked=connect.tracked,
+                                          parent=connect.parent)
 
-    def _icp_frame(self, hybrid: HybridFrames, frame: Frame, reference: int) -> StepResult | None:
-        """A hybrid ICP frame: tracked without the network, or None (fall back to a pass) when refused."""
-        keyframe = self.map.keyframes[reference]
-        with self.timer("icp"):
-            r = hybrid.track(frame, keyframe, self._initial_T_kf_f(keyframe))
-        if r is None:
-            return None
-        self._consecutive_lost = 0
-        self._T_kf_prev = r.T_target_source
-        T_WC = self._keyframe_pose(reference) @ r.T_target_source
-        return tracked_result(frame, T_WC, r.inlier_fraction, reference, r.T_target_source, by_icp=True)
-
-    def _resume_step(self, frame: Frame) -> tuple[StepResult, AddedKeyframe | None]:
-        """A frame of a resumed session before one relocalised: tried against the map like a lost frame."""
-        result, added = self._lost(frame, "not yet placed against the resumed map", float("nan"), reinit=False,
-                                   strict=self.cfg.resume.strict)
-        if result.status == FrameStatus.RELOCALISED:
-            self._resume_left, self.relocalised_at = 0, frame.index
-            return result, added
-        self._resume_left -= 1
-        if self._resume_left == 0:
-            if self.cfg.resume.on_fail == "stop":
-                raise ResumeError(f"no frame relocalised against the resumed map within resume.window = "
-                                  f"{self.cfg.resume.window} frames (the sequence may not see that place; "
-                                  "resume.on_fail: new_map starts a new map instead)")
-            log.warning("frame %d: no frame relocalised against the resumed map in %d frames; a new map starts "
-                        "here, disconnected from it", frame.index, self.cfg.resume.window)
-            k = self._add_keyframe(frame, result.T_WC)
-            return (StepResult(frame.index, frame.timestamp, result.T_WC, FrameStatus.LOST, True,
-                               result.inlier_fraction, result.reason, reference=k), AddedKeyframe(k, tracked=False))
-        return result, added
-
-    def _track(self, prediction, keyframe: Keyframe) -> Track:
-        """Track from the motion prior; the front end may also try the last frame's pose (ICP converges only
-        locally) and check the result by other means (the sensor front end's feature pose)."""
-        return self.frontend.track(prediction, keyframe, self._initial_T_kf_f(keyframe), self._T_kf_prev)
-
-    def _join_backend(self) -> None:
-        """Deferred mode: wait for the last keyframe's backend work and write its poses (`backend.deferred`); the
-        pipeline joins only here, at the points it defines, so the outputs do not depend on the scheduler."""
-        if self.backend is not None:
-            with self.timer("join"):
-                self.backend.join()
-
-    def _keyframe_pose(self, k: int) -> np.ndarray:
-        if self.backend is not None:
-            return self.backend.pose(k)  # under the backend's lock: a solve may be writing poses
-        return self.map.keyframes[k].T_WC
-
-    def _initial_T_kf_f(self, keyframe: Keyframe) -> np.ndarray:
+    def _motion_prior(self) -> np.ndarray:
         """The tracker's starting pose for the new frame, relative to the current keyframe (`motion_prior`)."""
-        return motion_prior(self.cfg.tracking.init, self.results, self._T_kf_prev, self._reference)
-
-    def _add_keyframe(self, frame: Frame, T_WC: np.ndarray, prediction=None, reloc=None) -> int:
-        """Make ``frame`` the current keyframe (from its tracking pass, a fresh single-view pass, or an
-        accepted relocalisation); returns its index, which the caller hands to the backend."""
-        with self.timer("map"):
-            pointmap = self.frontend.start_keyframe(frame, prediction, reloc.pointmap if reloc is not None else None)
-            k = self._current = self.map.add(Keyframe(frame.index, frame.timestamp, T_WC.copy(), frame.K.copy(),
-                                                      pointmap, frame, self.frontend.keyframe_features()))
-            self._points.add(pointmap)
-        self._T_kf_prev = np.eye(4)
-        return k
+        return motion_prior(self.cfg.tracking.init, self.results, self.state.T_kf_prev,
+                            self.state.reference(len(self.map)))

@@ -1,5 +1,5 @@
-"""Map-only entries (`MapEntries`, a part of `pow3rmap.pipeline.Pipeline`; paper Sec. III-F, docs/map.md §Long
-sessions): which tracked frames are kept for the map, and where their images are held.
+"""Map-only entries (`MapEntries`, a policy `pow3rmap.pipeline.Pipeline` calls for a tracked frame; paper
+Sec. III-F, docs/map.md §Long sessions): which tracked frames are kept for the map, and where their images are held.
 
 - A frame whose track says it sees what its keyframe does not (the front end's ``wants_map_only``) is kept,
   at most one every ``keyframes.map_only_min_gap`` frames and ``keyframes.map_only_max`` in all, unless more
@@ -16,37 +16,35 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Config
+from ..config import KeyframeConfig, MapConfig
 from ..frames import Frame
 from ..geometry.pose_agreement import seen_by
 from ..mapping.keyframes import EntryImage, KeyframeMap, MapOnlyKeyframe
 from ..mapping.spill import SpillStore
 from ..tracking.protocols import FrontEnd
+from ..types import Track
 from .map_points import MapPointCounter
+from .state import PipelineStats
 
 MIB = 2**20
 
 
 class MapEntries:
-    """The pipeline's map-only entries (a base class of `Pipeline`, which sets the attributes below and calls
-    `_init_map_entries`)."""
+    """The pipeline's map-only entries: which tracked frames it keeps, and where their images are held.
+    ``rule``: ``keyframes`` (``map_only_*``); ``spill_dir``: where entries spill to (``map.spill_dir`` first,
+    then the caller's folder, else the system's temporary folder); the others are the loop's own objects."""
 
-    cfg: Config
-    frontend: FrontEnd
-    map: KeyframeMap
-    _points: MapPointCounter
-
-    def _init_map_entries(self, spill_dir: str | Path | None) -> None:
-        self.map_only_redundant = 0  # candidates an earlier entry already saw
+    def __init__(self, rule: KeyframeConfig, map_cfg: MapConfig, frontend: FrontEnd, kmap: KeyframeMap,
+                 points: MapPointCounter, stats: PipelineStats, spill_dir: str | Path | None = None):
+        self.rule = rule
+        self.spill_after_mb = map_cfg.spill_after_mb
+        self.frontend = frontend
+        self.map = kmap
+        self.points = points
+        self.stats = stats
         self._held_bytes = 0  # map-only images in memory
-        self._spill_dir = self.cfg.map.spill_dir or spill_dir
+        self._spill_dir = map_cfg.spill_dir or spill_dir
         self._spill: SpillStore | None = None
-
-    @property
-    def map_points(self) -> int:
-        """Keyframe and map-only pixels above map.conf_threshold so far (before voxel down-sampling); one host
-        read when pointmaps were added since the last call, none otherwise."""
-        return self._points.total
 
     @property
     def spilled_entries(self) -> int:
@@ -57,34 +55,35 @@ class MapEntries:
         if self._spill is not None:
             self._spill.close()
 
-    def _maybe_add_map_only(self, frame: Frame, prediction, track, reference: int, T_WC: np.ndarray) -> None:
+    def maybe_add(self, frame: Frame, prediction, track: Track, reference: int, T_WC: np.ndarray) -> None:
         """Keep ``frame`` (tracked as ``track`` against keyframe ``reference``, at world pose ``T_WC``) as a map-only
         entry when it densifies the map; it never touches the estimator."""
-        rule = self.cfg.keyframes
+        rule = self.rule
         if len(self.map.map_only) >= rule.map_only_max:
             return
         if self.map.map_only and frame.index - self.map.map_only[-1].frame_index < rule.map_only_min_gap:
             return
-        if not self.frontend.wants_map_only(track) or self._map_only_is_redundant(frame, T_WC):
+        if not self.frontend.wants_map_only(track) or self._is_redundant(frame, T_WC):
             return
         pointmap = self.frontend.map_only_pointmap(frame, prediction)
-        self._points.add(pointmap)
+        self.points.add(pointmap)
         self.map.map_only.append(MapOnlyKeyframe(reference, track.T_kf.copy(), frame.index, frame.timestamp,
                                                  frame.K.copy(), self._held(EntryImage.of(pointmap))))
 
-    def _map_only_is_redundant(self, frame: Frame, T_WC: np.ndarray) -> bool:
-        seen = self.cfg.keyframes.map_only_seen
+    def _is_redundant(self, frame: Frame, T_WC: np.ndarray) -> bool:
+        """Whether an entry kept before sees more than ``keyframes.map_only_seen`` of the frame's points (counted)."""
+        seen = self.rule.map_only_seen
         if seen >= 1.0 or not self.map.map_only:
             return False
         poses = np.stack([m.T_WC(self.map) for m in self.map.map_only])
         if not (seen_by(frame.depth, frame.K, T_WC, poses) > seen).any():
             return False
-        self.map_only_redundant += 1
+        self.stats.map_only_redundant += 1
         return True
 
     def _held(self, image: EntryImage) -> EntryImage:
         """``image`` in memory, or in the spill file once the memory's share is used up."""
-        limit = self.cfg.map.spill_after_mb
+        limit = self.spill_after_mb
         if limit is None or self._held_bytes + image.nbytes <= limit * MIB:
             self._held_bytes += image.nbytes
             return image

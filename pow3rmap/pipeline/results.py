@@ -1,5 +1,5 @@
-"""What the pipeline reports per frame (`StepResult`, `FrameOutcome`) and what its front-end stages hand
-the backend (`AddedKeyframe`)."""
+"""What the pipeline reports per frame (`StepResult`, `FrameOutcome`), what its stages hand the backend
+(`AddedKeyframe`, `Revisit`) and what a stage decided for one frame (`Placed`)."""
 
 from __future__ import annotations
 
@@ -106,3 +106,36 @@ class AddedKeyframe:
     reloc: Relocalisation | None = None
     tracked: bool = True
     parent: int | None = None
+
+
+@dataclass(frozen=True)
+class Revisit:
+    """A frame that made keyframe ``reused`` current again instead of making a new keyframe.
+
+    Attributes:
+        tracked_against: the keyframe it was tracked against first (the current one until then).
+        reused: the existing keyframe it was then tracked against.
+        T_tracked_reused: (4, 4) float64 the reused keyframe's camera in the first one's, from the frame's two
+            tracks (T_tracked_frame · T_reused_frame⁻¹): the backend's measured relative pose for their edge.
+    """
+
+    tracked_against: int
+    reused: int
+    T_tracked_reused: np.ndarray
+
+
+@dataclass(frozen=True)
+class Placed:
+    """What a stage of `Pipeline.step` decided for one frame.
+
+    Attributes:
+        result: the frame's result (appended to `Pipeline.results`).
+        connect: what the backend connects: the keyframe the frame made (`Backend.add_keyframe`), the keyframe
+            it made current again (`Backend.add_revisit`), or None.
+        retracked: (position in `Pipeline.results`, new result) for earlier lost frames tracked again after a
+            relocalisation; they replace the old results.
+    """
+
+    result: StepResult
+    connect: AddedKeyframe | Revisit | None = None
+    retracked: tuple[tuple[int, StepResult], ...] = ()

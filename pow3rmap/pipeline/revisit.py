@@ -1,4 +1,5 @@
-"""Revisits reuse the map (`Revisits`, a part of `pow3rmap.pipeline.Pipeline`; docs/map.md §Long sessions).
+"""Revisits reuse the map (`Revisits`, a policy `pow3rmap.pipeline.Pipeline` calls where a keyframe is due;
+docs/map.md §Long sessions).
 
 A camera that walks the same rooms again should track against the keyframes already there, not add new ones:
 the map then grows with the area covered, not with the minutes recorded, and a revisit corrects the drift
@@ -18,12 +19,9 @@ per candidate and its keyframes carry fused passes; ``keyframes.revisit: reuse``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-from ..config import Config
+from ..config import KeyframeConfig
 from ..errors import ConfigError
 from ..frames import Frame
 from ..geometry.pose_agreement import most_seen, seen_by
@@ -31,27 +29,14 @@ from ..mapping.keyframes import KeyframeMap
 from ..timing import StageTimer
 from ..tracking.protocols import FrontEnd
 from ..types import Track
+from .map_stage import KeyframePoses
+from .results import Revisit
+from .state import PipelineStats, TrackingState
 
 
-@dataclass(frozen=True)
-class Revisit:
-    """A frame that made keyframe ``reused`` current again instead of making a new keyframe.
-
-    Attributes:
-        tracked_against: the keyframe it was tracked against first (the current one until then).
-        reused: the existing keyframe it was then tracked against.
-        T_tracked_reused: (4, 4) float64 the reused keyframe's camera in the first one's, from the frame's two
-            tracks (T_tracked_frame · T_reused_frame⁻¹): the backend's measured relative pose for their edge.
-    """
-
-    tracked_against: int
-    reused: int
-    T_tracked_reused: np.ndarray
-
-
-def revisits_enabled(cfg: Config, frontend: FrontEnd) -> bool:
-    """``keyframes.revisit`` resolved for this front end (auto: where the front end reuses keyframes)."""
-    mode = cfg.keyframes.revisit
+def revisits_enabled(rule: KeyframeConfig, frontend: FrontEnd) -> bool:
+    """``keyframes.revisit`` (in ``rule``) resolved for this front end (auto: where the front end reuses keyframes)."""
+    mode = rule.revisit
     able = bool(getattr(frontend, "reuses_keyframes", False))
     if mode == "reuse" and not able:
         raise ConfigError("keyframes.revisit: reuse needs the sensor front end (two-view front ends do not reuse "
@@ -60,42 +45,36 @@ def revisits_enabled(cfg: Config, frontend: FrontEnd) -> bool:
 
 
 class Revisits:
-    """The pipeline's reuse of its keyframes (a base class of `Pipeline`, which sets the attributes below, calls
-    `_init_revisits` and defines `_keyframe_pose`)."""
+    """The pipeline's reuse of its keyframes, where the keyframe rule asks for a new one. ``rule``: ``keyframes``
+    (``revisit``, ``revisit_candidates``, ``revisit_overlap``); the others are the loop's own objects. Raises
+    `ConfigError` when ``keyframes.revisit: reuse`` is asked of a front end that cannot reuse keyframes."""
 
-    cfg: Config
-    frontend: FrontEnd
-    map: KeyframeMap
-    timer: StageTimer
+    def __init__(self, rule: KeyframeConfig, frontend: FrontEnd, kmap: KeyframeMap, poses: KeyframePoses,
+                 state: TrackingState, stats: PipelineStats, timer: StageTimer):
+        self.rule = rule
+        self.frontend = frontend
+        self.map = kmap
+        self.poses = poses
+        self.state = state
+        self.stats = stats
+        self.timer = timer
+        self.enabled = revisits_enabled(rule, frontend)
 
-    def _init_revisits(self) -> None:
-        self._current = -1  # the keyframe frames are tracked against (-1: the latest, as after `resume_from`)
-        self._revisit = revisits_enabled(self.cfg, self.frontend)
-        self.revisits = 0  # keyframes reused instead of new ones
-
-    @property
-    def _reference(self) -> int:
-        """The current keyframe: the one frames are tracked against."""
-        return self._current if self._current >= 0 else len(self.map) - 1
-
-    if TYPE_CHECKING:
-        def _keyframe_pose(self, k: int) -> np.ndarray: ...
-
-    def _try_revisit(self, frame: Frame, prediction, track: Track, reference: int) -> tuple[Revisit, Track] | None:
+    def attempt(self, frame: Frame, prediction, track: Track, reference: int) -> tuple[Revisit, Track] | None:
         """Where keyframe ``reference`` would hand over to a new keyframe: an existing keyframe the frame (tracked
-        as ``track`` against ``reference``) is tracked against instead, which becomes the current keyframe; the
-        `Revisit` and the frame's track against it, or None."""
-        if not self._revisit or len(self.map) < 2:
+        as ``track`` against ``reference``) is tracked against instead, which becomes the current keyframe
+        (``state.current``); the `Revisit` and the frame's track against it, or None."""
+        if not self.enabled or len(self.map) < 2:
             return None
-        rule = self.cfg.keyframes
+        rule = self.rule
         with self.timer("revisit"):
-            T_WC = self._keyframe_pose(reference) @ track.T_kf
+            T_WC = self.poses.pose(reference) @ track.T_kf
             for c in self._overlapping_keyframes(frame, T_WC, exclude=reference)[:rule.revisit_candidates]:
-                T_init = np.linalg.inv(self._keyframe_pose(c)) @ T_WC
+                T_init = np.linalg.inv(self.poses.pose(c)) @ T_WC
                 again = self.frontend.track(prediction, self.map.keyframes[c], T_init, T_init)
                 if again.ok and again.verified and again.score >= rule.revisit_overlap:
-                    self.revisits += 1
-                    self._current = c
+                    self.stats.revisits += 1
+                    self.state.current = c
                     self.frontend.reuse_keyframe(self.map.keyframes[c])
                     return Revisit(reference, c, track.T_kf @ np.linalg.inv(again.T_kf)), again
         return None
@@ -104,6 +83,5 @@ class Revisits:
         """Keyframes other than ``exclude`` whose views hold at least ``keyframes.revisit_overlap`` of the frame's
         points at world pose ``T_WC`` (at the current poses), most overlapping first."""
         ids = [k for k in range(len(self.map)) if k != exclude]
-        overlap = seen_by(frame.depth, frame.K, T_WC, np.stack([self._keyframe_pose(k) for k in ids]))
-        return [ids[i] for i in most_seen(overlap, self.cfg.keyframes.revisit_overlap)]
-
+        overlap = seen_by(frame.depth, frame.K, T_WC, np.stack([self.poses.pose(k) for k in ids]))
+        return [ids[i] for i in most_seen(overlap, self.rule.revisit_overlap)]

@@ -61,7 +61,7 @@ def run(frames, cfg, device) -> dict:
         "poses": rigid_matrices(pipeline.poses()),
         "kf_stamps": np.array([k.timestamp for k in pipeline.map]),
         "kf_poses": rigid_matrices([k.T_WC for k in pipeline.map]),
-        "keyframes": len(pipeline.map), "lost": pipeline.lost_frames, "relocalisations": pipeline.relocalisations,
+        "keyframes": len(pipeline.map), "lost": pipeline.stats.lost_frames, "relocalisations": pipeline.stats.relocalisations,
         "marks": pipeline.frame_marks(),  # '' for the frames trajectory.txt writes as posed
         "solves": [s.__dict__ for s in backend.solves] if backend else [],
     }

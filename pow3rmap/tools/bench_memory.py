@@ -125,7 +125,7 @@ def long_session(pipeline: Pipeline, frames, every: int) -> tuple[list[dict], ob
                 rows.append({"frames": done, "peak_rss_mib": peak_rss_mib(), "rss_mib": rss_mib(),
                              "keyframes": len(pipeline.map), "entries": len(pipeline.map) + len(pipeline.map.map_only),
                              "fps": (done - (rows[-1]["frames"] if rows else 0)) / (now - t_block),
-                             "lost": pipeline.lost_frames})
+                             "lost": pipeline.stats.lost_frames})
                 t_block = now
     return rows, held_at_the_end(pipeline)
 
@@ -219,9 +219,9 @@ def main() -> int:
         first_pass = next((r for r in rows if r["frames"] >= len(seq)), rows[-1])
         print(f"all-frame ATE {ate:.2f} cm; keyframes after the first pass {first_pass['keyframes']}, at the end "
               f"{rows[-1]['keyframes']} ({rows[-1]['keyframes'] / first_pass['keyframes']:.2f}x); FPS of the last "
-              f"block / the first {rows[-1]['fps'] / rows[0]['fps']:.2f}; revisits {pipeline.revisits} "
-              f"({revisit_edges} revisit edges), redundant map-only candidates {pipeline.map_only_redundant}; lost "
-              f"{pipeline.lost_frames}")
+              f"block / the first {rows[-1]['fps'] / rows[0]['fps']:.2f}; revisits {pipeline.stats.revisits} "
+              f"({revisit_edges} revisit edges), redundant map-only candidates {pipeline.stats.map_only_redundant}; lost "
+              f"{pipeline.stats.lost_frames}")
         if args.png:
             plot(args.png, rows, f"{Path(args.seq).name}: forward, then backward, {args.ping_pong} times")
             print(f"plot: {args.png}")

@@ -57,7 +57,7 @@ def pow3rmap_run(frames, cfg, device) -> dict:
     backend = pipeline.summary().get("backend", {})
     return {
         "frames": len(frames), "fps": len(frames) / loop_s, "loop_s": loop_s, "keyframes": len(pipeline.map),
-        "lost": pipeline.lost_frames, "loop_edges": backend.get("loop_edges", 0), "mode": backend.get("mode"),
+        "lost": pipeline.stats.lost_frames, "loop_edges": backend.get("loop_edges", 0), "mode": backend.get("mode"),
         "stage_ms": {k: v / len(frames) for k, v in pipeline.timer.totals_ms.items()},  # per frame, all frames
         "keyframe_ms_median": backend.get("keyframe_ms_median"), "keyframe_ms_p95": backend.get("keyframe_ms_p95"),
         "joins_waited": backend.get("joins_waited"), "join_wait_ms": backend.get("join_wait_ms"),

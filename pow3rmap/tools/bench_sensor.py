@@ -52,7 +52,7 @@ def run_pow3rmap(frames, cfg, device):
     poses = rigid_matrices(pipeline.poses())
     summary = pipeline.summary()
     backend = summary.get("backend", {})
-    return poses, times, {"keyframes": len(pipeline.map), "lost": pipeline.lost_frames,
+    return poses, times, {"keyframes": len(pipeline.map), "lost": pipeline.stats.lost_frames,
                           "solves": backend.get("solves", 0), "loop_edges": backend.get("loop_edges", 0),
                           "icp_frames": summary.get("hybrid", {}).get("icp_frames", 0),
                           "stage_ms": pipeline.timer.means_ms()}

@@ -93,10 +93,10 @@ def account(pipeline) -> Ledger:
     for _frame, geometry in getattr(frontend, "_geometries", {}).values():
         # FPFH (33, N) and the cloud's points and normals, float64 in Open3D's own buffers.
         ledger.add_owner("pyramid caches", geometry, geometry.fpfh.data.nbytes + 2 * 3 * 8 * len(geometry.cloud.points))
-    for _position, frame, prediction in pipeline._lost_recent:
-        ledger.add("frames kept", frame.rgb)
-        ledger.add("frames kept", frame.depth)
-        pyramid = getattr(prediction, "pyramid", None)
+    for lost in pipeline.state.lost_recent:
+        ledger.add("frames kept", lost.frame.rgb)
+        ledger.add("frames kept", lost.frame.depth)
+        pyramid = getattr(lost.prediction, "pyramid", None)
         if pyramid is not None:
             ledger.add_owner("frames kept", pyramid, pyramid.nbytes)
     return ledger

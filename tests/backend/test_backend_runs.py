@@ -171,7 +171,7 @@ def test_relocalisation_recovers_after_dropped_frames():
     # relocalised pose; tracking continues from there, not from the stale pre-loss pose.
     pipeline, results, revisit = _run_kidnapped()
     assert [r.status for r in results[:3]] == [RELOCALISED] * 3
-    assert pipeline.relocalisations == 3
+    assert pipeline.stats.relocalisations == 3
     summary = pipeline.summary()["backend"]
     assert summary["reloc_successes"] == 3 and summary["reloc_edges"] >= 3
     # Measured 0.2 mm: the same images relocalise onto the same place (ICP on exact synthetic depth).

@@ -106,7 +106,7 @@ def test_deferred_work_gives_single_modes_poses_and_edges_bit_for_bit():
     single, deferred = _run(frames, "single"), _run(frames, "auto")
     s = deferred.summary()["backend"]
     assert s["mode"] == "deferred" and s["joins"] == len(deferred.map)
-    assert single.summary()["backend"]["loop_edges"] >= 5 and single.relocalisations == 1
+    assert single.summary()["backend"]["loop_edges"] >= 5 and single.stats.relocalisations == 1
     assert FrameStatus.RELOCALISED in [r.status for r in deferred.results]
     assert [(e.i, e.j, e.kind) for e in single.backend.graph.edges] == \
         [(e.i, e.j, e.kind) for e in deferred.backend.graph.edges]

@@ -60,7 +60,7 @@ def test_without_a_backend_nothing_is_disconnected():
     pipeline = _run(GAP, "backend.enabled=false")
     marks = pipeline.frame_marks()
     # No graph to judge the re-anchored part by: only the lost frames are marked (the same 3 as with it).
-    assert marks.count(MARK_LOST) == pipeline.lost_frames == 3
+    assert marks.count(MARK_LOST) == pipeline.stats.lost_frames == 3
     assert MARK_DISCONNECTED not in marks and marks.count("") == 22 - 3
 
 
@@ -90,7 +90,7 @@ def test_unverified_comes_after_lost_and_before_disconnected(gap_run, monkeypatc
 def test_a_resumed_maps_keyframes_count_as_joined_to_keyframe_0(gap_run, monkeypatch):
     # Were keyframes 0-2 a resumed map's (held where their session put them), the part that starts at
     # keyframe 2 is anchored there: the 11 frames tracked from it are posed; the lost frames stay lost.
-    monkeypatch.setattr(gap_run, "resumed_keyframes", gap_run.results[10].reference + 1)
+    monkeypatch.setattr(gap_run.stats, "resumed_keyframes", gap_run.results[10].reference + 1)
     assert gap_run.frame_marks() == [""] * 8 + [MARK_LOST] * 3 + [""] * 11
 
 

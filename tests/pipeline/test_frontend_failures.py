@@ -56,7 +56,7 @@ def test_non_finite_pointmaps_lose_the_frame_and_the_run_goes_on(frames, value):
     assert results[2].status == LOST and results[2].reason
     assert np.all(np.isfinite(results[2].T_WC))
     assert results[3].status == TRACKED and results[4].status == TRACKED
-    assert pipeline.lost_frames == 1
+    assert pipeline.stats.lost_frames == 1
     # The frames after the bad one are still right: within 1 mm of GT (exact oracle, clean depth).
     err = np.linalg.inv(frames[4].pose_gt) @ frames[0].pose_gt @ results[4].T_WC
     assert np.linalg.norm(err[:3, 3]) < 1e-3
@@ -79,7 +79,7 @@ def test_a_single_plane_is_tracked_close_to_gt(frames):
     wall = [Frame(f.index, f.timestamp, f.rgb, np.full_like(f.depth, 1.5), f.K, f.pose_gt, f.name) for f in frames]
     pipeline, results = _run(wall, OraclePredictor(load_config().oracle, CPU))
     assert [r.status for r in results[1:]] == [TRACKED] * (len(wall) - 1)
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     for i in range(1, len(wall)):
         err = np.linalg.inv(wall[i].pose_gt) @ wall[0].pose_gt @ results[i].T_WC
         assert np.linalg.norm(err[:3, 3]) < 0.01 and _rotation_deg(err[:3, :3]) < 0.5

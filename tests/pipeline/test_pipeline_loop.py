@@ -41,7 +41,7 @@ def test_unreadable_and_empty_frames_are_skipped_counted_and_reported(frames):
     results = pipeline.run(Flaky(source, bad=2), seen.append)
     assert seen[2].status == SKIPPED and seen[4].status == SKIPPED
     assert [o.position for o in seen] == list(range(5))
-    assert pipeline.skipped_frames == 2 and len(results) == 3
+    assert pipeline.stats.skipped_frames == 2 and len(results) == 3
     assert [r.index for r in results] == [frames[i].index for i in (0, 1, 3)]
     assert seen[0].new_keyframe is pipeline.map.keyframes[0]  # the first frame starts the map
     assert all(o.result is None and o.frame is None for o in (seen[2], seen[4]))
@@ -53,8 +53,8 @@ def test_the_oracle_passes_over_frames_without_ground_truth(frames):
     pipeline = Pipeline(load_config(overrides=["model.name=oracle"]), CPU)
     seen = []
     pipeline.run(source, seen.append)
-    assert seen[3].status == NO_GT and pipeline.frames_without_gt == 1
-    assert len(pipeline.results) == 4 and pipeline.skipped_frames == 0
+    assert seen[3].status == NO_GT and pipeline.stats.frames_without_gt == 1
+    assert len(pipeline.results) == 4 and pipeline.stats.skipped_frames == 0
     # Exact oracle on clean synthetic depth: the frames around the gap are still placed within 1 mm of GT.
     for r in pipeline.results:
         gt = next(f.pose_gt for f in frames if f.index == r.index)

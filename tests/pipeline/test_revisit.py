@@ -44,11 +44,11 @@ def test_going_back_over_the_bundled_sample_makes_no_keyframe():
     # pose at most (2.5 mm without revisits); 3 mm leaves room for the ICP's convergence on another CPU.
     seq = open_sequence(BUNDLED_SAMPLE)
     pipeline, frames, first = _ping_pong(seq, 2)
-    assert first == 2 and len(pipeline.map) == first and pipeline.revisits >= 1
-    assert pipeline.lost_frames == 0 and _replay_distances(pipeline, frames, len(seq)).max() < 0.003
-    assert pipeline.summary()["revisits"] == pipeline.revisits
+    assert first == 2 and len(pipeline.map) == first and pipeline.stats.revisits >= 1
+    assert pipeline.stats.lost_frames == 0 and _replay_distances(pipeline, frames, len(seq)).max() < 0.003
+    assert pipeline.summary()["revisits"] == pipeline.stats.revisits
     never, _, _ = _ping_pong(seq, 2, "keyframes.revisit=never")
-    assert never.revisits == 0 and len(never.map) > first
+    assert never.stats.revisits == 0 and len(never.map) > first
 
 
 @pytest.mark.skipif(not KITCHEN.is_dir(), reason="../shared/data/7scenes_redkitchen_first500 is not present")
@@ -59,7 +59,7 @@ def test_a_kitchen_round_trip_at_stride_8_keeps_its_keyframes_and_its_accuracy()
     # first pass's keyframes, ATE within 4.5 cm, nothing lost.
     seq = open_sequence(KITCHEN, stride=8)
     pipeline, frames, first = _ping_pong(seq, 1)
-    assert len(pipeline.map) <= 1.25 * first and pipeline.revisits >= 5 and pipeline.lost_frames == 0
+    assert len(pipeline.map) <= 1.25 * first and pipeline.stats.revisits >= 5 and pipeline.stats.lost_frames == 0
     P, G = np.stack(pipeline.poses())[:, :3, 3], frames.gt_poses[:, :3, 3]
     from pow3rmap.geometry.umeyama import umeyama
 
@@ -70,4 +70,4 @@ def test_a_kitchen_round_trip_at_stride_8_keeps_its_keyframes_and_its_accuracy()
 def test_two_view_front_ends_do_not_reuse_keyframes_yet():
     with pytest.raises(ConfigError, match="keyframes.revisit: reuse needs the sensor front end"):
         Pipeline(load_config(None, ["model.name=oracle", "keyframes.revisit=reuse"]), torch.device("cpu"))
-    assert not Pipeline(load_config(None, ["model.name=oracle"]), torch.device("cpu"))._revisit
+    assert not Pipeline(load_config(None, ["model.name=oracle"]), torch.device("cpu")).revisit.enabled

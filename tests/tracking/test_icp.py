@@ -101,13 +101,13 @@ def test_pipeline_counts_lost_frames_and_keeps_going(frames):
     first, second = pipeline.step(wall), pipeline.step(dataclasses.replace(wall, index=2))
     assert first.status == LOST and not first.keyframe
     assert second.status == LOST and second.keyframe  # re-anchored after 2 lost frames in a row
-    assert pipeline.lost_frames == 2
+    assert pipeline.stats.lost_frames == 2
     assert np.all(np.isfinite(first.T_WC))
     # Now the keyframe is the wall itself: a single plane against a single plane is degenerate (the
     # normal equations are singular), which must come back as a status, not an exception.
     third = pipeline.step(dataclasses.replace(wall, index=3))
     assert third.status == LOST and "singular" in third.reason
-    assert pipeline.lost_frames == 3
+    assert pipeline.stats.lost_frames == 3
 
 
 def test_default_config_is_the_documented_one():

@@ -94,7 +94,7 @@ def test_a_jump_back_is_lost_and_relocalised_without_forcing_the_loss():
     keep = list(range(0, 30)) + list(range(2, 10))
     pipeline, results = _run(seq, keep)
     assert results[30].status == RELOCALISED
-    assert pipeline.relocalisations >= 1
+    assert pipeline.stats.relocalisations >= 1
     poses = pipeline.poses()
     # The revisited frames against their own first-pass poses (same images, same place): measured 0.2-2.3 cm;
     # 4 cm is twice the per-frame accuracy of the sensor front end on fr1/rpy (two poses compared).
@@ -113,7 +113,7 @@ def test_kitchen_every_16th_frame_is_tracked_without_loss_and_closes_loops():
     seq = open_sequence(KITCHEN, stride=16)
     indices = list(range(len(seq)))
     pipeline, results = _run(seq, indices)
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     assert all(r.status in ("init", TRACKED) for r in results)
     assert pipeline.summary()["backend"]["loop_edges"] >= 1
     stamps = np.array([r.timestamp for r in results])
@@ -201,7 +201,7 @@ def test_frames_lost_just_before_a_relocalisation_are_tracked_again_against_it(m
     again = pipeline.results[30]
     assert again.status == TRACKED and again.reason == "tracked again after relocalisation"
     # lost_frames counts the relocalised frame (a loss that relocalisation ended), no longer frame 4's copy.
-    assert pipeline.retracked_frames == 1 and pipeline.lost_frames == 1
+    assert pipeline.stats.retracked_frames == 1 and pipeline.stats.lost_frames == 1
     assert pipeline.frame_marks()[30] == ""  # written as a posed row
     poses = pipeline.poses()
     # Measured 0.2-2.3 cm for relocalised revisits of this clip; 4 cm: twice the front end's per-frame accuracy.

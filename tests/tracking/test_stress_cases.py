@@ -97,7 +97,7 @@ def test_the_kitchen_without_texture_is_tracked_and_closes_loops_from_geometry(k
     # are the textured kitchen's ~3 cm floor plus 1-1.5 cm.
     pipeline, score = _run(stress.grey_case(kitchen, stride))
     summary = pipeline.summary()
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     assert summary["backend"]["loop_edges"] >= 5  # loops come from the poses and are verified by geometry
     assert summary["tracking"]["geometric_poses"] >= 1
     assert score.ate_se3 < ate_cm / 100
@@ -112,7 +112,7 @@ def test_the_fastest_rotation_at_a_lower_frame_rate_is_tracked(kitchen, stride):
     # and the motion model doubled it (5.3 cm, worst 10.9 cm). The bounds: the kitchen's ~3 cm floor and the
     # ground truth's own swing in this window (Open3D's frames are up to 6 cm off at stride 2), plus 2-3 cm.
     pipeline, score = _run(stress.fastest_case(kitchen, stride))
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     assert score.ate_se3 < 0.055 and score.worst < 0.09
 
 
@@ -122,7 +122,7 @@ def test_an_eight_frame_gap_inside_the_rotation_is_bridged_by_the_feature_pose(k
     # from its keyframe. The feature check restarts ICP from the feature pose (measured), no frame is lost, and
     # the SE3 ATE is 6.9 cm with the worst frame 10.1 cm (the ground truth's own swing there; Open3D: 17 cm).
     pipeline, score = _run(stress.gap_case(kitchen, gap=8))
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     assert pipeline.summary()["tracking"]["restarted"] >= 1
     assert score.worst < 0.13
 
@@ -133,7 +133,7 @@ def test_clean_icl_frames_track_to_a_few_millimetres():
     # 1-2 mm of the ground truth where it exists): measured 4.0 mm ATE, worst 8 mm. 6 mm / 12 mm leave room for
     # the reference's own error.
     pipeline, score = _run(stress.icl_case(ICL, PRESET_DIR / "calib" / "augmented_icl_nuim.yaml"))
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     assert score.ate_se3 < 0.006 and score.worst < 0.012
 
 
@@ -198,7 +198,7 @@ def test_fr1_with_its_far_depth_frames_is_tracked(fr1_runs):
     # The far frames are the noisy ones (Kinect noise ~4x the desk's at 2.5-3 m) and where the clip drifts: their
     # error is ~1.8x the clip's. Bounds and their margin: FR1_* above.
     pipeline, score = fr1_runs[1]
-    assert pipeline.lost_frames <= FR1_MAX_LOST
+    assert pipeline.stats.lost_frames <= FR1_MAX_LOST
     assert score.ate_se3 < FR1_ATE_M and score.worst < FR1_WORST_M
     assert score.focus_posed >= 20 and score.focus_ate < FR1_FAR_ATE_M
 
@@ -218,7 +218,7 @@ def test_the_cabinet_loop_without_texture_at_1_5_hz():
     case = stress.clip_case(open_sequence(CABINET), "cabinet", "")
     assert len(case.frames) == 58
     pipeline, score = _run(case)
-    assert pipeline.lost_frames <= CABINET_MAX_LOST
+    assert pipeline.stats.lost_frames <= CABINET_MAX_LOST
     assert pipeline.summary()["backend"]["loop_edges"] >= CABINET_MIN_LOOP_EDGES
     assert score.ate_se3 < CABINET_ATE_M
 
@@ -255,7 +255,7 @@ def test_the_kitchen_seen_only_beyond_2_m_is_tracked(kitchen_far):
     # A camera looking across a room: only the Kinect's far, noisier depth (the counter and everything nearer
     # removed), 114 frames. Bounds: KITCHEN_FAR_* above.
     pipeline, score = _run(kitchen_far)
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     assert score.ate_se3 < KITCHEN_FAR_ATE_M and score.worst < KITCHEN_FAR_WORST_M
 
 
@@ -265,7 +265,7 @@ def test_kitchen_drift_per_keyframe_stride_1_against_stride_4(kitchen):
     # 500 frames against 125: stride 1 should not drift more for having more keyframes to chain (issue 36).
     fine_case, coarse_case = stress.stride_cases(stress.clip_case(kitchen, "kitchen", ""))
     (fine, fine_score), (coarse, coarse_score) = _run(fine_case), _run(coarse_case)
-    assert fine.lost_frames == 0 and coarse.lost_frames == 0
+    assert fine.stats.lost_frames == 0 and coarse.stats.lost_frames == 0
     assert fine_score.ate_se3 < KITCHEN_ATE_M and coarse_score.ate_se3 < KITCHEN_ATE_M
     assert fine_score.ate_se3 / coarse_score.ate_se3 < KITCHEN_MAX_STRIDE_RATIO
 
