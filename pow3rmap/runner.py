@@ -208,8 +208,11 @@ def _drive(cfg: Config, sequence, pipeline, observers: RunObservers) -> RunEndin
 
 
 def run_summary(cfg: Config, seq: str, sequence, device, pipeline, ending: RunEnding) -> dict:
-    """summary.json's content (before the output timings `write_outputs` adds)."""
+    """summary.json's content (before the output timings `write_outputs` adds), in its order: the one place
+    its keys are put together (the pipeline's counts are `Pipeline.stats`; the front end, the hybrid mode's ICP
+    frames and the backend each report their own section)."""
     wall_s = ending.wall_s
+    stats = pipeline.stats
     summary = {
         "version": __version__,
         "sequence": seq,
@@ -219,20 +222,28 @@ def run_summary(cfg: Config, seq: str, sequence, device, pipeline, ending: RunEn
         "frames": len(pipeline.results),
         "keyframes": len(pipeline.map),
         "keyframe_edges": pipeline.keyframe_edges,
-        "lost_frames": pipeline.stats.lost_frames,
+        "lost_frames": stats.lost_frames,
         **mark_summary(pipeline.frame_marks()),
-        "skipped_frames": pipeline.stats.skipped_frames,
+        "skipped_frames": stats.skipped_frames,
         "dropped_frames": ending.dropped_frames,
-        "frames_without_gt": pipeline.stats.frames_without_gt,
+        "frames_without_gt": stats.frames_without_gt,
         "interrupted": ending.interrupted,
         "wall_s": wall_s,
         "fps": len(pipeline.results) / wall_s if wall_s > 0 else float("nan"),
         "stage_ms": pipeline.timer.means_ms(),
         "profile": cfg.runtime.profile,  # stage_ms measured with the device synchronised at every stage boundary
         "image_size": list(sequence.out_shape),
-        **({"resumed_map": cfg.resume.map, "resumed_keyframes": pipeline.stats.resumed_keyframes,
-            "relocalised_at": pipeline.stats.relocalised_at} if cfg.resume.map is not None else {}),
-        **pipeline.summary(),
+        **({"resumed_map": cfg.resume.map, "resumed_keyframes": stats.resumed_keyframes,
+            "relocalised_at": stats.relocalised_at} if cfg.resume.map is not None else {}),
+        "relocalisations": stats.relocalisations,
+        "retracked_frames": stats.retracked_frames,
+        "revisits": stats.revisits,
+        "map_only_redundant": stats.map_only_redundant,
+        "map_only_entries": len(pipeline.map.map_only),
+        "spilled_entries": pipeline.map_entries.spilled_entries,
+        **pipeline.frontend.summary(),  # ``tracking``, where the front end counts what its checks did
+        **({"hybrid": pipeline.hybrid.summary()} if pipeline.hybrid is not None else {}),
+        **({"backend": pipeline.backend.summary()} if pipeline.backend is not None else {}),
     }
     if ending.crash is not None:
         summary["error"] = f"{type(ending.crash).__name__}: {ending.crash}"

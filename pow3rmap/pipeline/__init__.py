@@ -25,7 +25,7 @@ lost frames and relocalisation (`lost`), revisits that reuse keyframes (`revisit
 (`map_entries`) and a resumed map's first frames (`resume`, which also loads that map). Beside them: the frame
 statuses and marks (`status`), what a step reports and hands the backend (`results`), the hybrid mode's ICP
 frames (`icp_frames`), the motion prior (`motion`), the map's point count (`map_points`) and the frame marks
-(`marks`).
+(`marks`). summary.json is put together in one place, `pow3rmap.runner.run_summary`.
 """
 
 from .loop import MIN_VALID_DEPTH_PIXELS, FrameSource, Pipeline, check_ground_truth

@@ -165,12 +165,12 @@ class Pipeline:
             placed = self.resume.frame(frame, position)  # a resumed map: placed against it before anything else
         else:
             tracked = self._front_end(frame)  # predict → scale → track: the front end alone
-            if not tracked.track.ok:
+            if not tracked.track.ok:  # relocalised by the backend, re-anchored, or left at the last pose
                 placed = self.lost.frame(frame, position, tracked.track.reason, tracked.track.score,
                                          tracked.prediction)
             else:
-                placed = self._map_stage(frame, tracked, self._decide(tracked))
-        for earlier, result in placed.retracked:
+                placed = self._map_stage(frame, tracked, self._decide(tracked))  # decide → map
+        for earlier, result in placed.retracked:  # lost frames a relocalisation's keyframe tracked again
             self.results[earlier] = result
         self._backend_stage(placed.connect)
         self.results.append(placed.result)
@@ -266,20 +266,6 @@ class Pipeline:
         """Keyframe and map-only pixels above map.conf_threshold so far (before voxel down-sampling); one host
         read when pointmaps were added since the last call, none otherwise."""
         return self._points.total
-
-    def summary(self) -> dict:
-        """Backend and relocalisation counters for summary.json."""
-        out: dict[str, object] = {"relocalisations": self.stats.relocalisations,
-                                  "retracked_frames": self.stats.retracked_frames, "revisits": self.stats.revisits,
-                                  "map_only_redundant": self.stats.map_only_redundant,
-                                  "map_only_entries": len(self.map.map_only),
-                                  "spilled_entries": self.map_entries.spilled_entries}
-        out.update(self.frontend.summary())
-        if self.hybrid is not None:
-            out["hybrid"] = self.hybrid.summary()
-        if self.backend is not None:
-            out["backend"] = self.backend.summary()
-        return out
 
     # -- the stages ------------------------------------------------------------------------------
 

@@ -53,10 +53,9 @@ def run(frames, cfg, device) -> dict:
     pipeline, times = timed_run(frames, cfg, device)
     backend = pipeline.backend
     per_kf = [backend.keyframe_ms.get(k, 0.0) for k in range(len(pipeline.map))] if backend else []
-    summary = pipeline.summary()
     return {
-        "times": times, "per_keyframe_ms": per_kf, "summary": summary.get("backend", {}),
-        "tracking": summary.get("tracking", {}),
+        "times": times, "per_keyframe_ms": per_kf, "summary": backend.summary() if backend else {},
+        "tracking": pipeline.frontend.summary().get("tracking", {}),
         "stamps": np.array([r.timestamp for r in pipeline.results]),
         "poses": rigid_matrices(pipeline.poses()),
         "kf_stamps": np.array([k.timestamp for k in pipeline.map]),

@@ -54,7 +54,7 @@ def pow3rmap_run(frames, cfg, device) -> dict:
             t0 = time.perf_counter()
             write_outputs(Path(tmp) / "run", cfg, pipeline, summary)
             output_s = time.perf_counter() - t0
-    backend = pipeline.summary().get("backend", {})
+    backend = pipeline.backend.summary() if pipeline.backend is not None else {}
     return {
         "frames": len(frames), "fps": len(frames) / loop_s, "loop_s": loop_s, "keyframes": len(pipeline.map),
         "lost": pipeline.stats.lost_frames, "loop_edges": backend.get("loop_edges", 0), "mode": backend.get("mode"),

@@ -50,11 +50,10 @@ def run_pow3rmap(frames, cfg, device):
     pipeline, times = timed_run(frames, cfg, device)
     # Final poses: every frame recomposed from its keyframe after the backend's corrections, rigid part.
     poses = rigid_matrices(pipeline.poses())
-    summary = pipeline.summary()
-    backend = summary.get("backend", {})
+    backend = pipeline.backend.summary() if pipeline.backend is not None else {}
     return poses, times, {"keyframes": len(pipeline.map), "lost": pipeline.stats.lost_frames,
                           "solves": backend.get("solves", 0), "loop_edges": backend.get("loop_edges", 0),
-                          "icp_frames": summary.get("hybrid", {}).get("icp_frames", 0),
+                          "icp_frames": pipeline.hybrid.summary()["icp_frames"] if pipeline.hybrid is not None else 0,
                           "stage_ms": pipeline.timer.means_ms()}
 
 

@@ -105,7 +105,7 @@ def test_oracle_finds_the_loop_on_wide_baseline_icl_frames():
     pipeline.finish()
     loops = [(e.i, e.j) for e in pipeline.backend.graph.edges if e.kind == LOOP]
     assert (1, 3) in loops
-    summary = pipeline.summary()["backend"]
+    summary = pipeline.backend.summary()
     assert summary["loop_edges"] >= 1 and summary["singular_solves"] == 0
     # Exact pointmaps: every keyframe within 1 mm of ground truth relative to the first (measured 0.2 mm).
     G0 = frames[order[0]].pose_gt
@@ -172,7 +172,7 @@ def test_relocalisation_recovers_after_dropped_frames():
     pipeline, results, revisit = _run_kidnapped()
     assert [r.status for r in results[:3]] == [RELOCALISED] * 3
     assert pipeline.stats.relocalisations == 3
-    summary = pipeline.summary()["backend"]
+    summary = pipeline.backend.summary()
     assert summary["reloc_successes"] == 3 and summary["reloc_edges"] >= 3
     # Measured 0.2 mm: the same images relocalise onto the same place (ICP on exact synthetic depth).
     assert max(revisit) < 0.01
@@ -183,7 +183,7 @@ def test_relocalisation_recovers_after_dropped_frames():
     # ... until the keyframe re-initialised there at the stale pose finds keyframe 0 again by SIFT
     # retrieval: the loop edge (sensor loop closure, CPU only) pulls the frames after it back
     # (measured median 0.27 cm).
-    assert pipeline_off.summary()["backend"]["loop_edges"] >= 1
+    assert pipeline_off.backend.summary()["loop_edges"] >= 1
     assert np.median(revisit_off[3:]) < 0.01
 
 

@@ -104,9 +104,9 @@ def test_deferred_work_gives_single_modes_poses_and_edges_bit_for_bit():
     seq = open_sequence(KITCHEN, stride=8)
     frames = [seq[i] for i in range(40)] + [seq[i] for i in (2, 3, 4)]
     single, deferred = _run(frames, "single"), _run(frames, "auto")
-    s = deferred.summary()["backend"]
+    s = deferred.backend.summary()
     assert s["mode"] == "deferred" and s["joins"] == len(deferred.map)
-    assert single.summary()["backend"]["loop_edges"] >= 5 and single.stats.relocalisations == 1
+    assert single.backend.summary()["loop_edges"] >= 5 and single.stats.relocalisations == 1
     assert FrameStatus.RELOCALISED in [r.status for r in deferred.results]
     assert [(e.i, e.j, e.kind) for e in single.backend.graph.edges] == \
         [(e.i, e.j, e.kind) for e in deferred.backend.graph.edges]
@@ -127,8 +127,8 @@ def test_deferred_work_gives_single_modes_poses_bit_for_bit_without_texture():
 
     frames = grey_case(open_sequence(KITCHEN), 8).frames[:40]
     single, deferred = _run(frames, "single"), _run(frames, "auto")
-    assert deferred.summary()["backend"]["mode"] == "deferred"
-    assert single.summary()["tracking"]["geometric_poses"] >= 1  # the geometric path ran
+    assert deferred.backend.summary()["mode"] == "deferred"
+    assert single.frontend.summary()["tracking"]["geometric_poses"] >= 1  # the geometric path ran
     assert [(e.i, e.j, e.kind) for e in single.backend.graph.edges] == \
         [(e.i, e.j, e.kind) for e in deferred.backend.graph.edges]
     for a, b in zip(single.poses(), deferred.poses()):

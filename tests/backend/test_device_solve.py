@@ -174,7 +174,7 @@ def test_device_path_agrees_with_the_host_path_on_a_real_run():
         for k in (2, 0, 1, 3):
             pipeline.step(frames[k])
         pipeline.finish()
-        return np.stack(pipeline.poses()), pipeline.summary()["backend"]
+        return np.stack(pipeline.poses()), pipeline.backend.summary()
 
     host, s_host = run("host")
     device, s_device = run("device")

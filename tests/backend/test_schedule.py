@@ -37,7 +37,7 @@ def test_local_schedule_lands_where_global_solves_do_on_the_kitchen_loops():
     frames = [seq[i] for i in range(len(seq))]
     local = _run(frames)
     full = _run(frames, "backend.scope=global", "backend.solve=every_keyframe")
-    s_local, s_full = local.summary()["backend"], full.summary()["backend"]
+    s_local, s_full = local.backend.summary(), full.backend.summary()
     assert s_local["loop_edges"] >= 1 and s_local["local_solves"] >= 1
     assert s_full["local_solves"] == 0 and s_full["global_solves"] == len(full.map) - 1
     # The same edges (the schedule changes where solves act, not what is matched) ...

@@ -51,7 +51,7 @@ def hybrid_run():
 @needs_tum
 def test_alternate_frames_are_tracked_by_icp_and_never_become_keyframes(hybrid_run):
     pipeline = hybrid_run
-    counts = pipeline.summary()["hybrid"]
+    counts = pipeline.hybrid.summary()
     icp = {r.index for r in pipeline.results if r.by_icp}
     # 30 frames: frame 0 starts the map, frames 2, 4, ..., 28 are ICP frames (14), the rest network passes.
     assert counts == {"icp_frames": 14, "icp_fallbacks": 0, "network_frames": 15}
@@ -75,7 +75,7 @@ def test_the_torch_bilateral_filter_gives_the_opencv_run_within_a_tenth_of_a_mil
     monkeypatch.setattr(hybrid_module, "smooth_depth", lambda depth, diameter, sigma: bilateral_filter(
         torch.as_tensor(depth), diameter, sigma, diameter / 2.0 + 0.5))
     torch_run = _run("hybrid.enabled=true")
-    assert torch_run.summary()["hybrid"] == hybrid_run.summary()["hybrid"]
+    assert torch_run.hybrid.summary() == hybrid_run.hybrid.summary()
     A, B = rigid_matrices(hybrid_run.poses()), rigid_matrices(torch_run.poses())
     dt = np.linalg.norm(A[:, :3, 3] - B[:, :3, 3], axis=1)
     cos = (np.einsum("nij,nij->n", A[:, :3, :3], B[:, :3, :3]) - 1.0) / 2.0  # trace(RaᵀRb) = Σ Ra∘Rb
@@ -88,7 +88,7 @@ def test_refused_icp_frames_fall_back_to_the_network_and_change_nothing():
     # An inlier floor above 100 % refuses every ICP result: each due frame takes its network pass, and
     # the run is then the default mode's, pose for pose.
     hybrid = _run("hybrid.enabled=true", "hybrid.icp.min_inlier_fraction=1.01", "hybrid.kernel=open3d")  # faster
-    assert hybrid.summary()["hybrid"] == {"icp_frames": 0, "icp_fallbacks": 14, "network_frames": 29}
+    assert hybrid.hybrid.summary() == {"icp_frames": 0, "icp_fallbacks": 14, "network_frames": 29}
     default = _run()
     assert np.array_equal(np.stack(hybrid.poses()), np.stack(default.poses()))
 

@@ -46,7 +46,6 @@ def test_going_back_over_the_bundled_sample_makes_no_keyframe():
     pipeline, frames, first = _ping_pong(seq, 2)
     assert first == 2 and len(pipeline.map) == first and pipeline.stats.revisits >= 1
     assert pipeline.stats.lost_frames == 0 and _replay_distances(pipeline, frames, len(seq)).max() < 0.003
-    assert pipeline.summary()["revisits"] == pipeline.stats.revisits
     never, _, _ = _ping_pong(seq, 2, "keyframes.revisit=never")
     assert never.stats.revisits == 0 and len(never.map) > first
 

@@ -123,7 +123,7 @@ def test_a_textureless_wall_is_tracked_but_marked_unverified():
     pipeline = Pipeline(load_config(None, []), torch.device("cpu"))
     results = [pipeline.step(f) for f in wall]
     pipeline.finish()
-    tracking = pipeline.summary()["tracking"]
+    tracking = pipeline.frontend.summary()["tracking"]
     assert [r.status for r in results[1:]] == [TRACKED, TRACKED] and not any(r.verified for r in results[1:])
     assert tracking["degenerate"] == 2 and tracking["degenerate_unverified"] == 2
     assert pipeline.frame_marks()[1:] == ["unverified", "unverified"]

@@ -61,7 +61,7 @@ def test_an_eight_frame_gap_is_tracked_from_the_feature_pose_not_into_a_wrong_mi
     # blurred Kinect frames restarts ICP in the right basin). 5 cm: the accuracy of ICP on fr1/rpy per frame.
     assert results[keep.index(20)].status == TRACKED
     assert errors[20] < 0.05
-    assert pipeline.summary()["tracking"]["restarted"] >= 1
+    assert pipeline.frontend.summary()["tracking"]["restarted"] >= 1
     # Without it, ICP converges 26 cm off (measured) and calls it tracked: the false track the check removes.
     pipeline_off, results_off = _run(seq, keep, "feature_pose.when=never")
     assert _tracking_errors_m(pipeline_off, results_off, seq, keep)[20] > 0.15
@@ -76,7 +76,7 @@ def test_a_gap_the_features_cannot_verify_is_lost_never_tracked_wrongly():
     seq = open_sequence(TUM)
     keep = list(range(0, 8)) + list(range(16, 30))
     pipeline, results = _run(seq, keep)
-    tracking = pipeline.summary()["tracking"]
+    tracking = pipeline.frontend.summary()["tracking"]
     # SIFT has too little support on the blurred frame, so the check's pose comes from the geometry (FPFH
     # RANSAC refined by ICP); ICP from the motion prior disagrees with it by 59 px (measured) and neither ICP
     # restart agrees: the frame is lost, never tracked on ICP's word alone.
@@ -115,7 +115,7 @@ def test_kitchen_every_16th_frame_is_tracked_without_loss_and_closes_loops():
     pipeline, results = _run(seq, indices)
     assert pipeline.stats.lost_frames == 0
     assert all(r.status in ("init", TRACKED) for r in results)
-    assert pipeline.summary()["backend"]["loop_edges"] >= 1
+    assert pipeline.backend.summary()["loop_edges"] >= 1
     stamps = np.array([r.timestamp for r in results])
     est = Trajectory.from_matrices(stamps, np.stack(rigid_matrices(pipeline.poses())))
     gt = Trajectory.from_matrices(stamps, seq.gt_poses)
@@ -147,7 +147,7 @@ def test_a_frame_without_feature_support_is_checked_by_its_geometry_or_left_to_i
     pipeline.step(seq[0])
     result = pipeline.step(spoil(seq[1]))
     assert result.status in (TRACKED, LOST)
-    tracking = pipeline.summary()["tracking"]
+    tracking = pipeline.frontend.summary()["tracking"]
     assert tracking["feature_checks"] == 1
     if spoil is _textureless:
         assert tracking["geometric_poses"] == 1 and tracking["agreed"] == 1 and result.status == TRACKED
@@ -230,7 +230,7 @@ def test_a_relocalised_frame_is_also_joined_to_the_keyframes_made_before_the_los
     result = pipeline.step(seq[60])
     pipeline.finish()
     assert result.status == RELOCALISED
-    summary = pipeline.summary()["backend"]
+    summary = pipeline.backend.summary()
     assert summary["recovery_edges"] >= 1
     assert pipeline.backend.graph.has_edge(before - 1, before)  # the keyframe tracking was lost against
 

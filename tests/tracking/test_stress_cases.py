@@ -96,10 +96,9 @@ def test_the_kitchen_without_texture_is_tracked_and_closes_loops_from_geometry(k
     # stride 16. Measured now: 3.21 / 3.05 / 3.26 cm with 47 / 36 / 27 loop edges and no lost frame. The bounds
     # are the textured kitchen's ~3 cm floor plus 1-1.5 cm.
     pipeline, score = _run(stress.grey_case(kitchen, stride))
-    summary = pipeline.summary()
     assert pipeline.stats.lost_frames == 0
-    assert summary["backend"]["loop_edges"] >= 5  # loops come from the poses and are verified by geometry
-    assert summary["tracking"]["geometric_poses"] >= 1
+    assert pipeline.backend.summary()["loop_edges"] >= 5  # loops come from the poses and are verified by geometry
+    assert pipeline.frontend.summary()["tracking"]["geometric_poses"] >= 1
     assert score.ate_se3 < ate_cm / 100
 
 
@@ -123,7 +122,7 @@ def test_an_eight_frame_gap_inside_the_rotation_is_bridged_by_the_feature_pose(k
     # the SE3 ATE is 6.9 cm with the worst frame 10.1 cm (the ground truth's own swing there; Open3D: 17 cm).
     pipeline, score = _run(stress.gap_case(kitchen, gap=8))
     assert pipeline.stats.lost_frames == 0
-    assert pipeline.summary()["tracking"]["restarted"] >= 1
+    assert pipeline.frontend.summary()["tracking"]["restarted"] >= 1
     assert score.worst < 0.13
 
 
@@ -219,7 +218,7 @@ def test_the_cabinet_loop_without_texture_at_1_5_hz():
     assert len(case.frames) == 58
     pipeline, score = _run(case)
     assert pipeline.stats.lost_frames <= CABINET_MAX_LOST
-    assert pipeline.summary()["backend"]["loop_edges"] >= CABINET_MIN_LOOP_EDGES
+    assert pipeline.backend.summary()["loop_edges"] >= CABINET_MIN_LOOP_EDGES
     assert score.ate_se3 < CABINET_ATE_M
 
 

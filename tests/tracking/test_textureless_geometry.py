@@ -69,8 +69,7 @@ def test_the_cabinet_is_tracked_from_its_geometry_weighed_by_its_colour():
         for frame in case.frames:
             pipeline.step(frame)
         pipeline.finish()
-    summary = pipeline.summary()
-    tracking, backend = summary["tracking"], summary["backend"]
+    tracking, backend = pipeline.frontend.summary()["tracking"], pipeline.backend.summary()
     posed = [i for i, mark in enumerate(pipeline.frame_marks()) if not mark]
     poses = rigid_matrices(pipeline.poses())
     score = stress.score(case, case.stamps[posed], [poses[i] for i in posed])
