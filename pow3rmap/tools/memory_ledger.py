@@ -86,10 +86,10 @@ def account(pipeline) -> Ledger:
             ledger.add("keyframe features", features)
     for owner, nbytes in pipeline.frontend.caches():
         ledger.add_owner("pyramid caches", owner, nbytes)
-    for _position, frame, prediction in pipeline._lost_recent:
-        ledger.add("frames kept", frame.rgb)
-        ledger.add("frames kept", frame.depth)
-        pyramid = getattr(prediction, "pyramid", None)
+    for lost in pipeline.state.lost_recent:
+        ledger.add("frames kept", lost.frame.rgb)
+        ledger.add("frames kept", lost.frame.depth)
+        pyramid = getattr(lost.prediction, "pyramid", None)
         if pyramid is not None:
             ledger.add_owner("frames kept", pyramid, pyramid.nbytes)
     return ledger

@@ -61,7 +61,7 @@ def test_an_eight_frame_gap_is_tracked_from_the_feature_pose_not_into_a_wrong_mi
     # blurred Kinect frames restarts ICP in the right basin). 5 cm: the accuracy of ICP on fr1/rpy per frame.
     assert results[keep.index(20)].status == TRACKED
     assert errors[20] < 0.05
-    assert pipeline.summary()["tracking"]["restarted"] >= 1
+    assert pipeline.frontend.summary()["tracking"]["restarted"] >= 1
     # Without it, ICP converges 26 cm off (measured) and calls it tracked: the false track the check removes.
     pipeline_off, results_off = _run(seq, keep, "feature_pose.when=never")
     assert _tracking_errors_m(pipeline_off, results_off, seq, keep)[20] > 0.15
@@ -76,7 +76,7 @@ def test_a_gap_the_features_cannot_verify_is_lost_never_tracked_wrongly():
     seq = open_sequence(TUM)
     keep = list(range(0, 8)) + list(range(16, 30))
     pipeline, results = _run(seq, keep)
-    tracking = pipeline.summary()["tracking"]
+    tracking = pipeline.frontend.summary()["tracking"]
     # SIFT has too little support on the blurred frame, so the check's pose comes from the geometry (FPFH
     # RANSAC refined by ICP); ICP from the motion prior disagrees with it by 59 px (measured) and neither ICP
     # restart agrees: the frame is lost, never tracked on ICP's word alone.
@@ -94,7 +94,7 @@ def test_a_jump_back_is_lost_and_relocalised_without_forcing_the_loss():
     keep = list(range(0, 30)) + list(range(2, 10))
     pipeline, results = _run(seq, keep)
     assert results[30].status == RELOCALISED
-    assert pipeline.relocalisations >= 1
+    assert pipeline.stats.relocalisations >= 1
     poses = pipeline.poses()
     # The revisited frames against their own first-pass poses (same images, same place): measured 0.2-2.3 cm;
     # 4 cm is twice the per-frame accuracy of the sensor front end on fr1/rpy (two poses compared).
@@ -113,9 +113,9 @@ def test_kitchen_every_16th_frame_is_tracked_without_loss_and_closes_loops():
     seq = open_sequence(KITCHEN, stride=16)
     indices = list(range(len(seq)))
     pipeline, results = _run(seq, indices)
-    assert pipeline.lost_frames == 0
+    assert pipeline.stats.lost_frames == 0
     assert all(r.status in ("init", TRACKED) for r in results)
-    assert pipeline.summary()["backend"]["loop_edges"] >= 1
+    assert pipeline.backend.summary()["loop_edges"] >= 1
     stamps = np.array([r.timestamp for r in results])
     est = Trajectory.from_matrices(stamps, np.stack(rigid_matrices(pipeline.poses())))
     gt = Trajectory.from_matrices(stamps, seq.gt_poses)
@@ -147,7 +147,7 @@ def test_a_frame_without_feature_support_is_checked_by_its_geometry_or_left_to_i
     pipeline.step(seq[0])
     result = pipeline.step(spoil(seq[1]))
     assert result.status in (TRACKED, LOST)
-    tracking = pipeline.summary()["tracking"]
+    tracking = pipeline.frontend.summary()["tracking"]
     assert tracking["feature_checks"] == 1
     if spoil is _textureless:
         assert tracking["geometric_poses"] == 1 and tracking["agreed"] == 1 and result.status == TRACKED
@@ -201,7 +201,7 @@ def test_frames_lost_just_before_a_relocalisation_are_tracked_again_against_it(m
     again = pipeline.results[30]
     assert again.status == TRACKED and again.reason == "tracked again after relocalisation"
     # lost_frames counts the relocalised frame (a loss that relocalisation ended), no longer frame 4's copy.
-    assert pipeline.retracked_frames == 1 and pipeline.lost_frames == 1
+    assert pipeline.stats.retracked_frames == 1 and pipeline.stats.lost_frames == 1
     assert pipeline.frame_marks()[30] == ""  # written as a posed row
     poses = pipeline.poses()
     # Measured 0.2-2.3 cm for relocalised revisits of this clip; 4 cm: twice the front end's per-frame accuracy.
@@ -230,7 +230,7 @@ def test_a_relocalised_frame_is_also_joined_to_the_keyframes_made_before_the_los
     result = pipeline.step(seq[60])
     pipeline.finish()
     assert result.status == RELOCALISED
-    summary = pipeline.summary()["backend"]
+    summary = pipeline.backend.summary()
     assert summary["recovery_edges"] >= 1
     assert pipeline.backend.graph.has_edge(before - 1, before)  # the keyframe tracking was lost against
 
