@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_path
+from .checked_write import checked_write
 
 POINT_CLOUD_SUFFIXES = (".ply", ".pcd")
 
@@ -17,6 +18,9 @@ def write_point_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray 
 
     A ``.pcd`` path gets a binary PCD file, any other a binary PLY (callers check the suffix a user gave against
     `POINT_CLOUD_SUFFIXES`).
+
+    Raises:
+        OSError: the file could not be written whole (`checked_write`: no room, quietly); nothing is left of it.
 
     Args:
         points: (N, 3) float32 metres. colours: (N, 3) uint8, or None for an uncoloured cloud.
@@ -32,7 +36,8 @@ def write_point_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray 
         # black through the legacy open3d.io reader, which divides float colours by 255 again.
         pcd.point.colors = o3d.core.Tensor(np.ascontiguousarray(colours, dtype=np.uint8))
     suffix = ".pcd" if Path(path).suffix.lower() == ".pcd" else ".ply"  # Open3D picks the format by the suffix
+    need = len(points) * (12 + (3 if colours is not None else 0))
     with atomic_path(path, suffix=suffix) as tmp:
-        if not o3d.t.io.write_point_cloud(tmp, pcd, write_ascii=False, compressed=False):
-            raise OSError(f"{path}: Open3D could not write the point cloud")
+        checked_write(lambda: o3d.t.io.write_point_cloud(tmp, pcd, write_ascii=False, compressed=False), tmp, need,
+                      path)
     return int(pcd.point.positions.shape[0])

@@ -26,6 +26,7 @@ import numpy as np
 import open3d as o3d
 
 from ..geometry.lie import open3d_extrinsic, rigid_pose_and_scale
+from ..io.checked_write import checked_write
 from .store import MapSnapshot
 
 __all__ = ["integrate_tsdf", "extract_mesh", "canonical_order", "clean_mesh", "write_mesh"]
@@ -260,7 +261,8 @@ def write_mesh(path: str | Path, mesh: o3d.t.geometry.TriangleMesh) -> None:
     to the target too, replacing any file of that name.
 
     Raises:
-        ValueError: any other extension. OSError: Open3D could not write the file.
+        ValueError: any other extension. OSError: Open3D could not write the file whole (`checked_write`: no
+            room, quietly); nothing is left of it.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -273,11 +275,23 @@ def write_mesh(path: str | Path, mesh: o3d.t.geometry.TriangleMesh) -> None:
         tmp = tmp_dir / path.name
         # Binary PLY (small, exact floats); OBJ and glTF have one encoding each, so Open3D's flag is not passed.
         options = {"write_ascii": False, "compressed": False} if suffix == ".ply" else {}
-        if not o3d.t.io.write_triangle_mesh(str(tmp), mesh.cpu(), **options):
-            raise OSError(f"{path}: Open3D could not write the mesh")
+        cpu = mesh.cpu()
+        need = mesh_bytes(cpu) if suffix == ".ply" else 0  # the free-space check before writing: PLY only
+        checked_write(lambda: o3d.t.io.write_triangle_mesh(str(tmp), cpu, **options), tmp, need, path)
         side_files = [f for f in tmp_dir.iterdir() if f != tmp]
         for f in side_files + [tmp]:  # the mesh last: when it appears, its .mtl or .bin is already there
             os.chmod(f, 0o644)  # a mesh is meant to be shared, whatever the umask of the temp folder
             os.replace(f, path.parent / f.name)
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+def mesh_bytes(mesh: o3d.t.geometry.TriangleMesh) -> int:
+    """The bytes of ``mesh`` as a binary PLY, as Open3D writes one: positions and normals as doubles, colours as
+    bytes, any other vertex attribute as stored, and each triangle as a one-byte count and three 4-byte indices
+    (the header's few hundred bytes aside)."""
+    per_element = {"positions": 8, "normals": 8, "colors": 1}
+    vertex = sum(mesh.vertex[k].num_elements() * per_element.get(k, mesh.vertex[k].dtype.byte_size())
+                 for k in mesh.vertex)
+    faces = int(mesh.triangle.indices.shape[0]) if "indices" in mesh.triangle else 0
+    return int(vertex + 13 * faces)
