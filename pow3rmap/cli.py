@@ -399,8 +399,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     s = report.summary
     print(f"pow3rmap: {s['frames']} frames, {s['keyframes']} keyframes, {s['lost_frames']} lost, "
           f"{s['fps']:.1f} FPS; outputs in {report.out_dir}")
-    if report.mesh_error is not None:
-        raise report.mesh_error  # one line, exit 2; every other output is in place
+    if report.output_error is not None:
+        raise report.output_error  # one line naming what is missing and why, exit 2; the rest is in place
     return report.exit_code
 
 

@@ -63,13 +63,19 @@ def make_staging(out: Path) -> Path:
     /proc/x``): a folder that cannot be made is one `OutputError` naming ``out``, and nothing is left behind.
     """
     staging = staging_dir(out)
-    missing = [p for p in [staging.parent, *staging.parent.parents] if not p.exists()]
+    missing = missing_parents(out)
     try:
         staging.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         remove_staging(out, missing)
         raise OutputError(f"cannot create the output folder ({exc.strerror or exc})", out) from None
     return staging
+
+
+def missing_parents(out: Path) -> list[Path]:
+    """The folders above ``out`` that do not exist yet, innermost first (`make_staging` makes them)."""
+    parent = out.absolute().parent
+    return [p for p in [parent, *parent.parents] if not p.exists()]
 
 
 def remove_staging(out: Path, parents: list[Path] = ()) -> None:

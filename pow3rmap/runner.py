@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -31,7 +29,8 @@ from .version import __version__
 from .config import Config
 from .errors import DatasetError
 from .mapping.export import export_mesh, export_point_cloud, fusion_noise
-from .outputs import MESH_FILES, OUTPUT_FILES, OutputError, check_output_dir
+from .outputs import (MESH_FILES, OutputError, check_output_dir, estimated_output_bytes, low_space_warning,
+                      make_staging, missing_parents, remove_staging)
 from .run_hooks import RunObservers, progress_bar, resume_map, short_count
 
 log = logging.getLogger(__name__)
@@ -47,17 +46,23 @@ class RunReport:
 
     Attributes:
         summary: summary.json's content.
-        out_dir: the output folder (every output is in place).
+        out_dir: the output folder (every output is in place, unless output_error says otherwise).
         interrupted: the run was stopped (Ctrl-C, SIGTERM) before the end of the sequence; the outputs hold
             the frames processed so far.
-        mesh_error: the mesh could not be made or written (the other outputs are in place), or None.
+        output_error: an output that could not be made (an empty mesh) or written (a full disk), naming it and
+            why (the other outputs are in place), or None.
     """
 
     summary: dict
     out_dir: Path
     interrupted: bool = False
-    mesh_error: OutputError | None = None
+    output_error: OutputError | None = None
     terminated: bool = False  # stopped by SIGTERM (`pow3rmap.errors.Terminated`) rather than Ctrl-C
+
+    @property
+    def mesh_error(self) -> OutputError | None:
+        """`output_error` by its former name (it was only ever the mesh's)."""
+        return self.output_error
 
     @property
     def exit_code(self) -> int:
@@ -100,11 +105,31 @@ def _run(cfg: Config, seq: str | None, out: str | None, show_progress: bool, ove
     d = cfg.data
     sequence = open_input(seq_arg, format=d.format, calib=d.calib, stride=d.stride, max_frames=d.max_frames,
                           long_side=d.long_side, multiple=d.multiple, colour_calib=d.colour_calib, settings=cfg.source)
+    made = missing_parents(out_dir)
     try:
+        check_room(out_dir, cfg, sequence)  # before the first frame: the folder can be made, the disk has room
         return _run_on(sensor_noise_of(cfg, sequence), sequence, seq_arg, out_dir, device, show_progress, record,
                        viewer)
     finally:
         sequence.close()  # a camera or a recording file is released whatever happened
+        remove_staging(out_dir, made)  # a run that wrote nothing leaves nothing, not even the parents it made
+
+
+def check_room(out_dir: Path, cfg: Config, sequence) -> None:
+    """Make ``out_dir``'s staging folder now, so that a folder that cannot be written is one line before the first
+    frame, not a traceback after the last (it stays, for `write_outputs`); warn when its disk has less room than
+    the outputs of ``sequence``'s frames should take (`outputs.estimated_output_bytes`; a live camera without
+    max_frames has no length, so no estimate)."""
+    make_staging(out_dir)
+    frames = len(sequence)
+    if frames <= 0:
+        return
+    resumed = Path(cfg.resume.map) if cfg.resume.map is not None else None
+    need = estimated_output_bytes(frames, *sequence.out_shape, mesh=cfg.tsdf.mesh_at_end,
+                                  resumed_map_bytes=resumed.stat().st_size if resumed and resumed.is_file() else 0)
+    warning = low_space_warning(out_dir.absolute(), need)
+    if warning is not None:
+        log.warning("%s", warning)
 
 
 def sensor_noise_of(cfg: Config, sequence) -> Config:
@@ -149,12 +174,12 @@ def _run_on(cfg: Config, sequence, seq: str, out_dir: Path, device, show_progres
     summary = run_summary(cfg, seq, sequence, device, pipeline, ending)
     observers.finish()
     try:
-        mesh_error = write_outputs(out_dir, cfg, pipeline, summary)
+        output_error = write_outputs(out_dir, cfg, pipeline, summary)
     finally:
         pipeline.close()  # the spill file: nothing reads the map any more
     if ending.crash is not None:
         raise ending.crash  # the outputs of the frames before it are in place
-    return RunReport(summary, out_dir, ending.interrupted, mesh_error, ending.terminated)
+    return RunReport(summary, out_dir, ending.interrupted, output_error, ending.terminated)
 
 
 @dataclass
@@ -242,66 +267,78 @@ def run_summary(cfg: Config, seq: str, sequence, device, pipeline, ending: RunEn
 def write_outputs(out_dir: Path, cfg: Config, pipeline, summary: dict) -> OutputError | None:
     """Write every output into a staging folder, then move the complete files into ``out_dir``.
 
-    A mesh that cannot be made (empty TSDF) or written (no room) does not cost the other outputs: they are
-    moved in, ``summary.json`` holds ``mesh_error``, and the error is returned for the caller to report.
-    ``summary["output_s"]`` gets each product's seconds (store, cloud, mesh: TSDF, clean-up and both files).
+    The small files first (trajectory.txt, keyframes.txt, config.yaml, and summary.json listing the products as
+    pending), then map.npz, pointcloud.ply, the mesh and its surface cloud, then summary.json again. A file that
+    cannot be made (an empty TSDF) or written (no room) costs only itself: the others are moved in, summary.json
+    names it under ``output_errors`` (and an empty or unwritten mesh as ``mesh_error``), and the error returned
+    for the caller to report names it, why, and the space left. ``summary["output_s"]`` gets each product's
+    seconds (store, cloud, mesh: TSDF, clean-up and both files).
     """
-    from .device import open3d_threads, release_free_host_memory
-    from .geometry.lie import rigid_matrices
-    from .io.trajectory import Trajectory, write_tum
-    from .mapping.store import MapSnapshot
+    from .run_outputs import StagedOutputs
 
     out_dir = out_dir.absolute()
-    staging = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    staging.mkdir(parents=True, exist_ok=True)
-    seconds: dict[str, float] = {}
-    mesh_error = None
+    files = StagedOutputs(out_dir, make_staging(out_dir))
     try:
-        res = pipeline.results
-        write_tum(staging / "trajectory.txt",
-                  Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_matrices(pipeline.poses())),
-                  marks=pipeline.frame_marks())  # marked frames are comments: TUM readers skip them
-        kfs = list(pipeline.map)
-        write_tum(staging / "keyframes.txt",
-                  Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_matrices([k.T_WC for k in kfs])),
-                  marks=pipeline.keyframe_marks())  # a keyframe no edge joins to the map: a comment too
-        release_free_host_memory()  # the loop's freed per-frame buffers, before the products allocate theirs
-        t0 = time.perf_counter()
-        snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
-        snapshot.save(staging / "map.npz")
-        t1 = time.perf_counter()
-        summary["map_points"] = export_point_cloud(snapshot, staging / "pointcloud.ply", cfg.map.conf_threshold,
-                                                   cfg.map.voxel_size, cfg.map.depth_max, fusion_noise(cfg))
-        seconds.update(store=t1 - t0, cloud=time.perf_counter() - t1)
-        names = list(OUTPUT_FILES)
-        if cfg.tsdf.mesh_at_end:
-            release_free_host_memory()  # the raw union's working arrays
-            t0 = time.perf_counter()
-            try:
-                # Every Open3D thread: the mesh is put in a canonical order, so threads cannot change the files.
-                with open3d_threads(cfg.runtime.threads):
-                    summary["mesh_faces"], summary["surface_points"] = export_mesh(
-                        snapshot, staging / "mesh.ply", cfg.tsdf, cfg.tsdf.conf_threshold, pipeline.device,
-                        surface=staging / "surface.ply")
-                names += list(MESH_FILES)
-            except OutputError as exc:
-                mesh_error = OutputError(exc.rule, out_dir / "mesh.ply")
-            except OSError as exc:  # no room, quota, ...: the rest of the run is still worth keeping
-                mesh_error = OutputError(f"cannot write the mesh ({exc.strerror or exc}); the other outputs are "
-                                         "written", out_dir / "mesh.ply")
-            seconds["mesh"] = time.perf_counter() - t0
-            if mesh_error is not None:
-                summary["mesh_error"] = str(mesh_error)
-                log.warning("%s", mesh_error)
-        summary["output_s"] = seconds
-        (staging / "config.yaml").write_text(cfg.to_yaml(), encoding="utf-8")
-        (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for name in names:
-            os.replace(staging / name, out_dir / name)
+        _write_small_files(files, cfg, pipeline, summary)
+        summary["output_s"] = _write_products(files, cfg, pipeline, summary)
+        files.write_summary(summary)
+        files.move_in()
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return mesh_error
+        files.discard()
+    return files.error()
+
+
+def _write_small_files(files, cfg: Config, pipeline, summary: dict) -> None:
+    """trajectory.txt, keyframes.txt, config.yaml and a first summary.json: what a full disk must not cost."""
+    from .geometry.lie import rigid_matrices
+    from .io.trajectory import Trajectory, write_tum
+
+    res, kfs = pipeline.results, list(pipeline.map)
+    files.write(("trajectory.txt",), lambda staging: write_tum(
+        staging / "trajectory.txt",
+        Trajectory.from_matrices(np.array([r.timestamp for r in res]), rigid_matrices(pipeline.poses())),
+        marks=pipeline.frame_marks()))  # marked frames are comments: TUM readers skip them
+    files.write(("keyframes.txt",), lambda staging: write_tum(
+        staging / "keyframes.txt",
+        Trajectory.from_matrices(np.array([k.timestamp for k in kfs]), rigid_matrices([k.T_WC for k in kfs])),
+        marks=pipeline.keyframe_marks()))  # a keyframe no edge joins to the map: a comment too
+    files.write_text("config.yaml", cfg.to_yaml())
+    products = ("map.npz", "pointcloud.ply") + (MESH_FILES if cfg.tsdf.mesh_at_end else ())
+    files.write_summary(summary, pending=products)
+
+
+def _write_products(files, cfg: Config, pipeline, summary: dict) -> dict[str, float]:
+    """map.npz, pointcloud.ply, and unless --no-mesh mesh.ply and surface.ply, each on its own; their seconds."""
+    from .device import open3d_threads, release_free_host_memory
+    from .mapping.store import MapSnapshot
+
+    seconds: dict[str, float] = {}
+    release_free_host_memory()  # the loop's freed per-frame buffers, before the products allocate theirs
+    t0 = time.perf_counter()
+    snapshot = MapSnapshot.from_keyframes(pipeline.map, cfg.to_yaml())
+    files.write(("map.npz",), lambda staging: snapshot.save(staging / "map.npz"))
+    t1 = time.perf_counter()
+    points = files.write(("pointcloud.ply",), lambda staging: export_point_cloud(
+        snapshot, staging / "pointcloud.ply", cfg.map.conf_threshold, cfg.map.voxel_size, cfg.map.depth_max,
+        fusion_noise(cfg)))
+    if points is not None:
+        summary["map_points"] = points
+    seconds.update(store=t1 - t0, cloud=time.perf_counter() - t1)
+    if not cfg.tsdf.mesh_at_end:
+        return seconds
+    release_free_host_memory()  # the raw union's working arrays
+    t0 = time.perf_counter()
+    # Every Open3D thread: the mesh is put in a canonical order, so threads cannot change the files.
+    with open3d_threads(cfg.runtime.threads):
+        counts = files.write(MESH_FILES, lambda staging: export_mesh(
+            snapshot, staging / "mesh.ply", cfg.tsdf, cfg.tsdf.conf_threshold, pipeline.device,
+            surface=staging / "surface.ply"))
+    seconds["mesh"] = time.perf_counter() - t0
+    if counts is not None:
+        summary["mesh_faces"], summary["surface_points"] = counts
+    elif "mesh.ply" in files.failed:
+        summary["mesh_error"] = str(OutputError(files.failed["mesh.ply"], files.out_dir / "mesh.ply"))
+    return seconds
 
 
 def mark_summary(marks: list[str]) -> dict:

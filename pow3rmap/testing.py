@@ -163,6 +163,30 @@ def held_run_env(event: Path, after: int = 1, release: Path | None = None) -> di
     return env
 
 
+def small_disk(monkeypatch, root: Path, capacity: int) -> None:
+    """Make `shutil.disk_usage` (through ``monkeypatch``, a pytest fixture) report every folder on a disk of
+    ``capacity`` bytes that holds the files under ``root``: the free-space checks before a large write then
+    refuse what would not fit, as on a real disk that small, without root."""
+    import shutil
+
+    usage_type = collections.namedtuple("usage", "total used free")  # as shutil's own
+
+    def usage(path):
+        used = sum(f.stat().st_size for f in Path(root).rglob("*") if f.is_file())
+        return usage_type(capacity, used, max(0, capacity - used))
+
+    monkeypatch.setattr(shutil, "disk_usage", usage)
+
+
+def full_disk_env(file_size_limit: int) -> dict[str, str]:
+    """Environment for a subprocess in which no file may grow past ``file_size_limit`` bytes (RLIMIT_FSIZE, set
+    by tests/hooks/sitecustomize.py): a write past it fails as on a full disk, in Python's writers and Open3D's
+    alike, without root. Needs the repository's tests/ folder."""
+    hooks = REPO / "tests" / "hooks"
+    path = os.pathsep.join(p for p in (str(hooks), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, "POW3RMAP_TEST_FILE_SIZE_LIMIT": str(file_size_limit)}
+
+
 def wait_for_file(path: Path, proc, deadline_s: float = 300.0) -> None:
     """Block until ``path`` exists; fails if ``proc`` (a `subprocess.Popen`) ends first or ``deadline_s`` passes
     (a hang, not a slow machine: the event comes after a few frames)."""

@@ -7,6 +7,10 @@ POW3RMAP_TEST_HOLD_AFTER frames (default 1) are processed, then waits for a sign
 (KeyboardInterrupt or Terminated) as it would anywhere in the loop; with POW3RMAP_TEST_RELEASE_EVENT naming a
 file it waits for that file instead and then goes on (a test looks at a run in progress, e.g. its live page).
 See `pow3rmap.testing.held_run_env`.
+
+With POW3RMAP_TEST_FILE_SIZE_LIMIT set to a number of bytes, no file the process writes may grow past it
+(RLIMIT_FSIZE; SIGXFSZ ignored, so a write past it fails with EFBIG as on a disk that is full): a full disk, for
+the real writers (Open3D's included), without root. See `pow3rmap.testing.full_disk_env`.
 """
 
 import importlib.abc
@@ -64,3 +68,10 @@ class _PatchPipelineOnImport(importlib.abc.MetaPathFinder):
 
 if _EVENT and "pow3rmap" in sys.orig_argv and "run" in sys.orig_argv:
     sys.meta_path.insert(0, _PatchPipelineOnImport())
+
+_FILE_SIZE_LIMIT = os.environ.get("POW3RMAP_TEST_FILE_SIZE_LIMIT")
+if _FILE_SIZE_LIMIT:
+    import resource
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (int(_FILE_SIZE_LIMIT), resource.getrlimit(resource.RLIMIT_FSIZE)[1]))

@@ -83,7 +83,10 @@ def test_no_room_for_the_mesh_is_one_line_and_the_rest_is_written(tmp_path, caps
     out = tmp_path / "out"
     assert main(["-q", "run", str(SAMPLE), "--out", str(out), "--max-frames", "3"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "mesh.ply: cannot write the mesh (No space left on device)" in err[0]
+    assert len(err) == 1 and "mesh.ply: cannot write it (No space left on device; " in err[0], err
+    assert "free on its disk); not written: mesh.ply, surface.ply; in place: " in err[0]
+    assert _summary(out)["output_errors"] == {name: _summary(out)["mesh_error"].split(": ", 1)[1]
+                                              for name in ("mesh.ply", "surface.ply")}
     for name in OTHERS:
         assert (out / name).is_file(), name
     assert len(np.loadtxt(out / "trajectory.txt", ndmin=2)) == 3
