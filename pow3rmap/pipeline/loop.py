@@ -230,7 +230,8 @@ class Pipeline(LostFrames, Revisits, MapEntries):
         """Backend and relocalisation counters for summary.json."""
         out: dict[str, object] = {"relocalisations": self.relocalisations, "retracked_frames": self.retracked_frames,
                                   "revisits": self.revisits, "map_only_redundant": self.map_only_redundant,
-                                  "map_only_entries": len(self.map.map_only), "spilled_entries": self.spilled_entries}
+                                  "map_only_entries": len(self.map.map_only), "spilled_entries": self.spilled_entries,
+                                  "spill_refused": self.spill_refused}
         out.update(self.frontend.summary())
         if self.hybrid is not None:
             out["hybrid"] = self.hybrid.summary()

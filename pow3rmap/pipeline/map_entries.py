@@ -7,7 +7,8 @@ sessions): which tracked frames are kept for the map, and where their images are
   already densified adds nothing (counted as ``map_only_redundant``).
 - It is held as an `EntryImage` (7 bytes a pixel). Once those held in memory pass ``map.spill_after_mb``, new
   ones go to a memory-mapped file (`SpillStore`) in ``map.spill_dir`` (default: beside the run's output
-  folder, else the system's temporary folder), counted as ``spilled_entries``.
+  folder, else the system's temporary folder), counted as ``spilled_entries``; when its disk is full they stay
+  in memory, counted as ``spill_refused``.
 """
 
 from __future__ import annotations
@@ -51,6 +52,11 @@ class MapEntries:
     @property
     def spilled_entries(self) -> int:
         return self._spill.entries if self._spill is not None else 0
+
+    @property
+    def spill_refused(self) -> int:
+        """Entries held in memory because the spill file's disk was full (`SpillStore.refused`)."""
+        return self._spill.refused if self._spill is not None else 0
 
     def close(self) -> None:
         """Delete the spill file, once nothing reads the map any more (after the outputs)."""
