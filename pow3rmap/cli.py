@@ -531,9 +531,11 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
 def _cmd_eval_reference(args: argparse.Namespace) -> int:
     from .eval.geometry import build_reference, write_cloud
     from .io.datasets import open_sequence
+    from .outputs import check_writable
 
     if args.every < 1 or (args.depth_max is not None and args.depth_max <= 0):
         raise Pow3rmapError("--every must be >= 1 and --depth-max > 0")
+    check_writable(Path(args.out), parents=True)  # before the sequence is read: a folder that refuses files
     sequence = open_sequence(args.seq, format=args.format, calib=args.calib)
     points, colours = build_reference(sequence, every=args.every, depth_max=args.depth_max)
     write_cloud(args.out, points, colours)

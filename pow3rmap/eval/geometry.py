@@ -341,12 +341,16 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def write_cloud(path: str | Path, points: np.ndarray, colours: np.ndarray | None = None) -> None:
-    """Write (N, 3) points (and optional (N, 3) uint8 colours) as a binary PLY, atomically."""
+    """Write (N, 3) points (and optional (N, 3) uint8 colours) as a binary PLY, atomically.
+
+    Raises:
+        OutputError: the file could not be written (its folder cannot be made, no room), naming it and the space
+            left; nothing is left of it.
+    """
     from ..io.ply import write_point_cloud
+    from ..outputs import disk_errors
 
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    try:
+    with disk_errors(p):  # a folder that cannot be made, a full disk: one line naming the file and the space left
+        p.parent.mkdir(parents=True, exist_ok=True)
         write_point_cloud(p, np.asarray(points), None if colours is None else np.asarray(colours))
-    except OSError as exc:
-        raise GeometryError(f"cannot write point cloud ({exc})", p) from None

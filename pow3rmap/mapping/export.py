@@ -10,7 +10,7 @@ import numpy as np
 
 from ..config import Config, load_config
 from ..geometry.depth_noise import DepthNoise
-from ..outputs import OutputError, existing_parent
+from ..outputs import OutputError, check_writable, disk_errors
 
 
 def fusion_noise(cfg) -> DepthNoise | None:
@@ -109,7 +109,10 @@ class Export:
 
 def export_run(run_dir: str, pcd: str | None, conf_threshold: float | None, voxel: float | None,
                mesh: str | None = None) -> list[Export]:
-    """``pow3rmap export``: rebuild the point cloud (and optionally a TSDF mesh) of a finished run."""
+    """``pow3rmap export``: rebuild the point cloud (and optionally a TSDF mesh) of a finished run.
+
+    A target whose folder is missing or not writable is refused before anything is built; a file the disk has no
+    room for is an `OutputError` naming it and the space left (a mesh written before it stays)."""
     from ..device import resolve_device
     from ..io.ply import POINT_CLOUD_SUFFIXES
     from .store import MapSnapshot
@@ -121,22 +124,24 @@ def export_run(run_dir: str, pcd: str | None, conf_threshold: float | None, voxe
     run = Path(run_dir)
     if not run.is_dir():
         raise OutputError("not a run folder", run)
+    mesh_target = check_writable(Path(mesh)) if mesh is not None else None  # before any work, both of them
+    cloud_target = None  # --mesh alone writes no cloud, so the run folder may be read-only
+    if pcd is not None or mesh is None:
+        cloud_target = check_writable(Path(pcd) if pcd is not None else run / "pointcloud.ply")
     snapshot = MapSnapshot.load(run / "map.npz")
     cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
     written = []
-    if mesh is not None:
-        target = Path(mesh)
-        existing_parent(target.parent)
+    if mesh_target is not None:
         device = resolve_device(cfg.runtime.device)
         threshold = cfg.tsdf.conf_threshold if conf_threshold is None else conf_threshold
-        faces, _ = export_mesh(snapshot, target, cfg.tsdf, threshold, device)
-        written.append(Export("mesh", faces, len(snapshot), target))
-        if pcd is None:
-            return written
-    target = Path(pcd) if pcd is not None else run / "pointcloud.ply"
-    existing_parent(target.parent)
-    n = export_point_cloud(snapshot, target,
-                           cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
-                           cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max, fusion_noise(cfg))
-    written.append(Export("point cloud", n, len(snapshot), target))
+        with disk_errors(mesh_target):  # a full disk: one line naming the file and the space left
+            faces, _ = export_mesh(snapshot, mesh_target, cfg.tsdf, threshold, device)
+        written.append(Export("mesh", faces, len(snapshot), mesh_target))
+    if cloud_target is None:
+        return written
+    with disk_errors(cloud_target):  # the mesh written before it stays
+        n = export_point_cloud(snapshot, cloud_target,
+                               cfg.map.conf_threshold if conf_threshold is None else conf_threshold,
+                               cfg.map.voxel_size if voxel is None else voxel, cfg.map.depth_max, fusion_noise(cfg))
+    written.append(Export("point cloud", n, len(snapshot), cloud_target))
     return written

@@ -111,11 +111,13 @@ def _run(seq: PanelSequence, out: Path, force: bool, env: dict | None = None, ru
 
 
 def _finished(run_dir: Path) -> bool:
-    """A run to reuse: it wrote its summary and was not interrupted (an interrupted one runs again)."""
+    """A run to reuse: it wrote its summary, was not interrupted and wrote every output (one that was, or whose
+    disk was full, runs again: its folder holds the small files only)."""
     try:
-        return not json.loads((run_dir / "summary.json").read_text()).get("interrupted", False)
+        summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError):
         return False
+    return not summary.get("interrupted", False) and not summary.get("output_errors")
 
 
 def local_pool(jobs: int, gpus: list[str] | None = None) -> Executor:

@@ -14,22 +14,37 @@ from dataclasses import asdict
 from pathlib import Path
 
 from ...io.atomic import atomic_path
+from ...outputs import disk_errors
 from .score import AUC_MAX_THRESHOLD, SequenceResult, dataset_summaries
 
 
 def write_tables(out: Path, name: str, results: list[SequenceResult]) -> None:
-    """Write results.csv, results.json and results.md for the panel `name` into `out`."""
+    """Write results.csv, results.json and results.md for the panel `name` into `out`.
+
+    Raises:
+        OutputError: a table could not be written (a full disk), naming it and the space left; the tables
+            written before it, and every run's folder, stay.
+    """
+    for table in ("results.csv", "results.json", "results.md"):
+        with disk_errors(out / table):
+            _write_table(out, table, name, results)
+
+
+def _write_table(out: Path, table: str, name: str, results: list[SequenceResult]) -> None:
     rows = [asdict(r) for r in results]
-    columns = [k for k in rows[0] if k != "extra"]
-    with atomic_path(out / "results.csv") as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(rows)
-    with atomic_path(out / "results.json") as tmp:
-        Path(tmp).write_text(json.dumps({"panel": name, "datasets": dataset_summaries(results), "sequences": rows},
-                                        indent=2, allow_nan=True) + "\n", encoding="utf-8")
-    with atomic_path(out / "results.md") as tmp:
-        Path(tmp).write_text(markdown(name, results), encoding="utf-8")
+    if table == "results.csv":
+        columns = [k for k in rows[0] if k != "extra"]
+        with atomic_path(out / table) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
+            w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+    elif table == "results.json":
+        with atomic_path(out / table) as tmp:
+            Path(tmp).write_text(json.dumps({"panel": name, "datasets": dataset_summaries(results), "sequences": rows},
+                                            indent=2, allow_nan=True) + "\n", encoding="utf-8")
+    else:
+        with atomic_path(out / table) as tmp:
+            Path(tmp).write_text(markdown(name, results), encoding="utf-8")
 
 
 def _fmt(x: float, unit: float = 1.0, digits: int = 4) -> str:
