@@ -56,10 +56,12 @@ class StagedOutputs:
     def write_summary(self, summary: dict, pending: tuple[str, ...] = ()) -> bool:
         """summary.json, with ``output_errors`` naming the files that failed so far (and ``pending``, those not
         written yet); a later summary replaces an earlier one only when it is written whole."""
-        errors = {**self.failed, **{n: PENDING for n in pending if n not in self.failed}}
+        errors = {n: why for n, why in self.failed.items() if n != "summary.json"}  # this one is written now
+        errors.update({n: PENDING for n in pending if n not in errors})
         content = {**summary, **({"output_errors": errors} if errors else {})}
         if self.write_text("summary.json", json.dumps(content, indent=2) + "\n"):
-            self.failed.pop("summary.json", None)
+            self.failed.pop("summary.json", None)  # an earlier one that failed is replaced
+            self._errors = [e for e in self._errors if e.path is None or e.path.name != "summary.json"]
             return True
         return False
 
@@ -75,6 +77,8 @@ class StagedOutputs:
                 return
             for name in self.written:
                 os.replace(self.staging / name, self.out_dir / name)
+            for name in self.failed:  # a previous run's file (--overwrite) must not pass for this run's
+                (self.out_dir / name).unlink(missing_ok=True)
         except OSError as exc:
             self._kept_staging = True
             raise OutputError(f"cannot move the outputs in ({exc.strerror or exc}); the files written are in "

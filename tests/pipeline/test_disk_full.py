@@ -126,3 +126,21 @@ def test_open3d_on_a_full_disk_prints_nothing_and_leaves_nothing(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted((*SMALL, "map.npz"))
     assert _leftovers(tmp_path) == []
     assert _summary(out)["frames"] == 5
+
+
+def test_an_output_that_fails_over_a_previous_run_does_not_leave_the_old_file(tmp_path, capsys, monkeypatch):
+    # --overwrite: the previous run's pointcloud.ply would pass for this run's next to its new trajectory.
+    import pow3rmap.runner as runner
+
+    out = tmp_path / "out"
+    args = ["-q", "run", str(BUNDLED_SAMPLE), "--out", str(out), "--max-frames", "3", "--no-mesh"]
+    assert main(args) == 0
+
+    def full_disk(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(runner, "export_point_cloud", full_disk)
+    assert main([*args, "--max-frames", "2", "--overwrite"]) == 2
+    assert "pointcloud.ply: cannot write it (No space left on device; " in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == sorted((*SMALL, "map.npz"))
+    assert _summary(out)["frames"] == 2
