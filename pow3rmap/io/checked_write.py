@@ -76,7 +76,11 @@ def captured_stderr() -> Iterator[list[str]]:
     except OSError:
         sink = open(os.devnull, "w+b")
     with sink:
-        saved = os.dup(2)
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all (closed by a daemon): nothing to keep quiet
+            yield lines
+            return
         try:
             os.dup2(sink.fileno(), 2)
             yield lines
