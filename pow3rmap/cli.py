@@ -408,8 +408,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     s = report.summary
     print(f"pow3rmap: {s['frames']} frames, {s['keyframes']} keyframes, {s['lost_frames']} lost, "
           f"{s['fps']:.1f} FPS; outputs in {report.out_dir}")
-    if report.mesh_error is not None:
-        raise report.mesh_error  # one line, exit 2; every other output is in place
+    if report.output_error is not None:
+        raise report.output_error  # one line naming what is missing and why, exit 2; the rest is in place
     return report.exit_code
 
 
@@ -553,9 +553,11 @@ def _cmd_eval_geometry(args: argparse.Namespace) -> int:
 def _cmd_eval_reference(args: argparse.Namespace) -> int:
     from .eval.geometry import build_reference, write_cloud
     from .io.datasets import open_sequence
+    from .outputs import check_writable
 
     if args.every < 1 or (args.depth_max is not None and args.depth_max <= 0):
         raise Pow3rmapError("--every must be >= 1 and --depth-max > 0")
+    check_writable(Path(args.out), parents=True)  # before the sequence is read: a folder that refuses files
     sequence = open_sequence(args.seq, format=args.format, calib=args.calib)
     points, colours = build_reference(sequence, every=args.every, depth_max=args.depth_max)
     write_cloud(args.out, points, colours)
