@@ -255,3 +255,75 @@ def test_keyframe_costs_add_up_and_summarise():
         costs.charge(k, ms)
     assert costs.as_dict() == {0: 1.0, 1: 5.0}
     assert costs.percentiles()["keyframe_ms_max"] == pytest.approx(5.0)
+
+
+# -- the edge builder ------------------------------------------------------------------------------------------------
+
+def _rotation_z(deg: float) -> np.ndarray:
+    T = np.eye(4)
+    a = np.deg2rad(deg)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return T
+
+
+def _builder(relative_pose, n=4):
+    """An `EdgeBuilder` over n keyframes 0.1 m apart, each seeing a wall 2 m ahead; the front end's relative pose
+    is ``relative_pose``; matching itself (`edge`) is replaced by a record of the poses it would start from."""
+    from pow3rmap.backend.keyframe_edges import EdgeBuilder
+    from pow3rmap.types import Pointmap
+
+    m = _map(n)
+    K = np.array([[100.0, 0, 16], [0, 100.0, 16], [0, 0, 1]])
+    v, u = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    X = torch.stack([(u - 16) / 100 * 2, (v - 16) / 100 * 2, torch.full_like(u, 2.0)], -1)
+    for kf in m.keyframes:
+        kf.K, kf.pointmap = K, Pointmap(X, torch.ones(32, 32), torch.zeros(32, 32, 3, dtype=torch.uint8))
+    graph = FactorGraph()
+    for k in range(n - 1):
+        graph.add(_edge(k, k + 1))
+    frontend = SimpleNamespace(needs_initial_pose=True, relative_pose=relative_pose)
+    builder = EdgeBuilder(BackendConfig(redundant_px=1.0, loop_turn_per_hop=15.0), None, None, frontend, m, graph,
+                          PoseStore(m), None, FakeRetrieval([]), StageTimer())  # type: ignore[arg-type]
+    started = []
+    builder.edge = lambda i, j, kind, extra=None, measured=False: (  # type: ignore[method-assign]
+        started.append(builder.keyframe(j, extra).T_WC) or _edge(i, j, kind))
+    return builder, started
+
+
+def test_a_candidate_without_a_relative_pose_gets_no_edge():
+    builder, started = _builder(lambda kf_c, kf_k, f_c, f_k: None)
+    cand = builder.candidate(0, 3, LOOP)
+    assert cand.edge is None and not cand.redundant and started == []
+
+
+def test_a_relative_pose_the_poses_explain_is_redundant_only_when_asked():
+    explained = _translation(0.3)  # keyframe 3 in keyframe 0's camera, as the current poses have it
+    builder, started = _builder(lambda kf_c, kf_k, f_c, f_k: explained)
+    assert builder.candidate(0, 3, LOOP, redundant_if_explained=True).redundant and started == []
+    assert builder.candidate(0, 3, LOOP).edge is not None  # retrieved from afar: matched all the same
+
+
+def test_matching_starts_where_the_measured_pose_puts_the_keyframe():
+    measured = _translation(0.35)  # 5 cm from the current relative pose: not explained, within the turn bound
+    builder, started = _builder(lambda kf_c, kf_k, f_c, f_k: measured)
+    cand = builder.candidate(0, 3, LOOP, redundant_if_explained=True)
+    assert cand.edge is not None and not cand.redundant
+    np.testing.assert_allclose(started[0], _translation(0.0) @ measured)  # keyframe 0's pose moved by T_03
+    assert builder.poses.pose(3)[0, 3] == pytest.approx(0.3)  # the map's keyframe itself is not moved
+
+
+def test_a_loop_that_turns_against_a_short_path_is_inconsistent():
+    builder, _ = _builder(lambda kf_c, kf_k, f_c, f_k: _translation(0.3) @ _rotation_z(90.0))
+    assert builder.candidate(0, 3, LOOP).inconsistent  # 90° over 3 edges of at most 15° each
+    builder, _ = _builder(lambda kf_c, kf_k, f_c, f_k: _translation(0.3) @ _rotation_z(30.0))
+    assert not builder.candidate(0, 3, LOOP).inconsistent  # 30° within 45°
+    assert not builder.candidate(0, 3, RELOC).inconsistent  # relocalisation edges are not checked
+
+
+def test_remembered_features_go_into_the_database_and_verify_later_candidates():
+    seen = []
+    builder, _ = _builder(lambda kf_c, kf_k, f_c, f_k: seen.append(f_c))
+    builder.remember(1, "features of 1")
+    builder.remember(2, None)  # nothing to index
+    builder.candidate(1, 3, LOOP)
+    assert builder.retrieval.added == [1] and seen == ["features of 1"]
