@@ -32,6 +32,11 @@ class Pointmap:
     C: Tensor
     rgb: Tensor
 
+    def held(self) -> tuple[Tensor, ...]:
+        """The tensors it keeps (what its memory is; `geometry.depth_pointmap.DepthPointmap` keeps less than
+        it gives)."""
+        return self.X, self.C, self.rgb
+
 
 @dataclass(frozen=True)
 class PairPrediction:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 
 from ..frames import Frame
-from ..geometry.camera import backproject_depth
+from ..geometry.depth_pointmap import DepthPointmap
 from ..types import Pointmap
 
 
@@ -24,9 +24,8 @@ class SensorPredictor:
         self.depth_max = depth_max
 
     def keyframe_pointmap(self, frame: Frame) -> Pointmap:
+        """The frame's depth back-projected, kept as the depth (`DepthPointmap`): a keyframe lives as long as the map."""
         depth = torch.from_numpy(frame.depth).to(self.device)  # (H, W) metres
         K = torch.from_numpy(frame.K).to(self.device, torch.float32)
-        X = backproject_depth(depth, K)  # (H, W, 3)
-        C = ((depth > 0) & (depth <= self.depth_max)).to(torch.float32)
         rgb = torch.from_numpy(frame.rgb).to(self.device)
-        return Pointmap(X=X, C=C, rgb=rgb)
+        return DepthPointmap(depth, K, self.depth_max, rgb)

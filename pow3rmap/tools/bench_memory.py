@@ -41,9 +41,18 @@ from .memory_ledger import KINDS, account, per_entry
 GIB = 2**30
 BUDGET = 8 * GIB
 # What a map entry may hold, in bytes per pixel of its image, beside a fixed part (docs/map.md §What a map entry
-# holds). Keyframe: its frame (colour 3 + depth 4), its pointmap (points 12 + confidence 4), and 1 MiB for its
-# SIFT and the backend's edges to it. Map-only entry: depth 2 + confidence 2 + colour 3.
-ENTRY_BUDGET = {"keyframe": (23, 2**20), "map-only": (7, 0)}
+# holds). Keyframe: its frame (colour 3 + depth 4) and 1 MiB for its SIFT and the backend's edges to it; a sensor
+# keyframe's pointmap is rebuilt from that depth (`geometry.depth_pointmap.DepthPointmap`), a two-view keyframe's
+# holds points 12 + confidence 4 more. Map-only entry: depth 2 + confidence 2 + colour 3.
+ENTRY_BUDGET = {"keyframe": (7, 2**20), "two-view keyframe": (23, 2**20), "map-only": (7, 0)}
+
+
+def keyframe_kind(pipeline: Pipeline) -> str:
+    """The `ENTRY_BUDGET` kind of the pipeline's keyframes: a sensor keyframe keeps its depth, a two-view one its
+    pointmap."""
+    from ..geometry.depth_pointmap import DepthPointmap
+
+    return "keyframe" if isinstance(pipeline.map.keyframes[0].pointmap, DepthPointmap) else "two-view keyframe"
 
 
 def entry_budget(kind: str, pixels: int) -> int:
@@ -97,7 +106,7 @@ def print_ledger(ledger, pipeline: Pipeline, device: torch.device, model_cfg) ->
                 print(f"{kind:<20} {dev:<7} {b / 2**20:9.1f} {b / 2**20 / max(n, 1):14.2f}")
     entry = per_entry(ledger, kfs, mos)
     for kind, n in (("keyframe", kfs), ("map-only", mos)):
-        budget = entry_budget(kind, h * w)
+        budget = entry_budget(keyframe_kind(pipeline) if kind == "keyframe" else kind, h * w)
         print(f"per {kind} entry: {entry[kind] / 2**20:.2f} MiB ({entry[kind] / (h * w):.1f} B/px), budget "
               f"{budget / 2**20:.2f} MiB; {n} entries")
     dev = "host" if device.type == "cpu" else str(device)

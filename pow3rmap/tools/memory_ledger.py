@@ -70,7 +70,7 @@ def account(pipeline) -> Ledger:
         if kf.frame is not None:
             ledger.add("keyframe images", kf.frame.rgb)
             ledger.add("keyframe images", kf.frame.depth)
-        for t in (kf.pointmap.X, kf.pointmap.C, kf.pointmap.rgb):
+        for t in kf.pointmap.held():
             ledger.add("keyframe pointmaps", t)
         ledger.add("keyframe features", kf.features)
     for mo in pipeline.map.map_only:

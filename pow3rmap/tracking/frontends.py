@@ -102,17 +102,18 @@ class IcpFrontEnd:
     def pair_pass(self, kf_i: Keyframe, kf_j: Keyframe, T_ij: np.ndarray, pixels: torch.Tensor | None = None) -> PairPass:
         """No network: keyframe j's sensor points moved into camera i by the current estimate T_ij (only the
         flat ``pixels`` of j when given: the backend keeps a grid of them)."""
-        pm_i, pm_j = kf_i.pointmap, kf_j.pointmap
-        T = torch.as_tensor(T_ij, dtype=pm_j.X.dtype, device=pm_j.X.device)
-        X_j, C_j = pm_j.X.reshape(-1, 3), pm_j.C.reshape(-1)
+        X_i, C_i = kf_i.pointmap.X, kf_i.pointmap.C  # each read once: a sensor keyframe rebuilds them from its depth
+        X_jj, C_jj = kf_j.pointmap.X, kf_j.pointmap.C
+        T = torch.as_tensor(T_ij, dtype=X_jj.dtype, device=X_jj.device)
+        X_j, C_j = X_jj.reshape(-1, 3), C_jj.reshape(-1)
         if pixels is not None:
             X_j, C_j = X_j[pixels], C_j[pixels]
         X_ji = X_j @ T[:3, :3].T + T[:3, 3]
         X_ji = torch.where(C_j[:, None] > 0, X_ji, torch.zeros_like(X_ji))  # no depth, no point
         if pixels is None:
-            X_ji, C_j = X_ji.reshape(pm_j.X.shape), pm_j.C
-        K = torch.as_tensor(kf_i.K, dtype=pm_i.X.dtype, device=pm_i.X.device)
-        return PairPass(pm_i.X, pm_i.C, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
+            X_ji, C_j = X_ji.reshape(X_jj.shape), C_jj
+        K = torch.as_tensor(kf_i.K, dtype=X_i.dtype, device=X_i.device)
+        return PairPass(X_i, C_i, X_ji, C_j, K=K, pixels=pixels)  # sensor points lie on their pixel rays
 
     def relative_pose(self, kf_c: Keyframe, kf_k: Keyframe, features_c=None, features_k=None) -> np.ndarray | None:
         """T_ck from feature matches + depth (PnP RANSAC), refined by ICP; None when either fails. Where either

@@ -8,7 +8,7 @@ from pow3rmap.config import load_config
 from pow3rmap.io.datasets import open_sequence
 from pow3rmap.pipeline import Pipeline
 from pow3rmap.testing import BUNDLED_SAMPLE
-from pow3rmap.tools.bench_memory import entry_budget
+from pow3rmap.tools.bench_memory import entry_budget, keyframe_kind
 from pow3rmap.tools.memory_ledger import Ledger, account, per_entry
 
 
@@ -43,16 +43,18 @@ def test_map_entries_hold_no_more_than_their_budget():
     assert kfs >= 2 and mos >= 1
     h, w = pipeline.map.keyframes[0].pointmap.C.shape
     pixels = h * w
-    # Exactly what the shapes say: a keyframe's frame is colour 3 + depth 4 B a pixel, its pointmap points 12 +
-    # confidence 4 (its colour is the frame's, counted once); a map-only entry depth 2 + confidence 2 + colour 3.
+    # Exactly what the shapes say: a keyframe's frame is colour 3 + depth 4 B a pixel; its pointmap holds nothing
+    # more (rebuilt from that depth; a float32 X and C were 16 B a pixel more); a map-only entry depth 2 +
+    # confidence 2 + colour 3.
     assert ledger.total("keyframe images") == kfs * pixels * 7
-    assert ledger.total("keyframe pointmaps") == kfs * pixels * 16
+    assert ledger.total("keyframe pointmaps") == 0
     assert ledger.total("map-only images") == mos * pixels * 7
+    assert keyframe_kind(pipeline) == "keyframe"
     entry = per_entry(ledger, kfs, mos)
-    # The budget (docs/map.md §What a map entry holds): 23 B a pixel and 1 MiB for a keyframe's features and
-    # edges (measured here: 4.5 MiB of 4.6), 7 B a pixel for a map-only entry (1.31 MiB; it was 3.56 MiB as a
-    # float32 pointmap).
-    assert entry["keyframe"] <= entry_budget("keyframe", pixels)
+    # The budget (docs/map.md §What a map entry holds): 7 B a pixel and 1 MiB for a sensor keyframe's features and
+    # edges (the goal is 2.5 MiB at 512×384: 2.34 MiB), 7 B a pixel for a map-only entry (1.31 MiB; it was
+    # 3.56 MiB as a float32 pointmap).
+    assert entry["keyframe"] <= entry_budget("keyframe", pixels) <= 2.5 * 2**20
     assert entry["map-only"] <= entry_budget("map-only", pixels)
     assert entry["map-only"] <= 1.32 * 2**20  # what a 512×384 map-only entry holds, not the budget's own constant
 
