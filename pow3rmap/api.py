@@ -208,8 +208,9 @@ class Mapper:
         ``overwrite``); returns the folder.
 
         Raises:
-            OutputError: the folder holds a previous run, or the mesh could not be made (the other files are
-                written).
+            OutputError: the folder holds a previous run, or an output could not be made or written (an empty
+                TSDF, a full disk): what was written whole is kept, and summary.json's ``output_errors`` names the
+                rest (docs/design.md §Errors).
         """
         from .outputs import check_output_dir
         from .runner import RunEnding, run_summary, write_outputs
