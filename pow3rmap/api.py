@@ -348,7 +348,9 @@ def metres(depth, depth_scale: float | None) -> np.ndarray:
         if depth_scale is None or not np.isfinite(depth_scale) or depth_scale <= 0:
             raise ValueError(f"{depth.dtype} depth needs depth_scale= (its units per metre: 1000.0 for millimetres, "
                              f"5000.0 for TUM's PNGs), got {depth_scale!r}")
-        return np.where(depth > 0, depth / float(depth_scale), 0.0).astype(np.float32)
+        from .io.datasets.images import integer_depth_metres
+
+        return np.where(depth > 0, integer_depth_metres(depth, depth_scale), np.float32(0.0))
     if depth_scale is not None:
         raise ValueError(f"depth_scale is for integer sensor depth; {depth.dtype} depth is read as metres "
                          "(leave depth_scale out)")

@@ -77,6 +77,12 @@ def read_depth(path: Path, depth_scale: float, invalid_value: int | None) -> np.
         )
     if np.issubdtype(raw.dtype, np.signedinteger) and (raw < 0).any():
         raise DepthError(f"{int((raw < 0).sum())} negative depth values; depth must be ≥ 0", path=path)
+    return integer_depth_metres(raw, depth_scale, invalid_value)
+
+
+def integer_depth_metres(raw: np.ndarray, depth_scale: float, invalid_value: int | None = None) -> np.ndarray:
+    """(H, W) float32 metres of integer sensor depth ``raw`` in units of 1/``depth_scale`` m, in float32 (so a
+    frame handed to `pow3rmap.Mapper` as integers is the frame a folder gives); ``invalid_value`` becomes 0."""
     depth = raw.astype(np.float32) / np.float32(depth_scale)
     if invalid_value is not None:
         depth[raw == invalid_value] = 0.0
