@@ -210,6 +210,19 @@ def write_tum(path: str | Path, traj: Trajectory, marks: list[str] | None = None
     _atomic_write_text(Path(path), "\n".join(rows) + "\n")
 
 
+def read_tum_marks(path: str | Path) -> list[tuple[str, float]]:
+    """(mark, timestamp) of every pose row of a TUM file `write_tum` wrote, in order: ``""`` for a posed row, the
+    mark for a ``# <mark> <row>`` comment (other comments, the header among them, are not rows)."""
+    rows = []
+    for _, tokens in token_lines(path, comments=None):
+        if tokens[0] == "#":
+            if len(tokens) == 10:  # '# <mark> <8 numbers>'; the header has 9 tokens
+                rows.append((tokens[1], float(tokens[2])))
+        elif len(tokens) == 8:
+            rows.append(("", float(tokens[0])))
+    return rows
+
+
 def _format_stamp(stamp: float) -> str:
     # Shortest round-trip digits in positional notation: '1305031225.9334', never '1.3e+09'.
     return np.format_float_positional(float(stamp), unique=True, trim="-")

@@ -18,23 +18,9 @@ from typing import Iterator
 import numpy as np
 
 from ..config import Config, load_config
+from ..io.trajectory import read_tum, read_tum_marks
 from ..outputs import OutputError
 from .splat import KINDS, SPLAT_POINTS, View, check_target, subsample, view_of, write_splat
-
-
-def tum_marks(path: Path) -> list[tuple[str, float]]:
-    """(mark, timestamp) of every pose line of a TUM file pow3rmap wrote, comment rows (``# <mark> <row>``)
-    included with their mark; ``""`` for a posed row."""
-    from ..io.textlines import token_lines
-
-    rows = []
-    for _, tokens in token_lines(path, comments=None):
-        if tokens[0] == "#":
-            if len(tokens) == 10:  # '# <mark> <8 numbers>'; the header has 9 tokens
-                rows.append((tokens[1], float(tokens[2])))
-        elif len(tokens) == 8:
-            rows.append(("", float(tokens[0])))
-    return rows
 
 
 def keyframe_views(snapshot, keyframe_marks: list[str], marked_stamps: set[float],
@@ -96,12 +82,10 @@ def export_splat_run(run_dir: str | Path, colmap: str | None, nerfstudio: str | 
     snapshot = MapSnapshot.load(run / "map.npz")
     cfg = load_config(run / "config.yaml") if (run / "config.yaml").is_file() else Config()
     frames = _required(run / "trajectory.txt")
-    marked = {stamp for mark, stamp in tum_marks(frames) if mark}
+    marked = {stamp for mark, stamp in read_tum_marks(frames) if mark}
     if not all_frames:
-        kf_marks = [mark for mark, _ in tum_marks(_required(run / "keyframes.txt"))]
+        kf_marks = [mark for mark, _ in read_tum_marks(_required(run / "keyframes.txt"))]
         return export_snapshot(snapshot, cfg, kf_marks, marked, targets, budget)
-    from ..io.trajectory import read_tum
-
     posed = read_tum(frames)  # the comment rows (marked frames) are skipped
     points, colours = map_points(snapshot, cfg, budget)
     return write_splat(targets, sequence_views(run, cfg, dict(zip(posed.stamps.tolist(), posed.matrices()))),

@@ -17,6 +17,7 @@ from pow3rmap.io.trajectory import (
     read_matrix_file,
     read_matrix_per_line,
     read_tum,
+    read_tum_marks,
     write_tum,
 )
 from pow3rmap.io.textlines import COMMENTS_TRAILING, COMMENTS_WHOLE_LINE, split_token_lines
@@ -138,6 +139,8 @@ def test_marked_poses_are_comments_that_evo_and_read_tum_skip(tmp_path):
     back = read_tum(path)
     assert back.stamps.tobytes() == traj.stamps[posed].tobytes()
     np.testing.assert_array_equal(back.positions, traj.positions[posed])
+    # The marks read back with every row's stamp, in order; the header is no row.
+    assert read_tum_marks(path) == list(zip(marks, traj.stamps.tolist()))
 
 
 def test_no_marks_set_writes_the_plain_file_and_bad_marks_are_refused(tmp_path):
