@@ -254,7 +254,7 @@ class Pipeline:
         which hold their first session's poses); None without a backend (no graph: nothing to judge)."""
         if self.backend is None:
             return None
-        return joined_keyframes(self.backend.graph.edges, len(self.map), self.stats.resumed_keyframes)
+        return joined_keyframes(self.backend.graph, len(self.map), self.stats.resumed_keyframes)
 
     @property
     def keyframe_edges(self) -> int:

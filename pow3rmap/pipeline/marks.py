@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..backend.graph import component_roots
+from ..backend.graph import FactorGraph
 from .results import StepResult
 from .status import FrameMark, FrameStatus
 
@@ -19,8 +19,8 @@ def frame_mark(result: StepResult, joined: set[int] | None) -> FrameMark | str:
     return ""
 
 
-def joined_keyframes(edges, n: int, resumed: int) -> set[int]:
-    """Keyframes 0..n-1 joined to keyframe 0 by a path of ``edges`` (factor-graph edges, each with ``.i`` and
-    ``.j``), or to one of the ``resumed`` keyframes of a resumed map, which hold their first session's poses."""
-    roots = component_roots(range(n), [e for e in edges if e.i < n and e.j < n])  # the root: the part's lowest keyframe
+def joined_keyframes(graph: FactorGraph, n: int, resumed: int) -> set[int]:
+    """Keyframes 0..n-1 joined to keyframe 0 by a path of the ``graph``'s edges, or to one of the ``resumed``
+    keyframes of a resumed map, which hold their first session's poses."""
+    roots = graph.parts(range(n))  # the root: the part's lowest keyframe
     return {k for k, root in roots.items() if root < max(1, resumed)}
