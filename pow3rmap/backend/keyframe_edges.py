@@ -61,11 +61,13 @@ class EdgeBuilder:
             kf_i, kf_j = self.keyframe(i, extra), self.keyframe(j, extra)
             T_ij = self.poses.relative(kf_i, kf_j)
             stride = self.settings.pixel_stride
-            H, W = kf_i.pointmap.C.shape
-            grid = None if stride == 1 else grid_pixels(H, W, stride, kf_i.pointmap.C.device)
-            matched = [matched_direction(a, b, self.frontend.pair_pass(kf_a, kf_b, T, grid), kf_a.pointmap.C,
-                                         kf_b.pointmap.C, self.weights, self.matching, stride)
-                       for a, b, T, kf_a, kf_b in ((i, j, T_ij, kf_i, kf_j), (j, i, np.linalg.inv(T_ij), kf_j, kf_i))]
+            C_i, C_j = kf_i.pointmap.C, kf_j.pointmap.C  # read once: a sensor keyframe rebuilds C from its depth
+            H, W = C_i.shape
+            grid = None if stride == 1 else grid_pixels(H, W, stride, C_i.device)
+            matched = [matched_direction(a, b, self.frontend.pair_pass(kf_a, kf_b, T, grid), C_a, C_b, self.weights,
+                                         self.matching, stride)
+                       for a, b, T, kf_a, kf_b, C_a, C_b in ((i, j, T_ij, kf_i, kf_j, C_i, C_j),
+                                                              (j, i, np.linalg.inv(T_ij), kf_j, kf_i, C_j, C_i))]
             (fwd, f_fwd), (bwd, f_bwd) = compact_directions(matched, self.settings.max_correspondences)  # one host read
             return Edge(i, j, kind, fwd, bwd, min(f_fwd, f_bwd), T_ij=T_ij if measured else None)
 
